@@ -1,0 +1,1 @@
+"""Datasets of scenes on disk for training and evaluation."""

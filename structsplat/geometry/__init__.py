@@ -1,0 +1,1 @@
+"""Camera geometry: quaternions, the VGGT pose encoding, back-projection, alignment, trajectories."""

@@ -1,0 +1,1 @@
+"""Reading and writing: frames, PLY, cameras, depth maps, video, rerun."""

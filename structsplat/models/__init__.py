@@ -1,0 +1,1 @@
+"""The StructSplat network: geometry encoder, camera head, semantic and texture encoders, decoder."""

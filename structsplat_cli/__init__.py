@@ -1,0 +1,1 @@
+"""The ``structsplat`` command: a thin typer layer over the library."""

@@ -1,0 +1,3 @@
+from structsplat_cli.main import main
+
+main()

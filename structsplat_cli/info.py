@@ -1,0 +1,67 @@
+"""``structsplat info``: versions, devices and which render backends can run here."""
+
+from __future__ import annotations
+
+import json
+import platform
+from importlib.metadata import PackageNotFoundError, version
+
+import torch
+import typer
+from rich.console import Console
+from rich.table import Table
+
+import structsplat
+from structsplat.render.probe import backend_status
+
+KEY_PACKAGES = [
+    "torch", "numpy", "transformers", "safetensors", "huggingface-hub", "gsplat", "numba",
+    "opencv-python-headless", "av", "plyfile", "rerun-sdk", "typer", "rich",
+]
+
+
+def _version(dist: str) -> str | None:
+    try:
+        return version(dist)
+    except PackageNotFoundError:
+        return None
+
+
+def collect() -> dict:
+    """Everything ``info`` shows, as plain data."""
+    devices = ["cpu"]
+    if torch.cuda.is_available():
+        devices += [f"cuda:{i} ({torch.cuda.get_device_name(i)})" for i in range(torch.cuda.device_count())]
+    return {
+        "structsplat": structsplat.__version__,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "packages": {name: _version(name) for name in KEY_PACKAGES},
+        "devices": devices,
+        "cpu_threads": torch.get_num_threads(),
+        "render_backends": {b.name: {"usable": b.usable, "detail": b.detail} for b in backend_status()},
+    }
+
+
+def info(json_out: bool = typer.Option(False, "--json", help="Print a JSON object instead of tables.")) -> None:
+    """Show versions, devices and usable render backends."""
+    data = collect()
+    if json_out:
+        print(json.dumps(data, indent=2))
+        return
+    console = Console()
+    console.print(f"structsplat {data['structsplat']}  (Python {data['python']}, {data['platform']})")
+    table = Table(title="Packages")
+    table.add_column("package")
+    table.add_column("version")
+    for name, ver in data["packages"].items():
+        table.add_row(name, ver or "[dim]not installed[/dim]")
+    console.print(table)
+    console.print("Devices: " + ", ".join(data["devices"]) + f"  (CPU threads: {data['cpu_threads']})")
+    table = Table(title="Render backends (auto prefers top to bottom)")
+    table.add_column("backend")
+    table.add_column("usable")
+    table.add_column("detail")
+    for name, b in data["render_backends"].items():
+        table.add_row(name, "yes" if b["usable"] else "no", b["detail"])
+    console.print(table)

@@ -1,0 +1,43 @@
+"""The ``structsplat`` typer application: one small module per command."""
+
+from __future__ import annotations
+
+import typer
+
+import structsplat
+from structsplat_cli.info import info
+from structsplat_cli.reconstruct import reconstruct
+
+app = typer.Typer(
+    name="structsplat",
+    help="Feed-forward 3D Gaussian Splatting from uncalibrated photos or video.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+def _version_callback(value: bool) -> None:
+    if value:
+        print(f"structsplat {structsplat.__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", callback=_version_callback, is_eager=True,
+                                 help="Print the version and exit."),
+) -> None:
+    """Feed-forward 3D Gaussian Splatting from uncalibrated photos or video."""
+
+
+app.command("info")(info)
+app.command("reconstruct")(reconstruct)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()
