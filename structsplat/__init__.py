@@ -2,10 +2,24 @@
 
 The library lives here; the command-line tool is a thin layer in ``structsplat_cli``.
 Conventions (frames, quaternion order, parameterisations) are in ``docs/conventions.md``.
+Attributes are imported lazily so that ``import structsplat`` stays cheap (no torch until needed).
 """
+
+from __future__ import annotations
+
+import importlib
 
 __version__ = "0.1.0"
 
-from structsplat.types import Cameras, Gaussians  # noqa: E402
+_LAZY = {
+    "Cameras": "structsplat.types",
+    "Gaussians": "structsplat.types",
+}
 
-__all__ = ["Cameras", "Gaussians", "__version__"]
+__all__ = ["__version__", *_LAZY]
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'structsplat' has no attribute {name!r}")

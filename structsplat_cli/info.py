@@ -6,13 +6,11 @@ import json
 import platform
 from importlib.metadata import PackageNotFoundError, version
 
-import torch
 import typer
 from rich.console import Console
 from rich.table import Table
 
 import structsplat
-from structsplat.render.probe import backend_status
 
 KEY_PACKAGES = [
     "torch", "numpy", "transformers", "safetensors", "huggingface-hub", "gsplat", "numba",
@@ -29,6 +27,10 @@ def _version(dist: str) -> str | None:
 
 def collect() -> dict:
     """Everything ``info`` shows, as plain data."""
+    import torch
+
+    from structsplat.render.probe import backend_status
+
     devices = ["cpu"]
     if torch.cuda.is_available():
         devices += [f"cuda:{i} ({torch.cuda.get_device_name(i)})" for i in range(torch.cuda.device_count())]

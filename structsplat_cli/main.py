@@ -7,6 +7,7 @@ import typer
 import structsplat
 from structsplat_cli.info import info
 from structsplat_cli.reconstruct import reconstruct
+from structsplat_cli.weights import app as weights_app
 
 app = typer.Typer(
     name="structsplat",
@@ -33,6 +34,7 @@ def _root(
 
 app.command("info")(info)
 app.command("reconstruct")(reconstruct)
+app.add_typer(weights_app, name="weights")
 
 
 def main() -> None:

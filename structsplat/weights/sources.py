@@ -1,0 +1,209 @@
+"""Where weights come from: local paths, ``hf://`` ids through huggingface_hub and its cache.
+
+A weight spec is either a local path (file or folder) or ``hf://OWNER/REPO[@REVISION][/PATH]``.
+Remote files go through ``huggingface_hub`` and its standard cache (``HF_HUB_CACHE``), so weights
+downloaded by other tools are reused. Offline (no route to the hub within a second, or
+``HF_HUB_OFFLINE=1``), only the cache is consulted, and a missing file fails at once with the exact
+file to fetch and where to place it, instead of huggingface_hub's ~20 s of retries.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import socket
+from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import urlparse
+
+from structsplat.errors import CheckpointError
+
+HF_SCHEME = "hf://"
+_HF_RE = re.compile(r"^hf://(?P<repo>[\w.\-]+/[\w.\-]+)(?:@(?P<rev>[\w.\-/]+?))?(?:/(?P<path>.+))?$")
+
+
+@dataclass(frozen=True)
+class HubRef:
+    """A parsed ``hf://`` reference.
+
+    Args:
+        repo_id: ``OWNER/REPO``
+        filename: path inside the repository, or None for the whole snapshot
+        revision: branch, tag or commit, or None for the default branch
+    """
+
+    repo_id: str
+    filename: str | None = None
+    revision: str | None = None
+
+    def uri(self) -> str:
+        rev = f"@{self.revision}" if self.revision else ""
+        path = f"/{self.filename}" if self.filename else ""
+        return f"{HF_SCHEME}{self.repo_id}{rev}{path}"
+
+
+@dataclass(frozen=True)
+class OfficialWeights:
+    """One of the three official checkpoints StructSplat is assembled from.
+
+    Args:
+        role: "vggt", "dinov3" or "structsplat"
+        repo_id: the Hugging Face repository
+        files: files needed from it (all of them)
+        alternatives: other file names accepted instead of ``files[0]``
+        description: what it is, for messages
+    """
+
+    role: str
+    repo_id: str
+    files: tuple[str, ...]
+    alternatives: tuple[str, ...] = ()
+    description: str = ""
+
+
+OFFICIAL: dict[str, OfficialWeights] = {
+    "vggt": OfficialWeights("vggt", "facebook/VGGT-1B", ("model.safetensors",), ("model.pt",),
+                            "VGGT-1B geometry encoder and camera head (aggregator.*, camera_head.*)"),
+    "dinov3": OfficialWeights("dinov3", "facebook/dinov3-convnext-large-pretrain-lvd1689m",
+                              ("config.json", "model.safetensors"), (),
+                              "DINOv3 ConvNeXt-L semantic encoder (a transformers folder)"),
+    "structsplat": OfficialWeights("structsplat", "DazzlingSun/structsplat", ("pytorch_model.bin",), (),
+                                   "StructSplat Gaussian decoder (gaussian_predictor.* is used)"),
+}
+
+
+def is_hub_spec(spec: str | os.PathLike) -> bool:
+    return isinstance(spec, str) and spec.startswith(HF_SCHEME)
+
+
+def parse_hub_spec(spec: str) -> HubRef:
+    """Parse ``hf://OWNER/REPO[@REVISION][/PATH]``."""
+    m = _HF_RE.match(spec)
+    if not m:
+        raise CheckpointError(f"{spec}: not a valid hf:// id (expected hf://OWNER/REPO[@REVISION][/PATH])")
+    return HubRef(m["repo"], m["path"], m["rev"])
+
+
+def cache_dir() -> Path:
+    """The huggingface_hub cache folder in force (``HF_HUB_CACHE``, ``HF_HOME`` or the default)."""
+    from huggingface_hub import constants
+
+    return Path(os.environ.get("HF_HUB_CACHE") or constants.HF_HUB_CACHE)
+
+
+def hub_reachable(timeout: float = 1.0) -> bool:
+    """Whether a TCP connection to the hub endpoint opens within ``timeout`` seconds.
+
+    ``HF_HUB_OFFLINE=1`` means offline without trying. Only a connection is opened (no request),
+    so this costs at most ``timeout`` even where DNS or routing is blocked.
+    """
+    if os.environ.get("HF_HUB_OFFLINE", "").strip().lower() in ("1", "true", "yes", "on"):
+        return False
+    from huggingface_hub import constants
+
+    url = urlparse(os.environ.get("HF_ENDPOINT") or constants.ENDPOINT)
+    host = url.hostname or ""
+    port = url.port or (443 if url.scheme == "https" else 80)
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
+def cached_file(ref: HubRef, filename: str, cache: Path | None = None) -> Path | None:
+    """The cached copy of one file of a hub repository, or None (no network access)."""
+    from huggingface_hub import try_to_load_from_cache
+
+    found = try_to_load_from_cache(ref.repo_id, filename, cache_dir=str(cache or cache_dir()),
+                                   revision=ref.revision)
+    return Path(found) if isinstance(found, str) else None
+
+
+def expected_cache_path(ref: HubRef, filename: str, cache: Path | None = None) -> Path:
+    """Where huggingface_hub keeps a file once downloaded (the snapshot folder of the revision)."""
+    root = (cache or cache_dir()) / ("models--" + ref.repo_id.replace("/", "--"))
+    return root / "snapshots" / "<commit>" / filename
+
+
+def offline_message(ref: HubRef, files: list[str], cache: Path | None = None) -> str:
+    """One line naming exactly the files to place and where, for an offline machine."""
+    wanted = ", ".join(files)
+    where = expected_cache_path(ref, files[0], cache).parent.parent
+    return (f"{ref.uri()}: not in the local cache and the hub is unreachable (offline); "
+            f"download {wanted} from https://huggingface.co/{ref.repo_id} on a connected machine and either "
+            f"pass the local path instead of the hf:// id, or copy the cache folder {where.parent} "
+            f"to the same place here (HF_HUB_CACHE={cache or cache_dir()})")
+
+
+def resolve(spec: str | os.PathLike, *, files: tuple[str, ...] | None = None, cache: Path | None = None,
+            online: bool | None = None, progress: bool = True) -> Path:
+    """Turn a weight spec into a local path, downloading through huggingface_hub when online.
+
+    Args:
+        spec: a local file or folder, or ``hf://OWNER/REPO[@REV][/PATH]``
+        files: for a repository-level hf:// id, the files needed (the folder holding them is returned)
+        cache: huggingface_hub cache folder (default: the one in force)
+        online: force online/offline; None probes the hub with a 1 s connection timeout
+        progress: show huggingface_hub's download progress
+
+    Returns:
+        the local file (for a file spec) or folder (for a repository spec).
+    """
+    if not is_hub_spec(spec):
+        path = Path(spec).expanduser()
+        if not path.exists():
+            raise CheckpointError(f"{path}: weights not found (no such file or folder)")
+        return path
+    ref = parse_hub_spec(str(spec))
+    wanted = [ref.filename] if ref.filename else list(files or ())
+    if not wanted:
+        raise CheckpointError(f"{spec}: name a file (hf://OWNER/REPO/FILE) or the files to fetch")
+    local = [cached_file(ref, f, cache) for f in wanted]
+    if all(p is not None for p in local):
+        return local[0] if ref.filename else local[0].parent
+    if online is None:
+        online = hub_reachable()
+    missing = [f for f, p in zip(wanted, local, strict=True) if p is None]
+    if not online:
+        raise CheckpointError(offline_message(ref, missing, cache))
+    return _download(ref, wanted, cache, progress)
+
+
+def _download(ref: HubRef, files: list[str], cache: Path | None, progress: bool) -> Path:
+    from huggingface_hub import hf_hub_download
+    from huggingface_hub.utils import HfHubHTTPError, disable_progress_bars, enable_progress_bars
+
+    (enable_progress_bars if progress else disable_progress_bars)()
+    paths = []
+    for name in files:
+        try:
+            paths.append(Path(hf_hub_download(ref.repo_id, name, revision=ref.revision,
+                                              cache_dir=str(cache or cache_dir()))))
+        except HfHubHTTPError as exc:
+            raise CheckpointError(f"{ref.uri()}: download of {name} failed ({str(exc).splitlines()[0]})") from None
+        except OSError as exc:
+            raise CheckpointError(f"{ref.uri()}: download of {name} failed ({exc})") from None
+    return paths[0] if ref.filename else paths[0].parent
+
+
+def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
+    """Hex sha256 of a file, read in 4 MiB chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def cache_blob_sha256(path: Path) -> str | None:
+    """The sha256 huggingface_hub recorded for a cached file, if it is an LFS blob.
+
+    In the cache, a snapshot file links to ``blobs/<etag>``; for LFS files the etag is the
+    sha256 of the content, which makes an offline integrity check possible.
+    """
+    target = Path(os.path.realpath(path))
+    if target.parent.name == "blobs" and re.fullmatch(r"[0-9a-f]{64}", target.name):
+        return target.name
+    return None

@@ -1,0 +1,138 @@
+"""``structsplat weights download|list|verify``: the official checkpoints and the local cache."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from structsplat.errors import CheckpointError
+from structsplat.weights.sources import OFFICIAL, HubRef, cache_dir, cached_file, hub_reachable, resolve
+from structsplat_cli.errors import EXIT_FAILURE, fail
+
+app = typer.Typer(help="Fetch, list and verify weights.", no_args_is_help=True)
+
+ROLES_HELP = "Which official checkpoints: vggt, dinov3, structsplat (default: all three)."
+
+
+def _roles(roles: list[str] | None) -> list[str]:
+    chosen = roles or list(OFFICIAL)
+    bad = [r for r in chosen if r not in OFFICIAL]
+    if bad:
+        raise fail(f"unknown weights {bad[0]!r}; choose from {', '.join(OFFICIAL)}")
+    return chosen
+
+
+def _cached_files(role: str, cache: Path | None) -> dict[str, Path | None]:
+    spec = OFFICIAL[role]
+    ref = HubRef(spec.repo_id)
+    found: dict[str, Path | None] = {}
+    for i, name in enumerate(spec.files):
+        path = cached_file(ref, name, cache)
+        if path is None and i == 0:
+            for alt in spec.alternatives:
+                path = cached_file(ref, alt, cache)
+                if path is not None:
+                    name = alt
+                    break
+        found[name] = path
+    return found
+
+
+@app.command("download")
+def download(roles: list[str] = typer.Argument(None, help=ROLES_HELP),
+             cache: Path = typer.Option(None, "--cache", help="huggingface_hub cache folder."),
+             quiet: bool = typer.Option(False, "--quiet", help="No progress bars.")) -> None:
+    """Download the official weights into the huggingface_hub cache (needs a connection)."""
+    chosen = _roles(roles)
+    online = hub_reachable()
+    console = Console(stderr=True, quiet=quiet, soft_wrap=True)
+    errors = []
+    for role in chosen:
+        spec = OFFICIAL[role]
+        try:
+            path = resolve(f"hf://{spec.repo_id}", files=spec.files, cache=cache, online=online, progress=not quiet)
+        except CheckpointError as exc:
+            errors.append(str(exc))
+            continue
+        console.print(f"{role}: {path}")
+    if errors:
+        for message in errors[:-1]:
+            fail(message)  # prints the line; the last one carries the exit code
+        raise fail(errors[-1], EXIT_FAILURE)
+
+
+@app.command("list")
+def list_weights(cache: Path = typer.Option(None, "--cache", help="huggingface_hub cache folder."),
+                 json_out: bool = typer.Option(False, "--json", help="Print JSON.")) -> None:
+    """List which official weight files are in the local cache."""
+    rows = []
+    for role, spec in OFFICIAL.items():
+        for name, path in _cached_files(role, cache).items():
+            rows.append({"role": role, "repo": spec.repo_id, "file": name,
+                         "path": str(path) if path else None,
+                         "bytes": path.stat().st_size if path else None})
+    if json_out:
+        print(json.dumps({"cache": str(cache or cache_dir()), "files": rows}, indent=2))
+        return
+    table = Table(title=f"Official weights in {cache or cache_dir()}")
+    for col in ("role", "repository", "file", "present", "size"):
+        table.add_column(col)
+    for r in rows:
+        size = f"{r['bytes'] / 2**20:,.1f} MiB" if r["bytes"] is not None else ""
+        table.add_row(r["role"], r["repo"], r["file"], "yes" if r["path"] else "[red]no[/red]", size)
+    Console().print(table)
+
+
+@app.command("verify")
+def verify(roles: list[str] = typer.Argument(None, help=ROLES_HELP),
+           path: Path = typer.Option(None, "--path", help="Verify this file instead of the cached one "
+                                     "(give exactly one role)."),
+           cache: Path = typer.Option(None, "--cache", help="huggingface_hub cache folder."),
+           no_hash: bool = typer.Option(False, "--no-hash", help="Skip the sha256 check."),
+           json_out: bool = typer.Option(False, "--json", help="Print JSON.")) -> None:
+    """Check weight files: tensor names and shapes against the official manifest, and sha256."""
+    from structsplat.weights.verify import verify_file
+
+    chosen = _roles(roles)
+    if path is not None and len(chosen) != 1:
+        raise fail("--path needs exactly one role (vggt, dinov3 or structsplat)")
+    results, problems = [], []
+    for role in chosen:
+        if path is not None:
+            target = path
+        else:
+            files = _cached_files(role, cache)
+            weight_name = next(n for n in files if n.endswith((".safetensors", ".bin", ".pt")))
+            target = files[weight_name]
+            if target is None:
+                problems.append(f"{role}: {OFFICIAL[role].repo_id}/{weight_name} is not in the cache "
+                                "(run 'structsplat weights download')")
+                continue
+        try:
+            res = verify_file(target, role, hash_file=not no_hash)
+        except CheckpointError as exc:
+            problems.append(str(exc))
+            continue
+        results.append(res)
+        if res.keys is not None and not res.keys.ok:
+            problems.append(res.keys.message())
+        if res.sha_ok is False:
+            problems.append(f"{res.path}: sha256 {res.sha256} differs from the recorded {res.expected_sha256}")
+        problems.extend(f"{res.path}: {n}" for n in res.notes)
+    if json_out:
+        print(json.dumps({"ok": not problems, "problems": problems, "files": [
+            {"role": r.role, "path": str(r.path), "parameters": r.parameters, "sha256": r.sha256 or None,
+             "sha256_ok": r.sha_ok, "keys_ok": None if r.keys is None else r.keys.ok} for r in results]}, indent=2))
+    else:
+        console = Console()
+        for r in results:
+            sha = {True: "sha256 ok", False: "sha256 MISMATCH", None: "sha256 not recorded"}[r.sha_ok]
+            keys = "no manifest" if r.keys is None else ("keys ok" if r.keys.ok else "keys MISMATCH")
+            console.print(f"{r.role}: {r.path}  {r.parameters:,} parameters, {keys}, {sha}")
+    if problems:
+        raise fail(problems[0] + (f" (and {len(problems) - 1} more problems)" if len(problems) > 1 else ""),
+                   EXIT_FAILURE)

@@ -1,0 +1,98 @@
+import hashlib
+import time
+
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from structsplat.errors import CheckpointError
+from structsplat.weights.sources import (
+    HubRef,
+    cache_blob_sha256,
+    cached_file,
+    hub_reachable,
+    parse_hub_spec,
+    resolve,
+    sha256_file,
+)
+from structsplat.weights.verify import verify_file
+
+
+def test_parse_hub_spec():
+    assert parse_hub_spec("hf://facebook/VGGT-1B") == HubRef("facebook/VGGT-1B")
+    assert parse_hub_spec("hf://facebook/VGGT-1B/model.pt") == HubRef("facebook/VGGT-1B", "model.pt")
+    assert parse_hub_spec("hf://o/r@v1.0/sub/f.bin") == HubRef("o/r", "sub/f.bin", "v1.0")
+    assert parse_hub_spec("hf://o/r@v1.0/sub/f.bin").uri() == "hf://o/r@v1.0/sub/f.bin"
+    with pytest.raises(CheckpointError, match="not a valid hf:// id"):
+        parse_hub_spec("hf://just-a-name")
+
+
+def test_local_paths(tmp_path):
+    (tmp_path / "w.safetensors").write_bytes(b"x")
+    assert resolve(tmp_path / "w.safetensors") == tmp_path / "w.safetensors"
+    with pytest.raises(CheckpointError, match="weights not found"):
+        resolve(tmp_path / "missing.safetensors")
+
+
+def test_resolve_from_local_hub_cache_offline(tmp_path, monkeypatch, make_hub_cache):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    snap = make_hub_cache(tmp_path, "DazzlingSun/structsplat", {"pytorch_model.bin": b"weights"})
+    got = resolve("hf://DazzlingSun/structsplat/pytorch_model.bin", cache=tmp_path)
+    assert got == snap / "pytorch_model.bin"
+    folder = resolve("hf://DazzlingSun/structsplat", files=("pytorch_model.bin",), cache=tmp_path)
+    assert folder == snap
+    assert cached_file(HubRef("DazzlingSun/structsplat"), "other.bin", tmp_path) is None
+
+
+def test_offline_missing_fails_fast_with_exact_files(tmp_path, monkeypatch):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    assert hub_reachable() is False
+    start = time.perf_counter()
+    with pytest.raises(CheckpointError) as info:
+        resolve("hf://facebook/dinov3-convnext-large-pretrain-lvd1689m",
+                files=("config.json", "model.safetensors"), cache=tmp_path)
+    assert time.perf_counter() - start < 1.0
+    msg = str(info.value)
+    assert "config.json, model.safetensors" in msg
+    assert "models--facebook--dinov3-convnext-large-pretrain-lvd1689m" in msg
+    assert str(tmp_path) in msg
+
+
+def test_unroutable_endpoint_is_detected_within_the_timeout(monkeypatch):
+    monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
+    monkeypatch.setenv("HF_ENDPOINT", "http://127.0.0.1:9")  # discard port: connection refused
+    start = time.perf_counter()
+    assert hub_reachable(timeout=0.5) is False
+    assert time.perf_counter() - start < 1.0
+
+
+def test_sha256_of_cached_blob_is_checked(tmp_path, make_hub_cache):
+    state = {"gaussian_predictor.x": torch.ones(2)}
+    save_file(state, tmp_path / "tmp.safetensors")
+    data = (tmp_path / "tmp.safetensors").read_bytes()
+    snap = make_hub_cache(tmp_path / "cache", "o/r", {"model.safetensors": data})
+    path = snap / "model.safetensors"
+    assert cache_blob_sha256(path) == hashlib.sha256(data).hexdigest() == sha256_file(path)
+    res = verify_file(path, "custom", expected={"gaussian_predictor.x": (2,)})
+    assert res.ok and res.sha_ok is True
+    # corrupt the blob behind the snapshot link: the recorded sha256 no longer matches
+    blob = path.resolve()
+    blob.write_bytes(data[:-4] + b"\x00\x00\x00\x40")  # last float 1.0 -> 2.0
+    res = verify_file(path, "custom", expected={"gaussian_predictor.x": (2,)})
+    assert res.sha_ok is False and not res.ok
+
+
+def test_verify_against_the_official_manifest_reports_first_keys(tmp_path):
+    state = {
+        "aggregator.camera_token": torch.zeros(1, 2, 1, 8),  # right name, wrong shape
+        "aggregator.register_token": torch.zeros(1, 2, 4, 1024),
+        "depth_head.foo": torch.zeros(1),  # other heads of the VGGT checkpoint are ignored
+    }
+    save_file(state, tmp_path / "model.safetensors")
+    res = verify_file(tmp_path / "model.safetensors", "vggt")
+    assert not res.ok
+    assert res.sha_ok is None  # not a cache blob: nothing recorded
+    assert ("aggregator.camera_token", (1, 2, 1, 1024), (1, 2, 1, 8)) in res.keys.mismatched
+    assert len(res.keys.missing) == 1277
+    assert res.keys.unexpected == []
+    assert "model.safetensors: keys do not fit" in res.keys.message()
