@@ -2,8 +2,9 @@
 
 Writing uses PyAV with libx264, yuv420p, ``+faststart``. yuv420p needs even sizes: an odd width
 or height is padded by one pixel, by edge replication (default) or with black (``pad="black"``).
-The file is written under a temporary name in the same folder and renamed when the writer closes,
-so a killed run never leaves a half-written video.
+The file is written under a temporary name in the same folder and renamed when the writer closes
+(``structsplat.io.atomic``), so a killed run never leaves a half-written video. Depth is
+colourised with ``structsplat.io.depth.colorize_depth`` (turbo, near red, invalid black).
 
 Reading maps frame numbers to presentation timestamps with one demux pass (no decoding), cached
 per file; ``read_frames`` then seeks to the keyframe before each requested frame and decodes
@@ -13,7 +14,6 @@ is applied to every returned frame, so sizes and pixels are as a player shows th
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import os
 from collections.abc import Iterable, Iterator, Sequence
@@ -25,11 +25,15 @@ import av
 import cv2
 import numpy as np
 
+from structsplat.io.atomic import atomic_path, write_bytes_atomic
+from structsplat.io.depth import colorize_depth
+
 __all__ = [
     "VideoError",
     "VideoInfo",
     "VideoWriter",
     "colorize_depth",
+    "frame_timestamps",
     "iter_frames",
     "probe_video",
     "read_frames",
@@ -76,64 +80,6 @@ class _FrameTable:
     keyframes: np.ndarray  # int64 [K], frame numbers of keyframes, sorted
     time_base: Fraction
     start_pts: int
-
-
-def colorize_depth(
-    depth: np.ndarray,
-    valid: np.ndarray | None = None,
-    *,
-    vmin: float | None = None,
-    vmax: float | None = None,
-) -> np.ndarray:
-    """Colourise a depth map with the turbo colour map, near red and far blue.
-
-    The range is (vmin, vmax) where given, else the 2nd and 98th percentiles of the valid depths,
-    so a few outliers do not flatten the picture. Invalid pixels (mask false, non-finite or
-    non-positive depth) are black.
-
-    Args:
-        depth: depth in any consistent unit [H, W]
-        valid: optional mask of pixels to colour [H, W]
-        vmin: depth shown as the nearest colour (None: robust minimum)
-        vmax: depth shown as the farthest colour (None: robust maximum)
-
-    Returns:
-        RGB image, uint8 [H, W, 3].
-    """
-    depth = np.asarray(depth, dtype=np.float32)
-    if depth.ndim != 2:
-        raise ValueError(f"depth must be [H, W], got shape {depth.shape}")
-    mask = np.isfinite(depth) & (depth > 0)
-    if valid is not None:
-        mask &= np.asarray(valid, dtype=bool)
-    out = np.zeros((*depth.shape, 3), dtype=np.uint8)
-    if not mask.any():
-        return out
-    values = depth[mask]
-    lo = float(np.percentile(values, 2)) if vmin is None else float(vmin)
-    hi = float(np.percentile(values, 98)) if vmax is None else float(vmax)
-    scale = 1.0 / max(hi - lo, 1e-12)
-    t = np.clip((np.where(mask, depth, lo) - lo) * scale, 0.0, 1.0)
-    level = np.rint((1.0 - t) * 255.0).astype(np.uint8)  # near -> high end of turbo (red)
-    colour = cv2.cvtColor(cv2.applyColorMap(level, cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
-    out[mask] = colour[mask]
-    return out
-
-
-def _temp_name(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
-
-
-@contextlib.contextmanager
-def atomic_path(path: Path) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; rename it onto ``path`` on success, delete it on error."""
-    tmp = _temp_name(path)
-    try:
-        yield tmp
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    os.replace(tmp, path)
 
 
 def _open(path: Path) -> av.container.InputContainer:
@@ -190,6 +136,19 @@ def _frame_table(path: Path) -> _FrameTable:
         raise VideoError(f"{path}: no such video file")
     st = path.stat()
     return _frame_table_cached(str(path.resolve()), st.st_mtime_ns, st.st_size)
+
+
+def frame_timestamps(path: str | os.PathLike) -> np.ndarray:
+    """Presentation time of every frame in seconds from the first frame, in display order.
+
+    Args:
+        path: video file
+
+    Returns:
+        float64 seconds [F].
+    """
+    table = _frame_table(Path(path))
+    return (table.pts - table.start_pts).astype(np.float64) * float(table.time_base)
 
 
 def _configure_threads(stream: av.video.stream.VideoStream, threads: int | None) -> None:
@@ -369,14 +328,13 @@ def _write_png(path: Path, image: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
     if not ok:
         raise VideoError(f"{path}: PNG encoding failed")
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(buf.tobytes())
+    write_bytes_atomic(path, buf.tobytes())
 
 
 class VideoWriter:
     """Streaming H.264 (libx264, yuv420p) mp4 writer; a context manager.
 
-    The size is fixed by the first frame. Frames go to ``.NAME.tmp-PID`` beside the target and
+    The size is fixed by the first frame. Frames go to a hidden temporary file beside the target and
     the file is renamed to its final name on a clean ``close``; on an exception inside the
     ``with`` block the temporary file is deleted and no video appears.
 
@@ -417,6 +375,7 @@ class VideoWriter:
         self.threads = threads
         self.n_written = 0
         self.size: tuple[int, int] | None = None  # (height, width) of frames as given
+        self._atomic = None
         self._tmp: Path | None = None
         self._container = None
         self._stream = None
@@ -434,7 +393,8 @@ class VideoWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if self.frames_dir is not None:
             self.frames_dir.mkdir(parents=True, exist_ok=True)
-        self._tmp = _temp_name(self.path)
+        self._atomic = atomic_path(self.path)
+        self._tmp = self._atomic.__enter__()
         try:
             self._container = av.open(str(self._tmp), mode="w", format="mp4",
                                       options={"movflags": "+faststart"})
@@ -465,8 +425,11 @@ class VideoWriter:
                 depth = depth.detach().cpu().numpy()
             if valid is not None and hasattr(valid, "detach"):
                 valid = valid.detach().cpu().numpy()
-            lo, hi = self.depth_range if self.depth_range is not None else (None, None)
-            colour = colorize_depth(np.asarray(depth), valid, vmin=lo, vmax=hi)
+            depth = np.asarray(depth, dtype=np.float32)
+            if valid is not None:
+                depth = np.where(np.asarray(valid, dtype=bool), depth, np.nan)
+            near, far = self.depth_range if self.depth_range is not None else (None, None)
+            colour = colorize_depth(depth, near, far)
             if colour.shape[:2] != rgb.shape[:2]:
                 colour = cv2.resize(colour, (rgb.shape[1], rgb.shape[0]), interpolation=cv2.INTER_NEAREST)
             rgb = np.concatenate([rgb, colour], axis=1)
@@ -498,8 +461,8 @@ class VideoWriter:
             self.abort()
             raise VideoError(f"{self.path}: finishing the video failed ({exc})") from exc
         self._container = None
-        os.replace(self._tmp, self.path)
-        self._tmp = None
+        self._atomic.__exit__(None, None, None)  # fsync and rename onto the final name
+        self._atomic = self._tmp = None
         return self.path
 
     def abort(self) -> None:
@@ -510,9 +473,10 @@ class VideoWriter:
             except av.error.FFmpegError:
                 pass
             self._container = None
-        if self._tmp is not None:
-            self._tmp.unlink(missing_ok=True)
-            self._tmp = None
+        if self._atomic is not None:
+            aborted = RuntimeError("video writing aborted")
+            self._atomic.__exit__(RuntimeError, aborted, None)  # removes the temporary file
+            self._atomic = self._tmp = None
 
 
 def write_video(
