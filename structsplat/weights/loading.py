@@ -78,7 +78,7 @@ def _load_torch(path: Path, *, mmap: bool) -> dict[str, torch.Tensor]:
         raise CheckpointError(
             f"{path}: refused: loading it would unpickle code ({_first_line(exc)}); "
             "convert it to safetensors from a trusted environment") from None
-    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile) as exc:
+    except Exception as exc:  # torch's unpickler raises arbitrary errors (IndexError, KeyError, ...) on garbage
         raise CheckpointError(f"{path}: not a readable torch checkpoint ({_first_line(exc)})") from None
     return _flatten_state(obj, path)
 

@@ -1,5 +1,6 @@
 import os
 import pickle
+import random
 
 import pytest
 import torch
@@ -79,9 +80,11 @@ def test_missing_empty_and_corrupt_files(tmp_path):
     (tmp_path / "trunc.safetensors").write_bytes(data[: len(data) // 2])
     with pytest.raises(CheckpointError, match="trunc.safetensors"):
         load_state_dict(tmp_path / "trunc.safetensors")
-    (tmp_path / "junk.bin").write_bytes(os.urandom(1000))
-    with pytest.raises(CheckpointError, match="junk.bin"):
-        load_state_dict(tmp_path / "junk.bin")
+    rng = random.Random(0)
+    for i in range(20):  # garbage of many shapes: every one is a clean CheckpointError
+        (tmp_path / f"junk{i}.bin").write_bytes(bytes(rng.randrange(256) for _ in range(200 + 50 * i)))
+        with pytest.raises(CheckpointError, match=f"junk{i}.bin: not a readable torch checkpoint"):
+            load_state_dict(tmp_path / f"junk{i}.bin")
 
 
 def test_key_report_names_checkpoint_and_first_keys():
