@@ -1,0 +1,104 @@
+"""The ``torch`` reference backend against the gsplat 1.5.3 fixtures."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from raster_helpers import SCENES, fixture_loss, image_diffs, projection_diffs, scene_args
+
+from structsplat.render import rasterize
+from structsplat.render.projection_torch import project_gaussians, quat_scale_to_covar
+from structsplat.render.raster_torch import intersect_tiles
+
+
+@pytest.mark.parametrize("name", SCENES)
+def test_projection_matches_fixture(scene_loader, name):
+    s = scene_loader(name)
+    cov = quat_scale_to_covar(s["quats"], s["scales"])
+    dcov = (cov - s["covars"]).abs().flatten(1).amax(-1) / s["covars"].abs().flatten(1).amax(-1)
+    assert float(dcov.max()) < 1e-5
+    proj = project_gaussians(
+        s["means"], s["quats"], s["scales"], s["opacities"], s["viewmats"], s["Ks"],
+        int(s["width"]), int(s["height"]),
+    )
+    projection_diffs(s, proj, proj.covars2d)
+
+
+@pytest.mark.parametrize("name", SCENES)
+def test_tiles_match_fixture(scene_loader, name):
+    s = scene_loader(name)
+    bins = intersect_tiles(s["means2d"], s["radii"], s["depths"], int(s["width"]), int(s["height"]))
+    assert bins.n_isects == int(s["n_isects"])
+    assert torch.equal(bins.tiles_per_gauss, s["tiles_per_gauss"])
+    assert torch.equal(bins.isect_ids, s["isect_ids"])
+    assert torch.equal(bins.flatten_ids, s["flatten_ids"].long())
+    assert torch.equal(bins.isect_offsets, s["isect_offsets"].long())
+
+
+@pytest.mark.parametrize("name", SCENES)
+def test_images_match_fixture(scene_loader, name):
+    s = scene_loader(name)
+    ins, vm, K, W, H = scene_args(s)
+    with torch.no_grad():
+        r, a, meta = rasterize(*ins, vm, K, W, H, mode="RGB+ED", backend="torch")
+    assert meta.backend == "torch"
+    assert r.shape == (vm.shape[0], H, W, 4) and a.shape == (vm.shape[0], H, W, 1)
+    image_diffs(s, r, a, meta.n_contrib)
+    projection_diffs(s, meta)
+    # pixel_aligned means sit on exact tile-boundary multiples, so float32 rounding of mean2d can move a box
+    # edge across a tile line (the images do not change); the pair count agrees to within that.
+    assert meta.n_isects == pytest.approx(int(s["n_isects"]), rel=5e-3)
+
+
+@pytest.mark.parametrize("name", ["tiny", "small"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_gradients_match_fixture(scene_loader, name, dtype):
+    s = scene_loader(name)
+    suffix = "_f64" if dtype == torch.float64 else ""
+    ins, vm, K, W, H = scene_args(s, dtype, requires_grad=True)
+    r, a, _ = rasterize(*ins, vm, K, W, H, mode="RGB+ED", backend="torch")
+    if dtype == torch.float64:
+        image_diffs(s, r, a, None, suffix="_f64")
+    loss = fixture_loss(s, r, a)
+    loss.backward()
+    ref_loss = float(s["loss" + suffix])
+    assert loss.item() == pytest.approx(ref_loss, rel=1e-5, abs=1e-4)
+    tol = 1e-4 if dtype == torch.float32 else 1e-7
+    for k, t in zip(("means", "quats", "scales", "opacities", "colors"), ins, strict=True):
+        ref = s[f"grad_{k}{suffix}"].double()
+        err = float((t.grad.double() - ref).abs().max() / ref.abs().max())
+        assert err <= tol, (k, err)
+
+
+def test_chunked_compositing_is_identical(scene_loader):
+    """Tiny memory chunks (several segments per tile, one tile per group) give the same images."""
+    from structsplat.render.torch_backend import rasterize_torch
+
+    s = scene_loader("small")
+    ins, vm, K, W, H = scene_args(s)
+    with torch.no_grad():
+        f1, a1, _ = rasterize_torch(*ins, vm, K, W, H, 0.01, 1e10, True)
+        f2, a2, _ = rasterize_torch(*ins, vm, K, W, H, 0.01, 1e10, True, chunk_elems=256 * 7)
+    assert (f1 - f2).abs().max() < 2e-6 and (a1 - a2).abs().max() < 2e-6
+
+
+def test_gradcheck_float64_tiny():
+    """Autograd of the reference agrees with finite differences on a tiny scene (all five inputs)."""
+    g = torch.Generator().manual_seed(3)
+    n = 4
+    depth = 2.0 + torch.rand(n, generator=g, dtype=torch.float64)
+    uv = torch.rand(n, 2, generator=g, dtype=torch.float64) * torch.tensor([16.0, 12.0], dtype=torch.float64)
+    K = torch.tensor([[[14.0, 0, 8.0], [0, 14.0, 6.0], [0, 0, 1]]], dtype=torch.float64)
+    means = torch.cat([(uv - K[0, :2, 2]) / 14.0 * depth[:, None], depth[:, None]], dim=1)
+    quats = torch.randn(n, 4, generator=g, dtype=torch.float64)
+    scales = 0.1 + 0.2 * torch.rand(n, 3, generator=g, dtype=torch.float64)
+    opac = 0.3 + 0.5 * torch.rand(n, generator=g, dtype=torch.float64)
+    colors = torch.rand(n, 3, generator=g, dtype=torch.float64)
+    vm = torch.eye(4, dtype=torch.float64)[None]
+    ins = [t.clone().requires_grad_(True) for t in (means, quats, scales, opac, colors)]
+
+    def f(*args):
+        r, a, _ = rasterize(*args, vm, K, 16, 12, mode="RGB+ED", backend="torch")
+        return r, a
+
+    assert torch.autograd.gradcheck(f, ins, eps=1e-6, atol=1e-5, rtol=1e-4)
