@@ -8,9 +8,11 @@ loads a state dict into a module with ``strict`` semantics and, on mismatch, rai
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import pickle
+import pickletools
 import zipfile
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -75,9 +77,13 @@ def _load_torch(path: Path, *, mmap: bool) -> dict[str, torch.Tensor]:
     try:
         obj = torch.load(str(path), map_location="cpu", weights_only=True, mmap=mmap and zipfile.is_zipfile(path))
     except pickle.UnpicklingError as exc:
-        raise CheckpointError(
-            f"{path}: refused: loading it would unpickle code ({_first_line(exc)}); "
-            "convert it to safetensors from a trusted environment") from None
+        code = [g for g in _pickle_globals(path) if not g.startswith(_TORCH_SAFE_PREFIXES)]
+        if code:
+            raise CheckpointError(
+                f"{path}: refused: loading it would unpickle code ({', '.join(code[:3])}); "
+                "convert it to safetensors from a trusted environment") from None
+        raise CheckpointError(f"{path}: not a readable torch checkpoint (the weights-only unpickler "
+                              f"rejected it: {_reason(str(exc))})") from None
     except Exception as exc:  # torch's unpickler raises arbitrary errors (IndexError, KeyError, ...) on garbage
         raise CheckpointError(f"{path}: not a readable torch checkpoint ({_first_line(exc)})") from None
     return _flatten_state(obj, path)
@@ -95,6 +101,50 @@ def _flatten_state(obj: object, path: Path) -> dict[str, torch.Tensor]:
         if tensors and all(isinstance(k, str) for k in tensors):
             return tensors
     raise CheckpointError(f"{path}: does not hold a state dict (name -> tensor mapping)")
+
+
+_TORCH_SAFE_PREFIXES = ("torch.", "collections.OrderedDict", "builtins.set", "_codecs.encode", "numpy.")
+
+
+def _pickle_globals(path: Path, limit: int = 1 << 24) -> list[str]:
+    """Names of the globals a pickle would import, found by reading its opcodes (never executed).
+
+    Only used to explain a refusal; the decision itself is ``torch.load(weights_only=True)``'s.
+    """
+    try:
+        if zipfile.is_zipfile(path):
+            with zipfile.ZipFile(path) as zf:
+                name = next((n for n in zf.namelist() if n.endswith("data.pkl")), None)
+                data = zf.read(name)[:limit] if name else b""
+        else:
+            with open(path, "rb") as f:
+                data = f.read(limit)
+    except (OSError, zipfile.BadZipFile):
+        return []
+    found: list[str] = []
+    stream = io.BytesIO(data)
+    strings: list[str] = []
+    try:
+        while stream.tell() < len(data):  # a legacy torch file is several pickles in a row
+            for op, arg, _ in pickletools.genops(stream):
+                if op.name == "GLOBAL":
+                    found.append(str(arg).replace(" ", "."))
+                elif op.name == "STACK_GLOBAL" and len(strings) >= 2:
+                    found.append(f"{strings[-2]}.{strings[-1]}")
+                elif isinstance(arg, str):
+                    strings.append(arg)
+    except (ValueError, EOFError, IndexError, KeyError):
+        pass
+    return found
+
+
+def _reason(detail: str) -> str:
+    """The informative line of torch's long weights-only error message."""
+    for line in detail.splitlines():
+        line = line.strip()
+        if line.startswith(("Unsupported", "Trying to", "Can only", "Invalid", "Expected")):
+            return line[:200]
+    return detail.strip().splitlines()[-1][:200] if detail.strip() else "unknown reason"
 
 
 def _first_line(exc: BaseException) -> str:

@@ -56,7 +56,7 @@ def test_malicious_pickle_is_refused_and_never_executed(tmp_path):
     path = tmp_path / "pytorch_model.bin"
     with open(path, "wb") as f:
         pickle.dump({"weight": _Evil(marker)}, f)
-    with pytest.raises(CheckpointError, match="refused: loading it would unpickle code"):
+    with pytest.raises(CheckpointError, match=r"refused: loading it would unpickle code \(posix.system\)"):
         load_state_dict(path)
     assert not marker.exists()
     # the same payload inside torch's zip container
