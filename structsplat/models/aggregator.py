@@ -217,16 +217,12 @@ class Aggregator(nn.Module):
 
         x = self.normalize(images).flatten(0, 1)
         patch_tokens = self.patch_embed(x)  # [B*S, Hp*Wp, C]
-        dtype = patch_tokens.dtype
         tokens = torch.cat(
-            [
-                _expand_slots(self.camera_token.to(dtype), b, s),
-                _expand_slots(self.register_token.to(dtype), b, s),
-                patch_tokens,
-            ],
+            [_expand_slots(self.camera_token, b, s), _expand_slots(self.register_token, b, s), patch_tokens],
             dim=1,
         )
         n_tok, c = tokens.shape[1], tokens.shape[2]
+        dtype = tokens.dtype
 
         frame_rope = global_rope = None
         if self.rope_freq > 0:

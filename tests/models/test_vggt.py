@@ -176,7 +176,7 @@ def test_camera_head_runs_in_float32_under_bf16_autocast(models, main_io) -> Non
         assert a.dtype == torch.float32
         assert torch.equal(a, b)
     # bf16 matmuls in the aggregator are coarse; this only guards against gross errors.
-    assert _max_diff(cam.pose_enc, main_io["pose_enc"]) < 0.1
+    assert _max_diff(cam.pose_enc, main_io["pose_enc"]) < 0.02
 
 
 def test_full_size_names_shapes_and_counts_on_meta() -> None:

@@ -207,9 +207,11 @@ class VisionTransformer(nn.Module):
         n = images.shape[0]
         grid_h, grid_w = images.shape[-2] // self.patch_size, images.shape[-1] // self.patch_size
         x = self.patch_embed(images)
-        x = torch.cat([self.cls_token.to(x.dtype).expand(n, -1, -1), x], dim=1)
+        # torch.cat promotes dtypes: under bf16 autocast the float32 cls token lifts the stream to
+        # float32 before the position embedding is added, as in DINOv2.
+        x = torch.cat([self.cls_token.expand(n, -1, -1), x], dim=1)
         x = x + self.interpolate_pos_embed(grid_h, grid_w, x.dtype)
-        registers = self.register_tokens.to(x.dtype).expand(n, -1, -1)
+        registers = self.register_tokens.expand(n, -1, -1)
         x = torch.cat([x[:, :1], registers, x[:, 1:]], dim=1)
         for block in self.blocks:
             x = block(x)
