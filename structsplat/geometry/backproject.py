@@ -6,7 +6,9 @@ what the official VGGT (``depth_to_cam_coords_points`` at the fixture commit) an
 do, and the checkpoints were trained with it. The rasterizer (gsplat, ``structsplat/render``)
 instead puts pixel (row i, column j) at its centre ``(j + 0.5, i + 0.5)``. So a back-projected
 point re-projects half a pixel up-left of the centre of the pixel it came from. That shift is part
-of the official method; do not "fix" it here.
+of the official method; do not "fix" it here. (An early VGGT ``geometry.py`` did add +0.5 and cast
+the camera points to float32; the released code and the fixtures do neither: a +0.5 shift moves
+the fixture's point map by more than 1e-3.)
 
 Camera model: OpenCV axes, world-to-camera ``[R | t]`` (``p_cam = R·p_world + t``), so
 ``p_world = Rᵀ(p_cam − t)``, and ``p_cam = ((u − cx)·d/fx, (v − cy)·d/fy, d)`` with ``d`` the

@@ -15,22 +15,28 @@ Intrinsics, in pixels, with the principal point at the image centre and zero ske
     fy = (H/2) / tan(fov_h/2),   fx = (W/2) / tan(fov_w/2),   cx = W/2,   cy = H/2
     fov_h = 2·atan((H/2) / fy),  fov_w = 2·atan((W/2) / fx)
 
-Epsilon facts (checked against the official code: ``vggt/utils/pose_enc.py`` of
-facebookresearch/vggt, and ``pose_encoding_to_intri`` in StructSplat's ``src/utils/utils_3d.py``):
+Epsilon facts, from reading the official code: ``vggt/utils/pose_enc.py`` of facebookresearch/vggt
+(three stored versions, including the released one with the Meta header), its ``rotation.py``,
+and StructSplat's ``pose_encoding_to_intri`` / ``get_cam_quat``:
 
-- **No epsilon anywhere** in the conversion in either direction: no ``+ 1e-3`` (or any other
-  constant) in the ``tan``, in the ``atan``, in the focal lengths or in the FoVs, and no clamp.
-  The StructSplat fixture README says the same for its intrinsics. We add none either, so a
-  FoV of 0 gives an infinite focal length, exactly as upstream; the FoV is ReLU-activated by the
-  camera head, so 0 is possible in principle but is not met in practice.
-- The only epsilon on this boundary is in :func:`camera_quats_from_pose_encoding`, the
-  camera quaternion used for Gaussian rotations: the official code takes
-  ``F.normalize(q, dim=-1)`` (norm clamped at ``1e-12``) and reorders it to w,x,y,z, without a
-  sign change.
+- **No epsilon in the conversion, in either direction.** ``fy = (H/2)/tan(fov_h/2)`` and
+  ``fov_h = 2·atan((H/2)/fy)`` are used as written: no ``+ 1e-3`` (nor any other constant) in
+  the ``tan``, the ``atan``, the focal lengths or the FoVs, and no clamp. No 1e-3 epsilon exists
+  anywhere on this path in the versions read; some third-party forks clamp ``tan`` at 1e-6, the
+  official code does not. The StructSplat fixture README also states "no epsilon" for its
+  intrinsics. We add none, so a FoV of 0 gives an infinite focal length exactly as upstream (the
+  camera head's FoV is ReLU-activated, so 0 is possible in principle, not in practice).
+- ``quat_to_mat`` divides by ``|q|²`` unguarded (a zero quaternion gives NaN upstream; here the
+  identity, see :func:`~structsplat.geometry.quaternions.quat_to_matrix`). ``mat_to_quat`` floors
+  the candidate denominators at 0.1, which only affects candidates that are not selected.
+- The camera quaternion for Gaussian rotations and for the alignment
+  (:func:`camera_quats_from_pose_encoding`) is ``F.normalize(q, dim=-1)``, whose norm clamp is
+  1e-12, reordered to w,x,y,z without a sign change.
+- Back-projection has ``eps=1e-8`` only for a validity mask (``depth > eps``), not in the points.
 - dtypes: the official ``pose_encoding_to_extri_intri`` allocates the intrinsics as float32
-  whatever the input dtype, and ``extri_intri_to_pose_encoding`` casts the encoding to float32
+  whatever the input dtype, and ``extri_intri_to_pose_encoding`` casts its output to float32
   (``.float()``). Here every output **follows the input dtype**; cast float64 results to float32
-  to reproduce the official float32 arrays.
+  to reproduce the official float32 arrays. Float32 results match the fixtures bit for bit.
 
 Quaternions leave this module in w,x,y,z order (see ``docs/conventions.md``); the x,y,z,w order
 exists only in the 9-vector.

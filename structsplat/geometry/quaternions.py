@@ -304,8 +304,9 @@ def quat_slerp(q0: torch.Tensor, q1: torch.Tensor, t: torch.Tensor | float) -> t
     """Spherical linear interpolation along the shorter arc.
 
     Inputs are normalised first; ``q1`` is negated where ``<q0, q1> < 0`` so the path is the short
-    one. Where the two rotations are within about 1e-3 rad of each other a normalised linear
-    interpolation is used instead (no division by ``sin θ ≈ 0``). ``t = 0`` gives ``q0`` and
+    one. Where the quaternions are within about 1e-3 rad of each other on the unit sphere
+    (``<q0, q1> > 1 − 5e-7``) a normalised linear interpolation is used instead (no division by
+    ``sin θ ≈ 0``, finite gradients). ``t = 0`` gives ``q0`` and
     ``t = 1`` gives ``q1`` (possibly negated); ``t`` outside [0, 1] extrapolates.
 
     Args:
