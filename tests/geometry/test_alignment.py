@@ -276,3 +276,15 @@ def test_ate_batched_and_float32():
     result = ate(gt, gt)
     assert result.rotation_deg.shape == (2,) and result.position_errors.shape == (2, 5)
     assert result.position.max() < 1e-5 and result.rotation_deg.max() < 1e-3
+
+
+def test_alignment_is_differentiable():
+    q_a, t_a, q_b, t_b, *_ = make_problem(1, 3, 2, seed=21, noise=0.01)
+    t_a = t_a.clone().requires_grad_(True)
+    q_b = q_b.clone().requires_grad_(True)
+
+    def fn(tau_a, quat_b):
+        r = align_cameras(quat_b[:, :3], t_b[:, :3], q_a[:, :3], tau_a[:, :3], q_a[:, 3:], tau_a[:, 3:])
+        return r.target_translations, r.target_quats
+
+    assert torch.autograd.gradcheck(fn, (t_a, q_b))

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from safetensors.torch import load_file
 
 from structsplat.geometry.pose_encoding import (
@@ -145,3 +147,28 @@ def test_extrinsic_helpers():
     projected = (extrinsics[..., :3] @ centres[..., None])[..., 0] + extrinsics[..., 3]
     torch.testing.assert_close(projected, torch.zeros(4, 3, dtype=torch.float64), atol=1e-12, rtol=0)
     assert torch.equal(camera_quats_from_pose_encoding(pose_enc), quat_normalize(pose_enc[..., (6, 3, 4, 5)]))
+
+
+fov = st.floats(min_value=0.05, max_value=3.0, allow_nan=False)
+coord = st.floats(min_value=-50.0, max_value=50.0, allow_nan=False)
+quat_part = st.floats(min_value=-3.0, max_value=3.0, allow_nan=False)
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    st.lists(coord, min_size=3, max_size=3),
+    st.lists(quat_part, min_size=4, max_size=4).filter(lambda v: sum(x * x for x in v) > 1e-3),
+    fov,
+    fov,
+    st.integers(min_value=14, max_value=600),
+    st.integers(min_value=14, max_value=600),
+)
+def test_property_pose_encoding_round_trip(t, q, fov_h, fov_w, height, width):
+    pose_enc = torch.tensor(t + q + [fov_h, fov_w], dtype=torch.float64)
+    extrinsics, intrinsics = pose_encoding_to_cameras(pose_enc, height, width)
+    back = cameras_to_pose_encoding(extrinsics, intrinsics, height, width)
+    assert torch.isfinite(back).all()
+    torch.testing.assert_close(back[:3], pose_enc[:3], atol=0, rtol=0)
+    torch.testing.assert_close(back[7:], pose_enc[7:], atol=1e-12, rtol=1e-12)
+    ext2, _ = pose_encoding_to_cameras(back, height, width)
+    torch.testing.assert_close(ext2, extrinsics, atol=1e-12, rtol=0)

@@ -237,3 +237,8 @@ def test_property_matrix_of_product(a, b):
     # Up to sign: when w is ~0 the canonical sign is decided by rounding.
     err = min((back - ref).abs().max().item(), (back + ref).abs().max().item())
     assert err < 1e-10
+
+
+def test_matrix_to_quat_gradcheck():
+    m = quat_to_matrix(random_quats(3, torch.float64, 11)).requires_grad_(True)
+    assert torch.autograd.gradcheck(matrix_to_quat, (m,))
