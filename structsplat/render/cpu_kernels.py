@@ -1,0 +1,766 @@
+"""Numba kernels of the ``cpu`` backend: projection, tile binning, compositing, and their backward passes.
+
+Why numba: it is already a dependency, compiles at first use with no toolchain on the user's machine,
+caches the machine code on disk (``cache=True``), and its ``prange`` gives OpenMP/TBB/workqueue threads
+with no extension build to ship per platform. A C++ extension would need a compiler at install time (or
+wheels for every platform and torch ABI) for a speed-up we do not need: the kernels are scalar loops that
+numba compiles to the same machine code. ``fastmath`` stays off so that the skip/stop decisions are IEEE.
+
+All arithmetic is float64 (inputs are converted by the caller); the thresholds are gsplat's float32
+constants. Conventions and the math follow README sections 1-8 of ``tests/fixtures/raster``:
+
+- projection: one Gaussian per iteration (blocks of ``_BLOCK`` for per-thread scratch), every camera;
+- binning: per-Gaussian tile boxes, a stable counting sort by global tile id (camera-major), then a stable
+  per-tile sort by float32 depth; equal depths keep flatten-id order, as gsplat's CUB radix sort does;
+- compositing: one tile per parallel iteration; Gaussians are walked in depth order and each one touches
+  only the pixels of its own box inside the tile, which is equivalent to gsplat's per-pixel walk because
+  every pixel still sees the same Gaussians in the same order; a tile ends when all its pixels stopped;
+- backward: the same walk back to front, per pixel from its last composited Gaussian, recovering the
+  transmittance from the final one (T ← T / (1 − α)); gradients are written per (Gaussian, tile) pair, so
+  threads never write the same slot, and then summed per Gaussian, deterministically.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from structsplat.render.meta import ALPHA_CAP, ALPHA_THRESHOLD, RADIUS_K_MAX, T_STOP
+
+_BLOCK = 256
+
+
+# --------------------------------------------------------------------------------------------------------------
+# small dense helpers (scratch arrays, no allocation)
+
+
+@njit(cache=True, inline="always")
+def _mm(a, b, out):
+    """out = a @ b for small matrices."""
+    for i in range(a.shape[0]):
+        for j in range(b.shape[1]):
+            s = 0.0
+            for k in range(a.shape[1]):
+                s += a[i, k] * b[k, j]
+            out[i, j] = s
+
+
+@njit(cache=True, inline="always")
+def _mm_nt(a, b, out):
+    """out = a @ b.T for small matrices."""
+    for i in range(a.shape[0]):
+        for j in range(b.shape[0]):
+            s = 0.0
+            for k in range(a.shape[1]):
+                s += a[i, k] * b[j, k]
+            out[i, j] = s
+
+
+@njit(cache=True, inline="always")
+def _mm_tn(a, b, out):
+    """out = a.T @ b for small matrices."""
+    for i in range(a.shape[1]):
+        for j in range(b.shape[1]):
+            s = 0.0
+            for k in range(a.shape[0]):
+                s += a[k, i] * b[k, j]
+            out[i, j] = s
+
+
+@njit(cache=True, inline="always")
+def _rotmat(w, x, y, z, R):
+    """Rotation matrix of a unit quaternion (w, x, y, z) into R [3, 3]."""
+    R[0, 0] = 1.0 - 2.0 * (y * y + z * z)
+    R[0, 1] = 2.0 * (x * y - w * z)
+    R[0, 2] = 2.0 * (x * z + w * y)
+    R[1, 0] = 2.0 * (x * y + w * z)
+    R[1, 1] = 1.0 - 2.0 * (x * x + z * z)
+    R[1, 2] = 2.0 * (y * z - w * x)
+    R[2, 0] = 2.0 * (x * z - w * y)
+    R[2, 1] = 2.0 * (y * z + w * x)
+    R[2, 2] = 1.0 - 2.0 * (x * x + y * y)
+
+
+@njit(cache=True, inline="always")
+def _world_covar(quats, scales, n, R, M, S):
+    """Fill R (rotation), M = R·diag(s) and S = M·Mᵀ for Gaussian n; returns |q| and the unit quaternion."""
+    qw, qx, qy, qz = quats[n, 0], quats[n, 1], quats[n, 2], quats[n, 3]
+    qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    w, x, y, z = qw / qn, qx / qn, qy / qn, qz / qn
+    _rotmat(w, x, y, z, R)
+    for i in range(3):
+        for j in range(3):
+            M[i, j] = R[i, j] * scales[n, j]
+    _mm_nt(M, M, S)
+    return qn, w, x, y, z
+
+
+@njit(cache=True, inline="always")
+def _clamp_limits(K, c, width, height):
+    """gsplat's Jacobian clamp limits (lim_x−, lim_x+, lim_y−, lim_y+) for camera c."""
+    fx, fy, cx, cy = K[c, 0, 0], K[c, 1, 1], K[c, 0, 2], K[c, 1, 2]
+    tan_fovx = 0.5 * width / fx
+    tan_fovy = 0.5 * height / fy
+    return (cx / fx + 0.3 * tan_fovx, (width - cx) / fx + 0.3 * tan_fovx,
+            cy / fy + 0.3 * tan_fovy, (height - cy) / fy + 0.3 * tan_fovy)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# projection
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def project_forward(means, quats, scales, opacities, viewmats, Ks, width, height, near, far, eps2d,
+                    means2d, depths, conics, radii):
+    """EWA projection of every Gaussian into every camera, with gsplat's CUDA culling rules.
+
+    Args:
+        means: world positions [N, 3]
+        quats: w, x, y, z, any norm [N, 4]
+        scales: linear scales [N, 3]
+        opacities: activated opacities [N]
+        viewmats: world-to-camera [C, 4, 4]
+        Ks: intrinsics [C, 3, 3]
+        width: image width
+        height: image height
+        near: near plane
+        far: far plane
+        eps2d: low-pass blur (px²)
+        means2d: output projected means [C, N, 2]
+        depths: output camera z, written for every entry [C, N]
+        conics: output (A, B, C) [C, N, 3]
+        radii: output box half-extents, 0 when culled [C, N, 2] int32
+    """
+    N = means.shape[0]
+    C = viewmats.shape[0]
+    nblk = (N + _BLOCK - 1) // _BLOCK
+    for blk in prange(nblk):
+        R = np.empty((3, 3))
+        M = np.empty((3, 3))
+        S = np.empty((3, 3))
+        T1 = np.empty((3, 3))
+        Sc = np.empty((3, 3))
+        J = np.zeros((2, 3))
+        JS = np.empty((2, 3))
+        cov = np.empty((2, 2))
+        for n in range(blk * _BLOCK, min(N, (blk + 1) * _BLOCK)):
+            _world_covar(quats, scales, n, R, M, S)
+            o = opacities[n]
+            for c in range(C):
+                V = viewmats[c]
+                px = V[0, 0] * means[n, 0] + V[0, 1] * means[n, 1] + V[0, 2] * means[n, 2] + V[0, 3]
+                py = V[1, 0] * means[n, 0] + V[1, 1] * means[n, 1] + V[1, 2] * means[n, 2] + V[1, 3]
+                pz = V[2, 0] * means[n, 0] + V[2, 1] * means[n, 1] + V[2, 2] * means[n, 2] + V[2, 3]
+                depths[c, n] = pz
+                radii[c, n, 0] = 0
+                radii[c, n, 1] = 0
+                if pz < near or pz > far:
+                    means2d[c, n, 0] = 0.0
+                    means2d[c, n, 1] = 0.0
+                    conics[c, n, 0] = 0.0
+                    conics[c, n, 1] = 0.0
+                    conics[c, n, 2] = 0.0
+                    continue
+                fx, fy, cx, cy = Ks[c, 0, 0], Ks[c, 1, 1], Ks[c, 0, 2], Ks[c, 1, 2]
+                mx = fx * px / pz + cx
+                my = fy * py / pz + cy
+                means2d[c, n, 0] = mx
+                means2d[c, n, 1] = my
+                _mm(V[:3, :3], S, T1)
+                _mm_nt(T1, V[:3, :3], Sc)
+                lxn, lxp, lyn, lyp = _clamp_limits(Ks, c, width, height)
+                tx = pz * min(lxp, max(-lxn, px / pz))
+                ty = pz * min(lyp, max(-lyn, py / pz))
+                J[0, 0] = fx / pz
+                J[0, 2] = -fx * tx / (pz * pz)
+                J[1, 1] = fy / pz
+                J[1, 2] = -fy * ty / (pz * pz)
+                _mm(J, Sc, JS)
+                _mm_nt(JS, J, cov)
+                a = cov[0, 0] + eps2d
+                b = cov[0, 1]
+                d = cov[1, 1] + eps2d
+                det = a * d - b * cov[1, 0]
+                if det <= 0.0:
+                    continue
+                conics[c, n, 0] = d / det
+                conics[c, n, 1] = -b / det
+                conics[c, n, 2] = a / det
+                if o < ALPHA_THRESHOLD:
+                    continue
+                k = min(RADIUS_K_MAX, math.sqrt(2.0 * math.log(o / ALPHA_THRESHOLD)))
+                rx = math.ceil(k * math.sqrt(a))
+                ry = math.ceil(k * math.sqrt(d))
+                if rx <= 0.0 and ry <= 0.0:
+                    continue
+                if mx + rx <= 0.0 or mx - rx >= width or my + ry <= 0.0 or my - ry >= height:
+                    continue
+                radii[c, n, 0] = np.int32(rx)
+                radii[c, n, 1] = np.int32(ry)
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def project_backward(means, quats, scales, viewmats, Ks, width, height, eps2d, radii,
+                     v_means2d, v_depths, v_conics, v_means, v_quats, v_scales):
+    """Vector-Jacobian product of ``project_forward`` for the visible entries.
+
+    Gradients flow through mean2d, the camera z (depth channel and J), the clamped Jacobian (outside the
+    clamp J depends on z only, through tx = z·lim), the conic, the covariance, the scale and the
+    quaternion normalisation. Culled entries contribute nothing.
+
+    Args:
+        means: world positions [N, 3]
+        quats: w, x, y, z, any norm [N, 4]
+        scales: linear scales [N, 3]
+        viewmats: world-to-camera [C, 4, 4]
+        Ks: intrinsics [C, 3, 3]
+        width: image width
+        height: image height
+        eps2d: low-pass blur (px²)
+        radii: box half-extents from the forward [C, N, 2]
+        v_means2d: dL/d means2d [C, N, 2]
+        v_depths: dL/d camera z [C, N]
+        v_conics: dL/d conics [C, N, 3]
+        v_means: output dL/d means [N, 3]
+        v_quats: output dL/d quats [N, 4]
+        v_scales: output dL/d scales [N, 3]
+    """
+    N = means.shape[0]
+    C = viewmats.shape[0]
+    nblk = (N + _BLOCK - 1) // _BLOCK
+    for blk in prange(nblk):
+        R = np.empty((3, 3))
+        M = np.empty((3, 3))
+        S = np.empty((3, 3))
+        T1 = np.empty((3, 3))
+        Sc = np.empty((3, 3))
+        J = np.zeros((2, 3))
+        JS = np.empty((2, 3))
+        cov = np.empty((2, 2))
+        vcov = np.empty((2, 2))
+        tmp2 = np.empty((2, 2))
+        vJ = np.empty((2, 3))
+        vSc = np.empty((3, 3))
+        t32 = np.empty((3, 2))
+        vS = np.empty((3, 3))
+        vM = np.empty((3, 3))
+        for n in range(blk * _BLOCK, min(N, (blk + 1) * _BLOCK)):
+            qn, w, x, y, z = _world_covar(quats, scales, n, R, M, S)
+            vS[:, :] = 0.0
+            vm0 = 0.0
+            vm1 = 0.0
+            vm2 = 0.0
+            any_vis = False
+            for c in range(C):
+                if radii[c, n, 0] <= 0 or radii[c, n, 1] <= 0:
+                    continue
+                any_vis = True
+                V = viewmats[c]
+                px = V[0, 0] * means[n, 0] + V[0, 1] * means[n, 1] + V[0, 2] * means[n, 2] + V[0, 3]
+                py = V[1, 0] * means[n, 0] + V[1, 1] * means[n, 1] + V[1, 2] * means[n, 2] + V[1, 3]
+                pz = V[2, 0] * means[n, 0] + V[2, 1] * means[n, 1] + V[2, 2] * means[n, 2] + V[2, 3]
+                fx, fy = Ks[c, 0, 0], Ks[c, 1, 1]
+                _mm(V[:3, :3], S, T1)
+                _mm_nt(T1, V[:3, :3], Sc)
+                lxn, lxp, lyn, lyp = _clamp_limits(Ks, c, width, height)
+                rxz = px / pz
+                ryz = py / pz
+                x_in = (rxz >= -lxn) and (rxz <= lxp)
+                y_in = (ryz >= -lyn) and (ryz <= lyp)
+                tx = pz * min(lxp, max(-lxn, rxz))
+                ty = pz * min(lyp, max(-lyn, ryz))
+                iz = 1.0 / pz
+                iz2 = iz * iz
+                J[0, 0] = fx * iz
+                J[0, 2] = -fx * tx * iz2
+                J[1, 1] = fy * iz
+                J[1, 2] = -fy * ty * iz2
+                _mm(J, Sc, JS)
+                _mm_nt(JS, J, cov)
+                a = cov[0, 0] + eps2d
+                b = cov[0, 1]
+                d = cov[1, 1] + eps2d
+                det = a * d - b * cov[1, 0]
+                cA, cB, cC = d / det, -b / det, a / det
+                # conic = inv(Σ′): v_Σ′ = −inv·G·inv with G the symmetric gradient of (A, B, C)
+                gA, gB, gC = v_conics[c, n, 0], 0.5 * v_conics[c, n, 1], v_conics[c, n, 2]
+                tmp2[0, 0] = cA * gA + cB * gB
+                tmp2[0, 1] = cA * gB + cB * gC
+                tmp2[1, 0] = cB * gA + cC * gB
+                tmp2[1, 1] = cB * gB + cC * gC
+                vcov[0, 0] = -(tmp2[0, 0] * cA + tmp2[0, 1] * cB)
+                vcov[0, 1] = -(tmp2[0, 0] * cB + tmp2[0, 1] * cC)
+                vcov[1, 0] = -(tmp2[1, 0] * cA + tmp2[1, 1] * cB)
+                vcov[1, 1] = -(tmp2[1, 0] * cB + tmp2[1, 1] * cC)
+                # cov2d = J·Σc·Jᵀ
+                _mm(vcov, JS, vJ)
+                for i in range(2):
+                    for j in range(3):
+                        vJ[i, j] *= 2.0
+                _mm_tn(J, vcov, t32)
+                _mm(t32, J, vSc)
+                # J, mean2d and depth -> camera point
+                vu, vv = v_means2d[c, n, 0], v_means2d[c, n, 1]
+                vpx = fx * iz * vu
+                vpy = fy * iz * vv
+                vpz = v_depths[c, n] - fx * px * iz2 * vu - fy * py * iz2 * vv
+                vpz += -fx * iz2 * vJ[0, 0] - fy * iz2 * vJ[1, 1]
+                vpz += 2.0 * fx * tx * iz2 * iz * vJ[0, 2] + 2.0 * fy * ty * iz2 * iz * vJ[1, 2]
+                vtx = -fx * iz2 * vJ[0, 2]
+                vty = -fy * iz2 * vJ[1, 2]
+                if x_in:
+                    vpx += vtx
+                else:
+                    vpz += (tx * iz) * vtx
+                if y_in:
+                    vpy += vty
+                else:
+                    vpz += (ty * iz) * vty
+                vm0 += V[0, 0] * vpx + V[1, 0] * vpy + V[2, 0] * vpz
+                vm1 += V[0, 1] * vpx + V[1, 1] * vpy + V[2, 1] * vpz
+                vm2 += V[0, 2] * vpx + V[1, 2] * vpy + V[2, 2] * vpz
+                # Σc = Rv·Σ·Rvᵀ  ->  v_Σ += Rvᵀ·v_Σc·Rv
+                _mm_tn(V[:3, :3], vSc, T1)
+                _mm(T1, V[:3, :3], Sc)
+                for i in range(3):
+                    for j in range(3):
+                        vS[i, j] += Sc[i, j]
+            v_means[n, 0] = vm0
+            v_means[n, 1] = vm1
+            v_means[n, 2] = vm2
+            if not any_vis:
+                v_quats[n, :] = 0.0
+                v_scales[n, :] = 0.0
+                continue
+            # Σ = M·Mᵀ -> v_M = (v_Σ + v_Σᵀ)·M ; M = R·diag(s)
+            for i in range(3):
+                for j in range(3):
+                    T1[i, j] = vS[i, j] + vS[j, i]
+            _mm(T1, M, vM)
+            for j in range(3):
+                v_scales[n, j] = vM[0, j] * R[0, j] + vM[1, j] * R[1, j] + vM[2, j] * R[2, j]
+            for i in range(3):
+                for j in range(3):
+                    vM[i, j] *= scales[n, j]  # now v_R
+            g = vM
+            gw = 2.0 * (-z * g[0, 1] + y * g[0, 2] + z * g[1, 0] - x * g[1, 2] - y * g[2, 0] + x * g[2, 1])
+            gx = 2.0 * (y * g[0, 1] + z * g[0, 2] + y * g[1, 0] - 2.0 * x * g[1, 1] - w * g[1, 2]
+                        + z * g[2, 0] + w * g[2, 1] - 2.0 * x * g[2, 2])
+            gy = 2.0 * (-2.0 * y * g[0, 0] + x * g[0, 1] + w * g[0, 2] + x * g[1, 0] + z * g[1, 2]
+                        - w * g[2, 0] + z * g[2, 1] - 2.0 * y * g[2, 2])
+            gz = 2.0 * (-2.0 * z * g[0, 0] - w * g[0, 1] + x * g[0, 2] + w * g[1, 0] - 2.0 * z * g[1, 1]
+                        + y * g[1, 2] + x * g[2, 0] + y * g[2, 1])
+            dot = gw * w + gx * x + gy * y + gz * z
+            v_quats[n, 0] = (gw - dot * w) / qn
+            v_quats[n, 1] = (gx - dot * x) / qn
+            v_quats[n, 2] = (gy - dot * y) / qn
+            v_quats[n, 3] = (gz - dot * z) / qn
+
+
+# --------------------------------------------------------------------------------------------------------------
+# tile binning
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def tile_boxes(means2d, radii, tile_size, tile_w, tile_h, boxes, counts):
+    """Tile range of every (camera, Gaussian) and the number of tiles it touches.
+
+    Args:
+        means2d: projected means [C, N, 2]
+        radii: box half-extents, 0 when culled [C, N, 2]
+        tile_size: tile edge in pixels
+        tile_w: tiles per row
+        tile_h: tiles per column
+        boxes: output (x0, x1, y0, y1), end exclusive [C*N, 4] int32
+        counts: output tiles touched [C*N] int64
+    """
+    C, N = radii.shape[0], radii.shape[1]
+    for f in prange(C * N):
+        c = f // N
+        n = f - c * N
+        rx, ry = radii[c, n, 0], radii[c, n, 1]
+        if rx <= 0 or ry <= 0:
+            counts[f] = 0
+            for q in range(4):
+                boxes[f, q] = 0
+            continue
+        mx, my = means2d[c, n, 0], means2d[c, n, 1]
+        x0 = min(max(math.floor(mx / tile_size - rx / tile_size), 0), tile_w)
+        x1 = min(max(math.ceil(mx / tile_size + rx / tile_size), 0), tile_w)
+        y0 = min(max(math.floor(my / tile_size - ry / tile_size), 0), tile_h)
+        y1 = min(max(math.ceil(my / tile_size + ry / tile_size), 0), tile_h)
+        boxes[f, 0] = x0
+        boxes[f, 1] = x1
+        boxes[f, 2] = y0
+        boxes[f, 3] = y1
+        counts[f] = max(x1 - x0, 0) * max(y1 - y0, 0)
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def fill_pairs(boxes, gauss_offsets, N, tile_w, tile_h, pair_tile, pair_fid):
+    """Write every (Gaussian, tile) pair, grouped by flatten id (the "unsorted" order).
+
+    Args:
+        boxes: tile ranges [C*N, 4]
+        gauss_offsets: first pair of each flatten id, exclusive prefix sum of the counts [C*N + 1]
+        N: Gaussians per camera
+        tile_w: tiles per row
+        tile_h: tiles per column
+        pair_tile: output global tile id (camera-major) of each pair [M] int32
+        pair_fid: output flatten id of each pair [M] int32
+    """
+    CN = boxes.shape[0]
+    for f in prange(CN):
+        k = gauss_offsets[f]
+        if gauss_offsets[f + 1] == k:
+            continue
+        base = (f // N) * tile_w * tile_h
+        for ty in range(boxes[f, 2], boxes[f, 3]):
+            for tx in range(boxes[f, 0], boxes[f, 1]):
+                pair_tile[k] = base + ty * tile_w + tx
+                pair_fid[k] = f
+                k += 1
+
+
+@njit(cache=True, fastmath=False)
+def bucket_by_tile(pair_tile, n_tiles, tile_offsets, perm):
+    """Stable counting sort of the pairs by global tile id.
+
+    Args:
+        pair_tile: global tile id of each unsorted pair [M]
+        n_tiles: C·th·tw
+        tile_offsets: output first sorted slot of each tile [n_tiles + 1] int64
+        perm: output unsorted index of each sorted slot [M] int32
+    """
+    tile_offsets[:] = 0
+    for k in range(pair_tile.shape[0]):
+        tile_offsets[pair_tile[k] + 1] += 1
+    for t in range(n_tiles):
+        tile_offsets[t + 1] += tile_offsets[t]
+    cursor = tile_offsets[:-1].copy()
+    for k in range(pair_tile.shape[0]):
+        t = pair_tile[k]
+        perm[cursor[t]] = k
+        cursor[t] += 1
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def sort_tiles_by_depth(tile_offsets, perm, pair_fid, depths_flat, tiles_per_cam, key_bits, sorted_fid,
+                        sorted_keys):
+    """Stable per-tile sort of the pairs by float32 depth; writes the sorted flatten ids and gsplat's keys.
+
+    Args:
+        tile_offsets: first sorted slot of each tile [n_tiles + 1]
+        perm: unsorted index of each sorted slot, reordered in place [M]
+        pair_fid: flatten id of each unsorted pair [M]
+        depths_flat: camera z of each flatten id [C*N]
+        tiles_per_cam: th·tw
+        key_bits: b = bit_length(th·tw), the tile field width of the key
+        sorted_fid: output flatten id of each sorted slot [M] int32
+        sorted_keys: output camera·2^(32+b) + tile·2^32 + bits32(depth) [M] int64
+    """
+    n_tiles = tile_offsets.shape[0] - 1
+    for t in prange(n_tiles):
+        s, e = tile_offsets[t], tile_offsets[t + 1]
+        if e == s:
+            continue
+        key = np.empty(e - s, dtype=np.float32)
+        for i in range(e - s):
+            key[i] = np.float32(depths_flat[pair_fid[perm[s + i]]])
+        order = np.argsort(key, kind="mergesort")
+        run = perm[s:e].copy()
+        bits = key.view(np.uint32)
+        cam = t // tiles_per_cam
+        head = (np.int64(cam) << (32 + key_bits)) | (np.int64(t - cam * tiles_per_cam) << 32)
+        for i in range(e - s):
+            perm[s + i] = run[order[i]]
+            sorted_fid[s + i] = pair_fid[perm[s + i]]
+            sorted_keys[s + i] = head | np.int64(bits[order[i]])
+
+
+# --------------------------------------------------------------------------------------------------------------
+# compositing
+
+
+@njit(cache=True, inline="always")
+def _pixel_span(m, r, lo, hi):
+    """Pixel indices [i0, i1) in [lo, hi) whose centre lies within m ± r."""
+    i0 = max(lo, math.ceil(m - r - 0.5))
+    i1 = min(hi, math.floor(m + r - 0.5) + 1)
+    return i0, i1
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def composite_forward(means2d, conics, opacities, radii, colors, depths, use_depth, sorted_fid, tile_offsets,
+                      width, height, tile_size, tile_w, tile_h, out_feat, out_t, out_last, out_count):
+    """Front-to-back compositing of every tile (gsplat's alpha cap, skip and stop rules).
+
+    Args:
+        means2d: projected means [C*N, 2]
+        conics: (A, B, C) [C*N, 3]
+        opacities: activated opacities [N]
+        radii: box half-extents [C*N, 2]
+        colors: colour features [N, D]
+        depths: camera z, the extra channel when ``use_depth`` [C*N]
+        use_depth: 1 to composite camera z as a last channel
+        sorted_fid: flatten id of each sorted pair [M]
+        tile_offsets: first sorted slot of each tile [C*th*tw + 1]
+        width: image width
+        height: image height
+        tile_size: tile edge
+        tile_w: tiles per row
+        tile_h: tiles per column
+        out_feat: output Σwᵢfᵢ [C, H, W, D + use_depth]
+        out_t: output final transmittance [C, H, W]
+        out_last: output exclusive end (sorted slot) of each pixel's composited run [C, H, W] int32
+        out_count: output composited Gaussians per pixel [C, H, W] int32
+    """
+    n_tiles = tile_offsets.shape[0] - 1
+    N = opacities.shape[0]
+    D = colors.shape[1]
+    DO = D + use_depth
+    per_cam = tile_w * tile_h
+    for t in prange(n_tiles):
+        c = t // per_cam
+        ty = (t - c * per_cam) // tile_w
+        tx = t - c * per_cam - ty * tile_w
+        x_lo = tx * tile_size
+        y_lo = ty * tile_size
+        x_hi = min(x_lo + tile_size, width)
+        y_hi = min(y_lo + tile_size, height)
+        pw = x_hi - x_lo
+        npix = pw * (y_hi - y_lo)
+        s, e = tile_offsets[t], tile_offsets[t + 1]
+        T = np.ones(npix)
+        acc = np.zeros((npix, DO))
+        last = np.full(npix, s, dtype=np.int32)
+        cnt = np.zeros(npix, dtype=np.int32)
+        done = np.zeros(npix, dtype=np.bool_)
+        remaining = npix
+        for k in range(s, e):
+            if remaining == 0:
+                break
+            f = sorted_fid[k]
+            g = f % N
+            mx, my = means2d[f, 0], means2d[f, 1]
+            cA, cB, cC = conics[f, 0], conics[f, 1], conics[f, 2]
+            o = opacities[g]
+            i0, i1 = _pixel_span(my, radii[f, 1], y_lo, y_hi)
+            j0, j1 = _pixel_span(mx, radii[f, 0], x_lo, x_hi)
+            for i in range(i0, i1):
+                dy = my - (i + 0.5)
+                for j in range(j0, j1):
+                    p = (i - y_lo) * pw + (j - x_lo)
+                    if done[p]:
+                        continue
+                    dx = mx - (j + 0.5)
+                    sigma = 0.5 * (cA * dx * dx + cC * dy * dy) + cB * dx * dy
+                    if sigma < 0.0:
+                        continue
+                    alpha = min(ALPHA_CAP, o * math.exp(-sigma))
+                    if alpha < ALPHA_THRESHOLD:
+                        continue
+                    t_next = T[p] * (1.0 - alpha)
+                    if t_next <= T_STOP:
+                        done[p] = True
+                        remaining -= 1
+                        continue
+                    wgt = alpha * T[p]
+                    for ch in range(D):
+                        acc[p, ch] += wgt * colors[g, ch]
+                    if use_depth:
+                        acc[p, D] += wgt * depths[f]
+                    T[p] = t_next
+                    last[p] = k + 1
+                    cnt[p] += 1
+        for i in range(y_lo, y_hi):
+            for j in range(x_lo, x_hi):
+                p = (i - y_lo) * pw + (j - x_lo)
+                for ch in range(DO):
+                    out_feat[c, i, j, ch] = acc[p, ch]
+                out_t[c, i, j] = T[p]
+                out_last[c, i, j] = last[p]
+                out_count[c, i, j] = cnt[p]
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def composite_backward(means2d, conics, opacities, radii, colors, depths, use_depth, sorted_fid, perm,
+                       tile_offsets, width, height, tile_size, tile_w, tile_h, out_t, out_last,
+                       v_feat, v_alpha, g_mean2d, g_conic, g_opac, g_feat):
+    """Back-to-front gradient pass, per pair (Gaussian, tile); alpha = 1 − T_final.
+
+    Args:
+        means2d: projected means [C*N, 2]
+        conics: (A, B, C) [C*N, 3]
+        opacities: activated opacities [N]
+        radii: box half-extents [C*N, 2]
+        colors: colour features [N, D]
+        depths: camera z [C*N]
+        use_depth: 1 when a depth channel was composited
+        sorted_fid: flatten id of each sorted pair [M]
+        perm: unsorted index of each sorted slot (where its gradient is written) [M]
+        tile_offsets: first sorted slot of each tile [C*th*tw + 1]
+        width: image width
+        height: image height
+        tile_size: tile edge
+        tile_w: tiles per row
+        tile_h: tiles per column
+        out_t: final transmittance from the forward [C, H, W]
+        out_last: exclusive end of each pixel's composited run [C, H, W]
+        v_feat: dL/d Σwᵢfᵢ [C, H, W, D + use_depth]
+        v_alpha: dL/d alpha [C, H, W]
+        g_mean2d: output dL/d mean2d per unsorted pair [M, 2]
+        g_conic: output dL/d conic per unsorted pair [M, 3]
+        g_opac: output dL/d opacity per unsorted pair [M]
+        g_feat: output dL/d feature per unsorted pair [M, D + use_depth]
+    """
+    n_tiles = tile_offsets.shape[0] - 1
+    N = opacities.shape[0]
+    D = colors.shape[1]
+    DO = D + use_depth
+    per_cam = tile_w * tile_h
+    for t in prange(n_tiles):
+        s, e = tile_offsets[t], tile_offsets[t + 1]
+        if e == s:
+            continue
+        c = t // per_cam
+        ty = (t - c * per_cam) // tile_w
+        tx = t - c * per_cam - ty * tile_w
+        x_lo = tx * tile_size
+        y_lo = ty * tile_size
+        x_hi = min(x_lo + tile_size, width)
+        y_hi = min(y_lo + tile_size, height)
+        pw = x_hi - x_lo
+        npix = pw * (y_hi - y_lo)
+        T = np.empty(npix)
+        t_fin = np.empty(npix)
+        last = np.empty(npix, dtype=np.int64)
+        vf = np.empty((npix, DO))
+        va = np.empty(npix)
+        buf = np.zeros((npix, DO))
+        feat = np.empty(DO)
+        gf = np.empty(DO)
+        k_end = s
+        for i in range(y_lo, y_hi):
+            for j in range(x_lo, x_hi):
+                p = (i - y_lo) * pw + (j - x_lo)
+                T[p] = out_t[c, i, j]
+                t_fin[p] = out_t[c, i, j]
+                last[p] = out_last[c, i, j]
+                k_end = max(k_end, last[p])
+                va[p] = v_alpha[c, i, j]
+                for ch in range(DO):
+                    vf[p, ch] = v_feat[c, i, j, ch]
+        for k in range(s, e):
+            u = perm[k]
+            g_mean2d[u, 0] = 0.0
+            g_mean2d[u, 1] = 0.0
+            g_conic[u, 0] = 0.0
+            g_conic[u, 1] = 0.0
+            g_conic[u, 2] = 0.0
+            g_opac[u] = 0.0
+            for ch in range(DO):
+                g_feat[u, ch] = 0.0
+        for k in range(k_end - 1, s - 1, -1):
+            f = sorted_fid[k]
+            g = f % N
+            mx, my = means2d[f, 0], means2d[f, 1]
+            cA, cB, cC = conics[f, 0], conics[f, 1], conics[f, 2]
+            o = opacities[g]
+            for ch in range(D):
+                feat[ch] = colors[g, ch]
+            if use_depth:
+                feat[D] = depths[f]
+            i0, i1 = _pixel_span(my, radii[f, 1], y_lo, y_hi)
+            j0, j1 = _pixel_span(mx, radii[f, 0], x_lo, x_hi)
+            gmx = 0.0
+            gmy = 0.0
+            gA = 0.0
+            gB = 0.0
+            gC = 0.0
+            go = 0.0
+            gf[:] = 0.0
+            for i in range(i0, i1):
+                dy = my - (i + 0.5)
+                for j in range(j0, j1):
+                    p = (i - y_lo) * pw + (j - x_lo)
+                    if k >= last[p]:
+                        continue
+                    dx = mx - (j + 0.5)
+                    sigma = 0.5 * (cA * dx * dx + cC * dy * dy) + cB * dx * dy
+                    if sigma < 0.0:
+                        continue
+                    ex = math.exp(-sigma)
+                    vis = o * ex
+                    alpha = min(ALPHA_CAP, vis)
+                    if alpha < ALPHA_THRESHOLD:
+                        continue
+                    ra = 1.0 / (1.0 - alpha)
+                    T[p] *= ra
+                    fac = alpha * T[p]
+                    v_a = t_fin[p] * ra * va[p]
+                    for ch in range(DO):
+                        gf[ch] += fac * vf[p, ch]
+                        v_a += (feat[ch] * T[p] - buf[p, ch] * ra) * vf[p, ch]
+                        buf[p, ch] += feat[ch] * fac
+                    if vis <= ALPHA_CAP:
+                        go += ex * v_a
+                        v_sig = -vis * v_a
+                        gmx += v_sig * (cA * dx + cB * dy)
+                        gmy += v_sig * (cB * dx + cC * dy)
+                        gA += 0.5 * v_sig * dx * dx
+                        gB += v_sig * dx * dy
+                        gC += 0.5 * v_sig * dy * dy
+            u = perm[k]
+            g_mean2d[u, 0] = gmx
+            g_mean2d[u, 1] = gmy
+            g_conic[u, 0] = gA
+            g_conic[u, 1] = gB
+            g_conic[u, 2] = gC
+            g_opac[u] = go
+            for ch in range(DO):
+                g_feat[u, ch] = gf[ch]
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def reduce_pairs(gauss_offsets, g_mean2d, g_conic, g_opac, g_feat, v_means2d, v_conics, v_opac, v_feat):
+    """Sum the per-pair gradients of each flatten id (its pairs are contiguous in the unsorted order).
+
+    Args:
+        gauss_offsets: first unsorted pair of each flatten id [C*N + 1]
+        g_mean2d: per-pair dL/d mean2d [M, 2]
+        g_conic: per-pair dL/d conic [M, 3]
+        g_opac: per-pair dL/d opacity [M]
+        g_feat: per-pair dL/d features [M, DO]
+        v_means2d: output [C*N, 2]
+        v_conics: output [C*N, 3]
+        v_opac: output [C*N]
+        v_feat: output [C*N, DO]
+    """
+    DO = g_feat.shape[1]
+    for f in prange(gauss_offsets.shape[0] - 1):
+        a0 = 0.0
+        a1 = 0.0
+        b0 = 0.0
+        b1 = 0.0
+        b2 = 0.0
+        oo = 0.0
+        for ch in range(DO):
+            v_feat[f, ch] = 0.0
+        for k in range(gauss_offsets[f], gauss_offsets[f + 1]):
+            a0 += g_mean2d[k, 0]
+            a1 += g_mean2d[k, 1]
+            b0 += g_conic[k, 0]
+            b1 += g_conic[k, 1]
+            b2 += g_conic[k, 2]
+            oo += g_opac[k]
+            for ch in range(DO):
+                v_feat[f, ch] += g_feat[k, ch]
+        v_means2d[f, 0] = a0
+        v_means2d[f, 1] = a1
+        v_conics[f, 0] = b0
+        v_conics[f, 1] = b1
+        v_conics[f, 2] = b2
+        v_opac[f] = oo
