@@ -271,6 +271,8 @@ def _check_view(c: _Checker, i: int, v: Any, width: int, height: int) -> tuple[t
     if (c2w @ w2c - torch.eye(4, dtype=r.dtype)).abs().max() > _ROT_TOL * scale:
         raise c.fail(f"{where} 'c2w' is not the inverse of 'w2c'")
     if "qvec_w2c" in v:
+        if not (isinstance(v["qvec_w2c"], list) and len(v["qvec_w2c"]) == 4):
+            raise c.fail(f"{where} 'qvec_w2c' must be 4 numbers [w, x, y, z]")
         q = c.matrix([v["qvec_w2c"]], 1, 4, f"{where} 'qvec_w2c'")[0]
         if q.norm() == 0 or quat_angle(q, matrix_to_quat(r)).item() > 1e-3:
             raise c.fail(f"{where} 'qvec_w2c' does not match the rotation of 'w2c' (w,x,y,z order?)")
