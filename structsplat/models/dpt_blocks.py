@@ -28,7 +28,8 @@ _INTERPOLATE_MAX_ELEMENTS = 1_610_612_736
 def resize_bilinear(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     """Bilinear resize with ``align_corners=True`` and ``antialias=True``, as everywhere in StructSplat.
 
-    Large outputs are computed in batch chunks (exact: every sample is resized independently).
+    Large outputs are computed in batch chunks (exact: every sample is resized independently). Half
+    precision on the CPU is resized in float32 and cast back.
 
     Args:
         x: feature maps [N, C, h, w]
@@ -41,6 +42,9 @@ def resize_bilinear(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     if tuple(x.shape[-2:]) == size:
         # align_corners=True maps every output pixel onto its input pixel: the resize is the identity.
         return x
+    if x.dtype in (torch.bfloat16, torch.float16) and x.device.type == "cpu":
+        # The antialiased CPU kernel has no half-precision version: resize in float32.
+        return resize_bilinear(x.float(), size).to(x.dtype)
     elements = size[0] * size[1] * x.shape[0] * x.shape[1]
     if elements <= _INTERPOLATE_MAX_ELEMENTS:
         return F.interpolate(x, size=size, mode="bilinear", align_corners=True, antialias=True)

@@ -20,7 +20,7 @@ Data flow for each view (see the fixture README for the full description):
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 
 import torch
@@ -248,8 +248,22 @@ class GroupDPTDecoder(nn.Module):
         return out
 
 
+def _select_views(tokens: Sequence[torch.Tensor] | Mapping[int, torch.Tensor],
+                  views: slice) -> list[torch.Tensor] | dict[int, torch.Tensor]:
+    """A chunk of views of every token layer; accepts a list or a layer -> tokens mapping."""
+    if isinstance(tokens, Mapping):
+        return {k: t[:, views] for k, t in tokens.items()}
+    return [t[:, views] for t in tokens]
+
+
 class GaussianHead(nn.Module):
     """StructSplat's Gaussian predictor (official ``GroupGaussianPredictor``).
+
+    The head computes in the dtype of its parameters; inputs are cast to it and the raw maps are
+    returned in float32, so the activations always run in float32. On CPUs with AMX, casting the
+    module with ``.to(torch.bfloat16, memory_format=torch.channels_last)`` makes the grouped
+    convolutions several times faster (about 1% relative error); float32 reproduces the official
+    numerics.
 
     Args:
         cfg: head configuration; ``GaussianHeadConfig.official()`` for the released checkpoint
@@ -265,7 +279,8 @@ class GaussianHead(nn.Module):
         self.proj = make_proj(cfg.features, cfg.conv_features, NUM_GROUPS)
         self.output_convs = make_output_convs(cfg.conv_features, cfg.gaussians_per_pixel, cfg.padding_mode)
 
-    def forward(self, tokens: Sequence[torch.Tensor], images: torch.Tensor, patch_start_idx: int,
+    def forward(self, tokens: Sequence[torch.Tensor] | Mapping[int, torch.Tensor], images: torch.Tensor,
+                patch_start_idx: int,
                 sem_features: Sequence[torch.Tensor], *, return_raw: bool = False,
                 trace: DecoderTrace | None = None, frames_chunk_size: int | None = 8) -> GaussianMaps:
         """Predict per-pixel camera-space Gaussians for every view.
@@ -274,7 +289,8 @@ class GaussianHead(nn.Module):
         memory; the result does not depend on the chunk size.
 
         Args:
-            tokens: aggregator output list (at least ``max(intermediate_layer_idx) + 1`` entries, each
+            tokens: aggregator output list (at least ``max(intermediate_layer_idx) + 1`` entries), or
+                a layer -> tokens mapping holding the ``intermediate_layer_idx`` layers (each
                 [B, S, patch_start_idx + P, dim_in])
             images: RGB in [0, 1], sides multiples of ``patch_size`` [B, S, 3, H, W]
             patch_start_idx: index of the first patch token (5 for VGGT: camera + 4 registers)
@@ -298,7 +314,7 @@ class GaussianHead(nn.Module):
         for start in range(0, s, step):
             views = slice(start, min(start + step, s))
             part = DecoderTrace() if trace is not None else None
-            raws.append(self._raw_chunk([t[:, views] for t in tokens], images[:, views], patch_start_idx,
+            raws.append(self._raw_chunk(_select_views(tokens, views), images[:, views], patch_start_idx,
                                         [f[:, views] for f in sem_features], part))
             traces.append(part)
         if len(raws) == 1:
@@ -314,9 +330,13 @@ class GaussianHead(nn.Module):
                    sem_features: list[torch.Tensor], trace: DecoderTrace | None) -> RawGaussianMaps:
         """Raw maps of one chunk of views (arguments as in ``forward``)."""
         b, s, _, h, w = images.shape
+        dtype = self.proj[0].weight.dtype
+        tokens = ({k: t.to(dtype) for k, t in tokens.items()} if isinstance(tokens, Mapping)
+                  else [t.to(dtype) for t in tokens])
+        sem_features = [f.to(dtype) for f in sem_features]
         x = self.gaussian_decoder(tokens, sem_features, (h, w), patch_start_idx, trace)
         if self.cfg.with_tex_encoder:
-            x = self.tex_encoder(x, images.reshape(b * s, 3, h, w))
+            x = self.tex_encoder(x, images.reshape(b * s, 3, h, w).to(dtype))
             if trace is not None:
                 trace.tex_out = _views(x, b)
         x = self.proj(x)
@@ -325,7 +345,7 @@ class GaussianHead(nn.Module):
         cf, gpp = self.cfg.conv_features, self.cfg.gaussians_per_pixel
         outs = []
         for i, (conv, c) in enumerate(zip(self.output_convs, GAUSSIAN_COMPONENTS, strict=True)):
-            y = conv(x[:, i * cf:(i + 1) * cf])
+            y = conv(x[:, i * cf:(i + 1) * cf]).float()
             outs.append(y.view(b, s, gpp, c, h, w))
         return RawGaussianMaps(*outs)
 

@@ -149,6 +149,22 @@ def test_residual_unit_skip_adds_input_not_its_relu(head, io, monkeypatch):
     assert not torch.allclose(maps.raw.depth, io["raw_depth"], atol=ATOL, rtol=RTOL)
 
 
+def test_channels_last_and_bfloat16(head, io):
+    """Memory format does not change the numerics; bfloat16 stays within about 1% (L2, relative)."""
+    model = GaussianHead(GaussianHeadConfig.fixture_small()).eval()
+    model.load_state_dict(head.state_dict())
+    model.to(memory_format=torch.channels_last)
+    maps = _run(model, io, return_raw=True)
+    for attr in ATTRS:
+        _close(f"raw_{attr} (channels_last)", getattr(maps.raw, attr), io[f"raw_{attr}"])
+    model.to(torch.bfloat16)
+    maps = _run(model, io, return_raw=True)
+    for attr in ATTRS:
+        got, want = getattr(maps.raw, attr), io[f"raw_{attr}"]
+        assert got.dtype == torch.float32
+        assert ((got - want).norm() / want.norm()).item() < 2e-2, attr
+
+
 def test_input_validation(head, io):
     tokens = [io[f"geo_tokens_{i}"] for i in range(4)]
     sem = [io[f"sem_feature_{i}"] for i in range(4)]
