@@ -107,11 +107,12 @@ def _frame_table_cached(path_str: str, mtime_ns: int, size: int) -> _FrameTable:
         key_pts: list[int] = []
         try:
             for packet in container.demux(stream):
-                if packet.pts is None or packet.size == 0:
+                ts = packet.pts if packet.pts is not None else packet.dts  # AVI may only carry dts
+                if ts is None or packet.size == 0:
                     continue
-                pts_list.append(int(packet.pts))
+                pts_list.append(int(ts))
                 if packet.is_keyframe:
-                    key_pts.append(int(packet.pts))
+                    key_pts.append(int(ts))
         except av.error.FFmpegError as exc:
             raise VideoError(f"{path}: the file is damaged after {len(pts_list)} frames ({exc})") from exc
         time_base = stream.time_base or Fraction(1, 1)
@@ -263,11 +264,12 @@ def iter_frames(
             found = None
             try:
                 for frame in decoder:
-                    if frame.pts is None:
+                    ts = frame.pts if frame.pts is not None else frame.best_effort_timestamp
+                    if ts is None:
                         continue
-                    k = pts_to_index.get(int(frame.pts))
+                    k = pts_to_index.get(int(ts))
                     if k is None:
-                        k = int(np.searchsorted(table.pts, int(frame.pts)))
+                        k = int(np.searchsorted(table.pts, int(ts)))
                     current = k
                     if k >= target:
                         found = frame
@@ -346,6 +348,7 @@ class VideoWriter:
         pad: how odd sizes are made even: "edge" (replicate the last row/column) or "black"
         frames_dir: if given, every written frame is also saved there as NNNNN.png (before padding)
         depth_range: fixed (near, far) for colourising depth in every frame; None: per frame
+        gop: keyframe interval in frames (None: x264's default, 250)
         threads: encoder threads (None: automatic)
     """
 
@@ -359,6 +362,7 @@ class VideoWriter:
         pad: str = "edge",
         frames_dir: str | os.PathLike | None = None,
         depth_range: tuple[float, float] | None = None,
+        gop: int | None = None,
         threads: int | None = None,
     ) -> None:
         if pad not in ("edge", "black"):
@@ -372,6 +376,7 @@ class VideoWriter:
         self.pad = pad
         self.frames_dir = None if frames_dir is None else Path(frames_dir)
         self.depth_range = depth_range
+        self.gop = gop
         self.threads = threads
         self.n_written = 0
         self.size: tuple[int, int] | None = None  # (height, width) of frames as given
@@ -405,6 +410,8 @@ class VideoWriter:
             stream.pix_fmt = "yuv420p"
             stream.options = {"crf": str(self.crf), "preset": self.preset}
             stream.codec_context.thread_count = 0 if self.threads is None else int(self.threads)
+            if self.gop is not None:
+                stream.codec_context.gop_size = int(self.gop)
             self._stream = stream
         except av.error.FFmpegError as exc:
             self.abort()
@@ -496,7 +503,7 @@ def write_video(
         fps: frames per second
         depths: optional depth maps shown beside the frames [T, h, w]
         valids: optional validity masks for the depths [T, h, w]
-        **kwargs: passed to ``VideoWriter`` (crf, preset, pad, frames_dir, depth_range, threads)
+        **kwargs: passed to ``VideoWriter`` (crf, preset, pad, frames_dir, depth_range, gop, threads)
 
     Returns:
         The written path.

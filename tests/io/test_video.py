@@ -223,3 +223,23 @@ def test_cache_sees_a_replaced_file(tmp_path):
     other = write_video(tmp_path / "w.mp4", _frames(9, 16, 16), fps=10)
     shutil.copyfile(other, path)
     assert probe_video(path).n_frames == 9
+
+
+@pytest.mark.parametrize(("ext", "codec"), [("avi", "mpeg4"), ("mkv", "libx264"), ("webm", "libvpx-vp9"),
+                                            ("mov", "libx264")])
+def test_other_containers(tmp_path, ext, codec):
+    path = tmp_path / f"clip.{ext}"
+    frames = _frames(30, 32, 32)
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream(codec, rate=10)
+        stream.width = stream.height = 32
+        stream.pix_fmt = "yuv420p"
+        for frame in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    info = probe_video(path)
+    assert info.n_frames == 30 and info.fps == pytest.approx(10.0)
+    for image, i in zip(read_frames(path, [29, 3, 17]), [29, 3, 17], strict=True):
+        np.testing.assert_allclose(image.reshape(-1, 3).mean(0), _colour(i), atol=4.0)
