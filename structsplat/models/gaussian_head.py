@@ -213,14 +213,14 @@ class GroupDPTDecoder(nn.Module):
         fused = torch.cat([x.reshape(n, g, c, h, w), s.reshape(n, g, c, h, w)], dim=2)
         return self.projects2[k](fused.view(n, 2 * g * c, h, w))
 
-    def forward(self, tokens: Sequence[torch.Tensor], sem_features: Sequence[torch.Tensor],
-                image_hw: tuple[int, int], patch_start_idx: int,
+    def forward(self, tokens: Sequence[torch.Tensor] | Mapping[int, torch.Tensor],
+                sem_features: Sequence[torch.Tensor], image_hw: tuple[int, int], patch_start_idx: int,
                 trace: DecoderTrace | None = None) -> torch.Tensor:
         """Decode one chunk of views to ``features * 5`` channels at the image resolution.
 
         Args:
-            tokens: aggregator output list, indexed by ``intermediate_layer_idx``
-                (each [B, S, patch_start_idx + P, dim_in])
+            tokens: aggregator output list or layer -> tokens mapping, indexed by
+                ``intermediate_layer_idx`` (each [B, S, patch_start_idx + P, dim_in])
             sem_features: the four semantic stage maps (each [B, S, C_k, h_k, w_k])
             image_hw: image height and width, multiples of ``patch_size`` (H, W)
             patch_start_idx: index of the first patch token
@@ -326,7 +326,8 @@ class GaussianHead(nn.Module):
             trace._extend(traces)
         return self.activate(raw, keep_raw=return_raw)
 
-    def _raw_chunk(self, tokens: list[torch.Tensor], images: torch.Tensor, patch_start_idx: int,
+    def _raw_chunk(self, tokens: list[torch.Tensor] | dict[int, torch.Tensor], images: torch.Tensor,
+                   patch_start_idx: int,
                    sem_features: list[torch.Tensor], trace: DecoderTrace | None) -> RawGaussianMaps:
         """Raw maps of one chunk of views (arguments as in ``forward``)."""
         b, s, _, h, w = images.shape

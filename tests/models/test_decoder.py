@@ -138,6 +138,19 @@ def test_chunking_does_not_change_results(head, io, traced):
     assert [t.shape for t in trace1.refinenet] == [t.shape for t in trace.refinenet]
 
 
+def test_tokens_as_layer_mapping(head, io, traced):
+    """The aggregator may return only the needed layers, keyed by layer index."""
+    maps, _ = traced
+    tokens = {i: io[f"geo_tokens_{i}"] for i in range(4)}
+    sem = [io[f"sem_feature_{i}"] for i in range(4)]
+    with torch.no_grad():
+        got = head(tokens, io["source_images"], 5, sem, frames_chunk_size=1)
+    assert torch.allclose(got.depth, maps.depth, atol=2e-5)
+    del tokens[2]
+    with pytest.raises(KeyError):
+        head(tokens, io["source_images"], 5, sem)
+
+
 def test_residual_unit_skip_adds_input_not_its_relu(head, io, monkeypatch):
     """The fixture discriminates the VGGT in-place-ReLU quirk: with a relu(x) skip it must fail."""
 
