@@ -79,3 +79,57 @@ def test_mixed_axis_resize_and_bad_sizes():
         preprocess_images([])
     with pytest.raises(ValueError, match=r"\[H, W, 3\]"):
         preprocess_images([np.zeros((10, 10), np.float32)])
+
+
+def test_tensor_and_integer_inputs():
+    rng = np.random.default_rng(1)
+    image = rng.random((120, 200, 3), dtype=np.float32)
+    ref = preprocess_images([image]).images
+    chw = preprocess_images([torch.from_numpy(image).permute(2, 0, 1)]).images
+    hwc = preprocess_images([torch.from_numpy(image)]).images
+    torch.testing.assert_close(chw, ref)
+    torch.testing.assert_close(hwc, ref)
+    as16 = preprocess_images([np.rint(image * 65535).astype(np.uint16)]).images
+    torch.testing.assert_close(as16, ref, atol=1e-4, rtol=0)
+    too_bright = preprocess_images([image * 3.0]).images
+    assert float(too_bright.max()) <= 1.0  # inputs are clipped to [0, 1]
+
+
+def test_resize_matches_opencv_and_clips_upscaling():
+    import cv2
+
+    rng = np.random.default_rng(2)
+    big = rng.random((700, 1100, 3), dtype=np.float32)
+    np.testing.assert_array_equal(resize_image(big, MODEL_SIZE),
+                                  cv2.resize(big, MODEL_SIZE[::-1], interpolation=cv2.INTER_AREA))
+    edge = np.zeros((20, 30, 3), np.float32)
+    edge[:, 15:] = 1.0  # a hard edge makes bicubic ring past [0, 1]
+    raw = cv2.resize(edge, MODEL_SIZE[::-1], interpolation=cv2.INTER_CUBIC)
+    assert raw.max() > 1.0 and raw.min() < 0.0
+    up = resize_image(edge, MODEL_SIZE)
+    assert up.min() == 0.0 and up.max() == 1.0
+    np.testing.assert_array_equal(up, np.clip(raw, 0.0, 1.0))
+    same = resize_image(edge, (20, 30))
+    np.testing.assert_array_equal(same, edge)
+    assert same is not edge
+
+
+def test_landscape_restore_and_custom_size():
+    rng = np.random.default_rng(3)
+    image = cv2_blur(rng.random((147, 259, 3), dtype=np.float32))
+    out = preprocess_images([image], size=(28, 42))
+    assert out.images.shape == (1, 3, 28, 42) and not out.transposed
+    back = out.restore_image(0, out.images[0].permute(1, 2, 0))
+    assert back.shape == image.shape
+    assert np.abs(back - image).mean() < 0.05
+    odd = preprocess_images([image], size=(30, 50), multiple=1)
+    assert odd.images.shape == (1, 3, 30, 50)
+    assert odd.as_dict() == {"model_size": [30, 50], "transposed": False, "original_sizes": [[147, 259]],
+                             "notes": []}
+
+
+def cv2_blur(image: np.ndarray) -> np.ndarray:
+    """A smooth image (so that down- and up-sampling loses little)."""
+    import cv2
+
+    return cv2.GaussianBlur(image, (0, 0), 6.0)
