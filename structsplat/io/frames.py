@@ -98,8 +98,32 @@ def _kind_of(data: bytes) -> str | None:
     return None
 
 
-def _check_image_bytes(path: Path, head: bytes, tail: bytes, size: int) -> str | None:
-    """Why the file is not a usable image (None when it looks whole), from its first and last bytes."""
+def _jpeg_has_end(data: bytes) -> bool:
+    """Whether the main image of a JPEG ends with its EOI marker, wherever that is in the file.
+
+    Segments are skipped by their lengths up to the first start-of-scan (so an EXIF thumbnail's
+    own EOI is not mistaken for the image's); after it, entropy-coded data never holds FF D9, so
+    the first FF D9 is the image's end. Data after it (e.g. a phone's motion-photo video) is fine.
+    """
+    pos = 2
+    while pos + 4 <= len(data) and data[pos] == 0xFF:
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker == 0xDA:
+            return data.find(b"\xff\xd9", pos) != -1
+        (length,) = struct.unpack(">H", data[pos + 2:pos + 4])
+        pos += 2 + length
+    return False
+
+
+def _check_image_bytes(path: Path, head: bytes, tail: bytes, size: int, read_all=None) -> str | None:
+    """Why the file is not a usable image (None when it looks whole), from its first and last bytes.
+
+    ``read_all`` returns the whole file; it is called only for a JPEG whose last bytes are not its
+    end marker (a truncated file, or data appended after the image).
+    """
     if size == 0:
         return "the file is empty (0 bytes)"
     kind = _kind_of(head)
@@ -109,7 +133,8 @@ def _check_image_bytes(path: Path, head: bytes, tail: bytes, size: int) -> str |
                 ".tiff": "tiff", ".bmp": "bmp"}.get(path.suffix.lower())
     if expected is not None and expected != kind:
         return f"its content is {kind.upper()} but its name says {path.suffix}"
-    if kind == "jpeg" and b"\xff\xd9" not in tail.rstrip(b"\x00\r\n "):
+    if kind == "jpeg" and b"\xff\xd9" not in tail.rstrip(b"\x00\r\n ") and (
+            read_all is None or not _jpeg_has_end(read_all())):
         return "the JPEG is truncated (no end-of-image marker)"
     if kind == "png" and b"IEND" not in tail:
         return "the PNG is truncated (no IEND chunk)"
@@ -210,7 +235,7 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
         data = path.read_bytes()
     except OSError as exc:
         raise FramesError(f"{path}: cannot read the image ({exc.strerror}); check the path and permissions") from exc
-    problem = _check_image_bytes(path, data[:32], data[-64:], len(data))
+    problem = _check_image_bytes(path, data[:32], data[-64:], len(data), lambda: data)
     if problem:
         raise FramesError(f"{path}: {problem}; remove it from the input or replace it")
     raw = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
@@ -285,7 +310,7 @@ def _image_problem(path: Path) -> str | None:
             tail = f.read(64)
     except OSError as exc:
         return f"cannot be read ({exc.strerror})"
-    return _check_image_bytes(path, head, tail, size)
+    return _check_image_bytes(path, head, tail, size, path.read_bytes)
 
 
 def _unique_names(paths: list[Path]) -> list[str]:

@@ -319,3 +319,18 @@ def test_spread_on_the_real_video_is_in_time_order():
     assert all(f.reason for f in chosen)
     record = chosen[1].as_dict()
     assert record["video"] is True and record["reason"] and record["score"] > 0
+
+
+def test_jpeg_end_marker_is_found_past_appended_data(tmp_path):
+    """Data after the image (a phone's motion photo) is fine; a thumbnail's end marker is not the image's."""
+    data = cv2.imencode(".jpg", _textured(9))[1].tobytes()
+    motion = tmp_path / "motion.jpg"
+    motion.write_bytes(data + b"\x00\x00\x00\x18ftypmp42" + bytes(range(256)) * 8)
+    assert len(gather_frames(motion)) == 1
+    assert load_image(motion).shape == (96, 128, 3)
+    thumb = b"Exif\x00\x00" + b"\xff\xd8 fake thumbnail \xff\xd9"
+    with_thumb = data[:2] + b"\xff\xe1" + struct.pack(">H", len(thumb) + 2) + thumb + data[2:]
+    cut = tmp_path / "cut_thumb.jpg"
+    cut.write_bytes(with_thumb[: len(with_thumb) - 200])
+    with pytest.raises(FramesError, match="cut_thumb.jpg.*truncated"):
+        gather_frames(cut)
