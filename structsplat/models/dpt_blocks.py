@@ -150,7 +150,7 @@ class FeatureFusionBlock(nn.Module):
         if self.has_skip:
             if skip is None:
                 raise ValueError("this fusion block needs a skip input")
-            x = x + self.resConfUnit1(skip)
+            x = self.resConfUnit1(skip).add_(x)  # = x + rcu1(skip), without another buffer
         elif skip is not None:
             raise ValueError("this fusion block has no skip input")
         x = self.resConfUnit2(x)

@@ -178,6 +178,16 @@ def test_channels_last_and_bfloat16(head, io):
         assert ((got - want).norm() / want.norm()).item() < 2e-2, attr
 
 
+def test_without_texture_encoder(io):
+    cfg = GaussianHeadConfig(**{**GaussianHeadConfig.fixture_small().__dict__, "with_tex_encoder": False})
+    model = GaussianHead(cfg).eval()
+    assert not any(k.startswith("tex_encoder.") for k in model.state_dict())
+    trace = DecoderTrace()
+    maps = _run(model, io, trace=trace)
+    assert trace.tex_out is None and trace.proj_out.shape == (1, 2, 80, 56, 98)
+    assert maps.color.shape == (1, 2, 7, 3, 56, 98) and torch.isfinite(maps.depth).all()
+
+
 def test_input_validation(head, io):
     tokens = [io[f"geo_tokens_{i}"] for i in range(4)]
     sem = [io[f"sem_feature_{i}"] for i in range(4)]
