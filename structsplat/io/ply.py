@@ -33,11 +33,14 @@ at most a couple of ulps.
 
 Why a hand-written writer. The header is a few lines of ASCII and the body is one contiguous
 ``[N, F]`` float32 array, so :func:`write_ply_array` writes the header and then the array with
-``ndarray.tofile`` in a single call: no per-row Python, no copy into a PLY library's own buffers,
-and an exact control over the layout. (plyfile builds the same bytes but is several times slower
-on large files.) Reading has a fast path for binary little-endian files whose first element is
-``vertex`` with scalar properties only (every 3DGS file we know), and falls back to plyfile for
-anything else (ASCII, big-endian, list properties, other elements first).
+one ``ndarray.tofile`` call. That is as fast as writing can be (plyfile, given the same records,
+ends in the same kind of call), needs no PLY library at write time, writes through the atomic
+file object of :mod:`structsplat.io.atomic`, and fixes the exact bytes ourselves: little-endian
+float32 on any host, the INRIA property order, our header comments. Reading has a fast path
+(``np.fromfile`` after a header check, with a size check against truncation) for binary
+little-endian files whose first element is ``vertex`` with scalar properties only (every 3DGS
+file we know), and falls back to plyfile for anything else (ASCII, big-endian, list properties,
+other elements first). ``bench/ply_write.py`` measures both; ``docs/benchmarks.md`` has figures.
 
 All writes go through :mod:`structsplat.io.atomic`.
 """
