@@ -386,11 +386,14 @@ def tile_boxes(means2d, radii, tile_size, tile_w, tile_h, boxes, counts):
             for q in range(4):
                 boxes[f, q] = 0
             continue
-        mx, my = means2d[c, n, 0], means2d[c, n, 1]
-        x0 = min(max(math.floor(mx / tile_size - rx / tile_size), 0), tile_w)
-        x1 = min(max(math.ceil(mx / tile_size + rx / tile_size), 0), tile_w)
-        y0 = min(max(math.floor(my / tile_size - ry / tile_size), 0), tile_h)
-        y1 = min(max(math.ceil(my / tile_size + ry / tile_size), 0), tile_h)
+        # float32, as gsplat computes the tile range (it decides ties on exact tile lines)
+        ts = np.float32(tile_size)
+        mx, my = np.float32(means2d[c, n, 0]) / ts, np.float32(means2d[c, n, 1]) / ts
+        fx, fy = np.float32(rx) / ts, np.float32(ry) / ts
+        x0 = min(max(math.floor(mx - fx), 0), tile_w)
+        x1 = min(max(math.ceil(mx + fx), 0), tile_w)
+        y0 = min(max(math.floor(my - fy), 0), tile_h)
+        y1 = min(max(math.ceil(my + fy), 0), tile_h)
         boxes[f, 0] = x0
         boxes[f, 1] = x1
         boxes[f, 2] = y0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import torch
 from safetensors.torch import load_file
 
@@ -47,6 +48,7 @@ def image_diffs(
     suffix: str = "",
 ) -> dict[str, float]:
     """Max differences against the stored images, split by ``robust_mask``; asserts the README tolerances."""
+    renders, alphas = renders.detach(), alphas.detach()
     robust = s["robust_mask"].bool()
     knife = ~robust
     col = (renders[..., :3].double() - s["render_colors" + suffix].double()).abs().amax(-1)
@@ -111,3 +113,103 @@ def projection_diffs(s: dict[str, torch.Tensor], meta, covars2d: torch.Tensor | 
         out["covars2d_rel"] = float(dv.max())
         assert out["covars2d_rel"] <= 2e-4, out
     return out
+
+
+KINDS = ("bulk", "behind", "before_near", "huge", "camera_inside", "flat", "needle", "point", "transparent",
+         "faint", "near_one", "cap_at_centre", "offscreen", "beyond_clamp")
+
+
+def random_scene(seed: int, kinds: list[str], width: int, height: int, n_cams: int = 2,
+                 dtype=torch.float64) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
+    """A random scene with Gaussians of the given kinds (one group of a few per entry of ``kinds``).
+
+    Camera 0 sits at the origin looking down +z; the others are shifted and turned a little. Depths are
+    nudged apart so that front-to-back order never hinges on rounding.
+
+    Returns:
+        ([means, quats, scales, opacities, colors], viewmats [C, 4, 4], Ks [C, 3, 3])
+    """
+    g = torch.Generator().manual_seed(seed)
+    f = 0.9 * width
+
+    def u(*shape, lo=0.0, hi=1.0):
+        return lo + (hi - lo) * torch.rand(*shape, generator=g, dtype=torch.float64)
+
+    def on_rays(n, z, margin=0.0):
+        px = u(n, lo=-margin, hi=width + margin)
+        py = u(n, lo=-margin, hi=height + margin)
+        return torch.stack([(px - width / 2) / f * z, (py - height / 2) / f * z, z], dim=1)
+
+    groups = []
+    for kind in kinds:
+        n = 3
+        scales = torch.exp(u(n, 3, lo=np.log(0.03), hi=np.log(0.3)))
+        opac = u(n, lo=0.1, hi=0.95)
+        if kind == "behind":
+            means = on_rays(n, u(n, lo=-3.0, hi=-0.5))
+        elif kind == "before_near":
+            means = on_rays(n, u(n, lo=0.0, hi=0.009))
+        elif kind == "huge":
+            means = on_rays(n, u(n, lo=2.0, hi=6.0))
+            scales = u(n, 3, lo=0.8, hi=3.0)
+        elif kind == "camera_inside":
+            means = u(n, 3, lo=-0.2, hi=0.2)
+            scales = u(n, 3, lo=0.5, hi=1.5)
+            opac = u(n, lo=0.05, hi=0.3)
+        elif kind in ("flat", "needle", "point"):
+            means = on_rays(n, u(n, lo=1.5, hi=6.0))
+            k = {"flat": 1, "needle": 2, "point": 3}[kind]
+            scales[:, :k] = 1e-6
+        elif kind == "transparent":
+            means = on_rays(n, u(n, lo=1.5, hi=6.0))
+            opac = u(n, lo=0.0005, hi=0.0038)
+        elif kind == "faint":
+            means = on_rays(n, u(n, lo=1.5, hi=6.0))
+            opac = u(n, lo=0.004, hi=0.012)
+        elif kind == "near_one":
+            means = on_rays(n, u(n, lo=1.5, hi=6.0))
+            opac = 1.0 - u(n, lo=1e-5, hi=1e-2)
+        elif kind == "cap_at_centre":
+            z = u(n, lo=1.5, hi=6.0)
+            px = torch.randint(0, width, (n,), generator=g).double() + 0.5
+            py = torch.randint(0, height, (n,), generator=g).double() + 0.5
+            means = torch.stack([(px - width / 2) / f * z, (py - height / 2) / f * z, z], dim=1)
+            opac = u(n, lo=0.9992, hi=0.9999)
+        elif kind == "offscreen":
+            z = u(n, lo=1.5, hi=6.0)
+            side = torch.randint(0, 4, (n,), generator=g)
+            px = torch.where(side == 0, u(n, lo=-25, hi=-1), torch.where(side == 1, u(n, lo=width + 1, hi=width + 25),
+                                                                           u(n, lo=0, hi=width)))
+            py = torch.where(side == 2, u(n, lo=-25, hi=-1), torch.where(side == 3, u(n, lo=height + 1, hi=height + 25),
+                                                                           u(n, lo=0, hi=height)))
+            means = torch.stack([(px - width / 2) / f * z, (py - height / 2) / f * z, z], dim=1)
+        elif kind == "beyond_clamp":
+            z = u(n, lo=1.0, hi=3.0)
+            px = torch.where(u(n) < 0.5, u(n, lo=-0.6 * width, hi=-0.2 * width), u(n, lo=1.2 * width, hi=1.6 * width))
+            means = torch.stack([(px - width / 2) / f * z, u(n, lo=-0.3, hi=0.3) * z, z], dim=1)
+            scales = u(n, 3, lo=0.3, hi=1.0)
+        else:
+            means = on_rays(n, u(n, lo=1.5, hi=8.0), margin=2.0)
+        quats = torch.randn(n, 4, generator=g, dtype=torch.float64) * u(n, 1, lo=0.3, hi=3.0)
+        colors = u(n, 3, lo=-0.2, hi=1.2)
+        groups.append((means, quats, scales, opac, colors))
+    means, quats, scales, opac, colors = (torch.cat(x) for x in zip(*groups, strict=True))
+    # spread the depths (along camera 0's z) so that no two are closer than 1e-3
+    order = torch.argsort(means[:, 2])
+    bump = torch.arange(len(order), dtype=torch.float64) * 1e-3
+    means[order, 2] += bump
+    vms = [torch.eye(4, dtype=torch.float64)]
+    Ks = []
+    for c in range(n_cams):
+        if c > 0:
+            ang = u(1, lo=-0.15, hi=0.15).item()
+            R = torch.tensor([[np.cos(ang), 0, np.sin(ang)], [0, 1, 0], [-np.sin(ang), 0, np.cos(ang)]])
+            vm = torch.eye(4, dtype=torch.float64)
+            vm[:3, :3] = R
+            vm[:3, 3] = u(3, lo=-0.3, hi=0.3)
+            vms.append(vm)
+        fx = f * u(1, lo=0.9, hi=1.1).item()
+        Ks.append(torch.tensor([[fx, 0, width / 2 + u(1, lo=-2, hi=2).item()],
+                                [0, fx, height / 2 + u(1, lo=-2, hi=2).item()], [0, 0, 1]], dtype=torch.float64))
+    ins = [t.to(dtype) for t in (means, quats, scales, opac, colors)]
+    return ins, torch.stack(vms).to(dtype), torch.stack(Ks).to(dtype)

@@ -1,11 +1,13 @@
-"""The ``torch`` reference backend against the gsplat 1.5.3 fixtures."""
+"""The ``torch`` and ``cpu`` backends against the gsplat 1.5.3 fixtures (README tolerances)."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 from raster_helpers import SCENES, fixture_loss, image_diffs, projection_diffs, scene_args
 
+from structsplat.render import cpu_kernels as ck
 from structsplat.render import rasterize
 from structsplat.render.projection_torch import project_gaussians, quat_scale_to_covar
 from structsplat.render.raster_torch import intersect_tiles
@@ -25,6 +27,38 @@ def test_projection_matches_fixture(scene_loader, name):
 
 
 @pytest.mark.parametrize("name", SCENES)
+def test_cpu_tiles_match_fixture(scene_loader, name):
+    """The numba binning on the stored projection reproduces gsplat's keys, ids and offsets exactly."""
+    s = scene_loader(name)
+    C, N = s["depths"].shape
+    W, H = int(s["width"]), int(s["height"])
+    tw, th = (W + 15) // 16, (H + 15) // 16
+    m2 = s["means2d"].double().numpy().copy()
+    radii = s["radii"].numpy().copy()
+    boxes = np.empty((C * N, 4), dtype=np.int32)
+    counts = np.empty(C * N, dtype=np.int64)
+    ck.tile_boxes(m2, radii, 16, tw, th, boxes, counts)
+    assert np.array_equal(counts.reshape(C, N), s["tiles_per_gauss"].numpy())
+    goff = np.zeros(C * N + 1, dtype=np.int64)
+    np.cumsum(counts, out=goff[1:])
+    M = int(goff[-1])
+    pair_tile = np.empty(M, dtype=np.int32)
+    pair_fid = np.empty(M, dtype=np.int32)
+    ck.fill_pairs(boxes, goff, N, tw, th, pair_tile, pair_fid)
+    offs = np.empty(C * tw * th + 1, dtype=np.int64)
+    perm = np.empty(M, dtype=np.int32)
+    ck.bucket_by_tile(pair_tile, C * tw * th, offs, perm)
+    fid = np.empty(M, dtype=np.int32)
+    keys = np.empty(M, dtype=np.int64)
+    depths = s["depths"].double().numpy().reshape(-1).copy()
+    ck.sort_tiles_by_depth(offs, perm, pair_fid, depths, tw * th, (tw * th).bit_length(), fid, keys)
+    assert M == int(s["n_isects"])
+    assert np.array_equal(keys, s["isect_ids"].numpy())
+    assert np.array_equal(fid, s["flatten_ids"].numpy())
+    assert np.array_equal(offs[:-1].reshape(C, th, tw), s["isect_offsets"].numpy())
+
+
+@pytest.mark.parametrize("name", SCENES)
 def test_tiles_match_fixture(scene_loader, name):
     s = scene_loader(name)
     bins = intersect_tiles(s["means2d"], s["radii"], s["depths"], int(s["width"]), int(s["height"]))
@@ -35,13 +69,17 @@ def test_tiles_match_fixture(scene_loader, name):
     assert torch.equal(bins.isect_offsets, s["isect_offsets"].long())
 
 
+BACKENDS = ("torch", "cpu")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("name", SCENES)
-def test_images_match_fixture(scene_loader, name):
+def test_images_match_fixture(scene_loader, name, backend):
     s = scene_loader(name)
     ins, vm, K, W, H = scene_args(s)
     with torch.no_grad():
-        r, a, meta = rasterize(*ins, vm, K, W, H, mode="RGB+ED", backend="torch")
-    assert meta.backend == "torch"
+        r, a, meta = rasterize(*ins, vm, K, W, H, mode="RGB+ED", backend=backend)
+    assert meta.backend == backend
     assert r.shape == (vm.shape[0], H, W, 4) and a.shape == (vm.shape[0], H, W, 1)
     image_diffs(s, r, a, meta.n_contrib)
     projection_diffs(s, meta)
@@ -50,13 +88,14 @@ def test_images_match_fixture(scene_loader, name):
     assert meta.n_isects == pytest.approx(int(s["n_isects"]), rel=5e-3)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("name", ["tiny", "small"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_gradients_match_fixture(scene_loader, name, dtype):
+def test_gradients_match_fixture(scene_loader, name, dtype, backend):
     s = scene_loader(name)
     suffix = "_f64" if dtype == torch.float64 else ""
     ins, vm, K, W, H = scene_args(s, dtype, requires_grad=True)
-    r, a, _ = rasterize(*ins, vm, K, W, H, mode="RGB+ED", backend="torch")
+    r, a, _ = rasterize(*ins, vm, K, W, H, mode="RGB+ED", backend=backend)
     if dtype == torch.float64:
         image_diffs(s, r, a, None, suffix="_f64")
     loss = fixture_loss(s, r, a)
