@@ -63,7 +63,11 @@ def temp_name_for(path: str | os.PathLike[str]) -> Path:
 
 
 def is_temp_name(name: str) -> bool:
-    """Whether a file name has the shape of one of our temporary files."""
+    """Whether a file name has the shape of one of our temporary files.
+
+    Args:
+        name: a file name (no folder)
+    """
     return _TEMP_RE.match(name) is not None
 
 
@@ -183,14 +187,25 @@ def atomic_write(
 
 
 def write_bytes_atomic(path: str | os.PathLike[str], data: bytes | bytearray | memoryview) -> Path:
-    """Write ``data`` to ``path`` atomically and return the path."""
+    """Write ``data`` to ``path`` atomically and return the path.
+
+    Args:
+        path: the final file name
+        data: the complete content
+    """
     with atomic_write(path, "wb") as f:
         f.write(data)
     return Path(path)
 
 
 def write_text_atomic(path: str | os.PathLike[str], text: str, *, encoding: str = "utf-8") -> Path:
-    """Write ``text`` to ``path`` atomically (``\\n`` newlines) and return the path."""
+    """Write ``text`` to ``path`` atomically (``\\n`` newlines) and return the path.
+
+    Args:
+        path: the final file name
+        text: the complete content
+        encoding: text encoding
+    """
     with atomic_write(path, "w", encoding=encoding) as f:
         f.write(text)
     return Path(path)
@@ -202,6 +217,11 @@ def write_json_atomic(path: str | os.PathLike[str], obj: Any, *, indent: int | N
     The JSON text is built completely before the file is opened, so an object that cannot be
     serialised raises ``TypeError`` without creating any file. NaN and infinity are refused
     (``allow_nan=False``): they are not JSON.
+
+    Args:
+        path: the final file name
+        obj: a JSON-serialisable object
+        indent: indentation (None: one line)
     """
     text = json.dumps(obj, indent=indent, ensure_ascii=False, allow_nan=False) + "\n"
     return write_text_atomic(path, text)

@@ -152,10 +152,12 @@ def cameras_to_json(cameras: Cameras, views: Sequence[ViewMeta] | None = None, *
     for i, (v, name) in enumerate(zip(views, cameras.names, strict=True)):
         if v.name != name:
             raise ValueError(f"ViewMeta {i} is named {v.name!r} but camera {i} is {name!r}")
-    w2c = cameras.w2c_4x4.detach().cpu()
-    c2w = cameras.c2w_4x4.detach().cpu()
-    k = cameras.intrinsics.detach().cpu()
-    q = matrix_to_quat(w2c[:, :3, :3].double())
+    exact = Cameras(cameras.extrinsics.detach().cpu().double(), cameras.intrinsics.detach().cpu().double(),
+                    cameras.width, cameras.height, list(cameras.names), list(cameras.roles))
+    w2c = exact.w2c_4x4  # float64 from the float32 values: c2w is the inverse to float64 precision
+    c2w = exact.c2w_4x4
+    k = exact.intrinsics
+    q = matrix_to_quat(w2c[:, :3, :3])
     for name, t in (("extrinsics", w2c), ("intrinsics", k)):
         if not torch.isfinite(t).all():
             raise ValueError(f"Cameras.{name} has non-finite values")
@@ -168,9 +170,9 @@ def cameras_to_json(cameras: Cameras, views: Sequence[ViewMeta] | None = None, *
             "role": cameras.roles[i],
             "width": int(cameras.width),
             "height": int(cameras.height),
-            "K": k[i].double().tolist(),
-            "w2c": w2c[i].double().tolist(),
-            "c2w": c2w[i].double().tolist(),
+            "K": k[i].tolist(),
+            "w2c": w2c[i].tolist(),
+            "c2w": c2w[i].tolist(),
             "qvec_w2c": q[i].tolist(),
         }
         if v.depth_png_scale is not None:
@@ -364,7 +366,7 @@ def read_cameras_json(path: str | os.PathLike[str]) -> tuple[Cameras, CamerasMet
     return cameras_from_json(doc, str(path))
 
 
-def read_scene_cameras(folder: str | os.PathLike[str]) -> SceneCameras:
+def read_scene_cameras(folder: str | os.PathLike[str], *, allow_distortion: bool = False) -> SceneCameras:
     """Load the cameras of a scene folder, whichever supported format it holds.
 
     Looked for, in this order: ``cameras.json`` (images ``views/NAME.png`` when present, else the
@@ -373,6 +375,8 @@ def read_scene_cameras(folder: str | os.PathLike[str]) -> SceneCameras:
 
     Args:
         folder: the scene folder
+        allow_distortion: for nerfstudio and COLMAP scenes, ignore lens distortion (with a
+            warning) instead of refusing it
 
     Returns:
         The cameras, one image path per view, and the file they came from.
@@ -390,12 +394,12 @@ def read_scene_cameras(folder: str | os.PathLike[str]) -> SceneCameras:
                          (root / v.source_file if v.source_file is not None else None))
         return SceneCameras(cams, paths, root / "cameras.json")
     if (root / "transforms.json").is_file():
-        cams, file_paths = read_transforms_json(root / "transforms.json")
+        cams, file_paths = read_transforms_json(root / "transforms.json", allow_distortion=allow_distortion)
         return SceneCameras(cams, [root / p for p in file_paths], root / "transforms.json")
     for sub in ("sparse/0", "colmap", "sparse", "."):
         model = root / sub
         if (model / "cameras.txt").is_file() and (model / "images.txt").is_file():
-            cams, image_names = read_colmap_text(model)
+            cams, image_names = read_colmap_text(model, allow_distortion=allow_distortion)
             return SceneCameras(cams, [root / "images" / n for n in image_names], model / "images.txt")
     raise FileNotFoundError(f"{root}: no cameras.json, transforms.json or COLMAP text model "
                             "(cameras.txt + images.txt in sparse/0, colmap, sparse or the folder)")

@@ -23,6 +23,7 @@ Writes are atomic, file by file.
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -173,7 +174,7 @@ def _data_lines(path: Path) -> list[tuple[int, str]]:
     return [(n, ln.strip()) for n, ln in enumerate(text.splitlines(), start=1) if not ln.lstrip().startswith("#")]
 
 
-def _parse_cameras(path: Path) -> dict[int, tuple[int, int, list[float]]]:
+def _parse_cameras(path: Path, allow_distortion: bool) -> dict[int, tuple[int, int, list[float]]]:
     cams: dict[int, tuple[int, int, list[float]]] = {}
     for n, line in _data_lines(path):
         if not line:
@@ -196,8 +197,10 @@ def _parse_cameras(path: Path) -> dict[int, tuple[int, int, list[float]]]:
         else:
             fx, fy, cx, cy, *dist = params
         if any(d != 0.0 for d in dist):
-            raise CamerasFileError(f"{where}: {model} camera {cid} has non-zero distortion; "
-                                   "undistort first (colmap image_undistorter)")
+            if not allow_distortion:
+                raise CamerasFileError(f"{where}: {model} camera {cid} has non-zero distortion; undistort "
+                                       "first (colmap image_undistorter) or pass allow_distortion=True")
+            warnings.warn(f"{where}: lens distortion of camera {cid} ignored", stacklevel=3)
         if fx <= 0 or fy <= 0 or w < 1 or h < 1:
             raise CamerasFileError(f"{where}: camera {cid} has a non-positive focal length or size")
         if cid in cams:
@@ -206,7 +209,8 @@ def _parse_cameras(path: Path) -> dict[int, tuple[int, int, list[float]]]:
     return cams
 
 
-def read_colmap_text(folder: str | os.PathLike[str]) -> tuple[Cameras, list[str]]:
+def read_colmap_text(folder: str | os.PathLike[str], *,
+                     allow_distortion: bool = False) -> tuple[Cameras, list[str]]:
     """Read the cameras of a COLMAP text model.
 
     Images are returned in increasing ``IMAGE_ID`` order, named by their file stem. Pinhole
@@ -215,13 +219,14 @@ def read_colmap_text(folder: str | os.PathLike[str]) -> tuple[Cameras, list[str]
 
     Args:
         folder: the folder holding ``cameras.txt`` and ``images.txt``
+        allow_distortion: ignore non-zero distortion (with a warning) instead of refusing it
 
     Returns:
         ``(cameras, image_names)``: float32 OpenCV cameras [S] and each image's NAME as written
         (relative to the image folder) [S].
     """
     root = Path(folder)
-    cams = _parse_cameras(root / "cameras.txt")
+    cams = _parse_cameras(root / "cameras.txt", allow_distortion)
     path = root / "images.txt"
     lines = _data_lines(path)
     # Drop blank lines before the first image line (some writers leave some).

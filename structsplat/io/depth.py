@@ -136,7 +136,14 @@ def write_depth_npy(path: str | os.PathLike[str], depth: np.ndarray | torch.Tens
 
 
 def read_depth_npy(path: str | os.PathLike[str]) -> np.ndarray:
-    """Read a depth map written by :func:`write_depth_npy` (float32 [H, W])."""
+    """Read a depth map written by :func:`write_depth_npy`.
+
+    Args:
+        path: a ``.npy`` file holding a 2-D float array
+
+    Returns:
+        float32 depth [H, W].
+    """
     try:
         d = np.load(path, allow_pickle=False)
     except ValueError as e:

@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from collections.abc import Sequence
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -153,8 +154,9 @@ def _number(c_fail, value: Any, where: str) -> float:
     return float(value)
 
 
-def _frame_intrinsics(fail, doc: dict[str, Any], frame: dict[str, Any], i: int) -> tuple[list[float], int, int]:
-    """fx, fy, cx, cy and w, h of frame i (frame values override the top level)."""
+def _frame_intrinsics(fail, doc: dict[str, Any], frame: dict[str, Any], i: int,
+                      allow_distortion: bool) -> tuple[list[float], int, int, bool]:
+    """fx, fy, cx, cy, w, h of frame i (frame values override the top level), and distortion seen."""
 
     def get(key: str) -> Any:
         return frame[key] if key in frame else doc.get(key)
@@ -163,13 +165,21 @@ def _frame_intrinsics(fail, doc: dict[str, Any], frame: dict[str, Any], i: int) 
     model = get("camera_model") or "OPENCV"
     if model not in _PINHOLE_MODELS:
         raise fail(f"{where} camera_model {model!r} is not a pinhole model ({', '.join(_PINHOLE_MODELS)})")
+    distorted = False
     for key in _DISTORTION_KEYS:
         if get(key) not in (None, 0, 0.0):
-            raise fail(f"{where} has distortion {key}={get(key)!r}; undistort the images first")
-    w, h = get("w"), get("h")
-    for key, value in (("w", w), ("h", h)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            if not allow_distortion:
+                raise fail(f"{where} has distortion {key}={get(key)!r}; undistort the images first "
+                           "(or pass allow_distortion=True to ignore it)")
+            distorted = True
+    sizes = []
+    for key in ("w", "h"):
+        value = get(key)
+        integral = isinstance(value, float) and value.is_integer()
+        if isinstance(value, bool) or not (isinstance(value, int) or integral) or value < 1:
             raise fail(f"{where} '{key}' must be a positive integer, got {value!r}")
+        sizes.append(int(value))
+    w, h = sizes
     if get("fl_x") is not None:
         fx = _number(fail, get("fl_x"), f"{where} 'fl_x'")
     elif get("camera_angle_x") is not None:
@@ -186,11 +196,18 @@ def _frame_intrinsics(fail, doc: dict[str, Any], frame: dict[str, Any], i: int) 
         raise fail(f"{where} focal lengths must be positive, got fl_x={fx}, fl_y={fy}")
     cx = _number(fail, get("cx"), f"{where} 'cx'") if get("cx") is not None else w / 2.0
     cy = _number(fail, get("cy"), f"{where} 'cy'") if get("cy") is not None else h / 2.0
-    return [fx, fy, cx, cy], w, h
+    return [fx, fy, cx, cy], w, h, distorted
 
 
-def transforms_from_json(doc: Any, source: str = "transforms.json") -> tuple[Cameras, list[str]]:
-    """Cameras from a parsed ``transforms.json`` (see :func:`read_transforms_json`)."""
+def transforms_from_json(doc: Any, source: str = "transforms.json", *,
+                         allow_distortion: bool = False) -> tuple[Cameras, list[str]]:
+    """Cameras from a parsed ``transforms.json`` (see :func:`read_transforms_json`).
+
+    Args:
+        doc: the parsed JSON
+        source: file name used in error messages
+        allow_distortion: ignore non-zero distortion coefficients (with a warning)
+    """
 
     def fail(msg: str) -> CamerasFileError:
         return CamerasFileError(f"{source}: {msg}")
@@ -203,13 +220,15 @@ def transforms_from_json(doc: Any, source: str = "transforms.json") -> tuple[Cam
     held_out = set(doc.get("val_filenames") or []) | set(doc.get("test_filenames") or [])
     ks, exts, paths, roles = [], [], [], []
     size = None
+    any_distortion = False
     for i, frame in enumerate(frames):
         if not isinstance(frame, dict):
             raise fail(f"frame {i} must be an object")
         fp = frame.get("file_path")
         if not isinstance(fp, str) or not fp:
             raise fail(f"frame {i} 'file_path' must be a non-empty string, got {fp!r}")
-        (fx, fy, cx, cy), w, h = _frame_intrinsics(fail, doc, frame, i)
+        (fx, fy, cx, cy), w, h, distorted = _frame_intrinsics(fail, doc, frame, i, allow_distortion)
+        any_distortion |= distorted
         if size is None:
             size = (w, h)
         elif size != (w, h):
@@ -229,6 +248,8 @@ def transforms_from_json(doc: Any, source: str = "transforms.json") -> tuple[Cam
         ks.append(torch.tensor([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=torch.float64))
         paths.append(fp)
         roles.append("target" if fp in held_out else "source")
+    if any_distortion:
+        warnings.warn(f"{source}: lens distortion ignored; the cameras are treated as pinholes", stacklevel=3)
     names = _names(doc, paths)
     cameras = Cameras(
         extrinsics=torch.stack(exts).to(torch.float32),
@@ -254,7 +275,8 @@ def _names(doc: dict[str, Any], paths: list[str]) -> list[str]:
     return names
 
 
-def read_transforms_json(path: str | os.PathLike[str]) -> tuple[Cameras, list[str]]:
+def read_transforms_json(path: str | os.PathLike[str], *,
+                         allow_distortion: bool = False) -> tuple[Cameras, list[str]]:
     """Read a nerfstudio (or instant-ngp / Blender-style) ``transforms.json``.
 
     Accepts global or per-frame intrinsics, ``camera_angle_x``/``camera_angle_y`` instead of
@@ -263,6 +285,8 @@ def read_transforms_json(path: str | os.PathLike[str]) -> tuple[Cameras, list[st
 
     Args:
         path: the file
+        allow_distortion: ignore non-zero distortion coefficients (with a warning) instead of
+            refusing the file; only sensible for mild distortion
 
     Returns:
         ``(cameras, file_paths)``: float32 OpenCV cameras [S] and each frame's ``file_path`` as
@@ -273,4 +297,4 @@ def read_transforms_json(path: str | os.PathLike[str]) -> tuple[Cameras, list[st
             doc = json.load(f)
     except json.JSONDecodeError as e:
         raise CamerasFileError(f"{path}: not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from e
-    return transforms_from_json(doc, str(path))
+    return transforms_from_json(doc, str(path), allow_distortion=allow_distortion)

@@ -115,28 +115,48 @@ def ply_property_names(num_rest: int = 0) -> list[str]:
 
 
 def ply_dtype(num_rest: int = 0) -> np.dtype:
-    """The numpy structured dtype of one vertex (all little-endian float32)."""
+    """The numpy structured dtype of one vertex (all little-endian float32).
+
+    Args:
+        num_rest: number of ``f_rest_*`` properties (3·K)
+    """
     return np.dtype([(name, "<f4") for name in ply_property_names(num_rest)])
 
 
 def rgb_to_f_dc(rgb: np.ndarray) -> np.ndarray:
-    """Degree-0 SH coefficients of RGB colours, ``(rgb - 0.5) / C0``, as float32."""
+    """Degree-0 SH coefficients of RGB colours, ``(rgb - 0.5) / C0``, as float32.
+
+    Args:
+        rgb: linear RGB colours [..., 3]
+    """
     return ((np.asarray(rgb, dtype=np.float64) - 0.5) / C0).astype(np.float32)
 
 
 def f_dc_to_rgb(f_dc: np.ndarray) -> np.ndarray:
-    """RGB colours of degree-0 SH coefficients, ``C0 * f_dc + 0.5``, as float32."""
+    """RGB colours of degree-0 SH coefficients, ``C0 * f_dc + 0.5``, as float32.
+
+    Args:
+        f_dc: degree-0 SH coefficients [..., 3]
+    """
     return (np.asarray(f_dc, dtype=np.float64) * C0 + 0.5).astype(np.float32)
 
 
 def opacity_to_logit(opacity: np.ndarray) -> np.ndarray:
-    """Logits of opacities in [0, 1] (clamped to [OPACITY_MIN, OPACITY_MAX] first), as float32."""
+    """Logits of opacities in [0, 1] (clamped to [OPACITY_MIN, OPACITY_MAX] first), as float32.
+
+    Args:
+        opacity: activated opacities [...]
+    """
     p = np.clip(np.asarray(opacity, dtype=np.float64), OPACITY_MIN, OPACITY_MAX)
     return (np.log(p) - np.log1p(-p)).astype(np.float32)
 
 
 def logit_to_opacity(logit: np.ndarray) -> np.ndarray:
-    """Numerically stable sigmoid of logits, computed in float64, returned as float32."""
+    """Numerically stable sigmoid of logits, computed in float64, returned as float32.
+
+    Args:
+        logit: opacity logits [...]
+    """
     x = np.asarray(logit, dtype=np.float64)
     e = np.exp(-np.abs(x))
     return np.where(x >= 0, 1.0 / (1.0 + e), e / (1.0 + e)).astype(np.float32)

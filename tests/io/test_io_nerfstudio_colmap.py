@@ -210,3 +210,20 @@ def test_colmap_reader_accepts_simple_models_with_zero_distortion_and_sorts_ids(
 def test_colmap_writer_refuses_names_with_spaces(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="spaces"):
         write_colmap_text(tmp_path / "x", random_cameras(1), image_names=["my image.png"])
+
+
+def test_distortion_can_be_ignored_explicitly(tmp_path: Path) -> None:
+    p = tmp_path / "transforms.json"
+    p.write_text(json.dumps(_ns_doc(fl_x=100.0, k1=0.05, p1=0.001, w=200.0)))  # float w as some tools write
+    with pytest.raises(CamerasFileError, match="allow_distortion"):
+        read_transforms_json(p)
+    with pytest.warns(UserWarning, match="distortion ignored"):
+        cams, _ = read_transforms_json(p, allow_distortion=True)
+    assert cams.width == 200 and cams.intrinsics[0, 0, 0] == 100.0
+    out = write_colmap_text(tmp_path / "m", random_cameras(1, seed=17))
+    (out / "cameras.txt").write_text("1 OPENCV 518 294 400 401 259 147 0.1 0 0 0\n")
+    with pytest.raises(CamerasFileError, match="allow_distortion"):
+        read_colmap_text(out)
+    with pytest.warns(UserWarning, match="distortion of camera 1 ignored"):
+        cams, _ = read_colmap_text(out, allow_distortion=True)
+    assert cams.intrinsics[0].tolist() == [[400.0, 0.0, 259.0], [0.0, 401.0, 147.0], [0.0, 0.0, 1.0]]

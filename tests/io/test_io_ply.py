@@ -50,8 +50,7 @@ def test_layout_seen_by_plyfile(tmp_path: Path, degree: int) -> None:
     k = (degree + 1) ** 2 - 1
     expected = INRIA_DC[:9] + [f"f_rest_{i}" for i in range(3 * k)] + INRIA_DC[9:]
     assert [p.name for p in v.properties] == expected == ply_property_names(3 * k)
-    assert all(p.val_dtype in ("f4", "<f4", "float32") or np.dtype(p.val_dtype) == np.float32
-               for p in v.properties)
+    assert all(np.dtype(p.val_dtype) == np.float32 for p in v.properties)
     d = v.data
     assert len(d) == 257
     # Independent float64 conversions (torch), compared with what is on disk.
