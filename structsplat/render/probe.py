@@ -1,12 +1,18 @@
 """Capability probes for the render backends: what can run on this machine, and why not.
 
-Probes never import a heavy backend eagerly at package import time; they are called by
-``rasterize(backend="auto")`` and by ``structsplat info``.
+Probes never import a heavy backend (gsplat, numba) eagerly: they look for the packages' metadata only, and
+cache the answer, so ``rasterize(backend="auto")`` can ask on every call. ``structsplat info`` shows them.
+
+- ``gsplat``: needs CUDA and the gsplat package.
+- ``cpu``: numba kernels (compiled on first use and cached on disk next to the module); needs numba.
+- ``torch``: always usable, on any device.
 """
 
 from __future__ import annotations
 
+import functools
 import importlib.util
+import os
 from dataclasses import dataclass
 
 import torch
@@ -38,7 +44,9 @@ def _module_version(name: str) -> str | None:
         return "unknown version"
 
 
+@functools.lru_cache(maxsize=1)
 def probe_gsplat() -> BackendStatus:
+    """Whether gsplat's CUDA rasterizer can run here."""
     if not torch.cuda.is_available():
         return BackendStatus("gsplat", False, "needs CUDA (none available)")
     ver = _module_version("gsplat")
@@ -47,14 +55,19 @@ def probe_gsplat() -> BackendStatus:
     return BackendStatus("gsplat", True, f"gsplat {ver}")
 
 
+@functools.lru_cache(maxsize=1)
 def probe_cpu() -> BackendStatus:
+    """Whether the numba CPU kernels can run here, and with how many threads."""
     ver = _module_version("numba")
     if ver is None:
-        return BackendStatus("cpu", False, "numba is not installed")
-    return BackendStatus("cpu", True, f"numba {ver}, {torch.get_num_threads()} threads")
+        return BackendStatus("cpu", False, "numba is not installed (pip install numba)")
+    limit = os.environ.get("NUMBA_NUM_THREADS")
+    threads = min(torch.get_num_threads(), int(limit)) if limit and limit.isdigit() else torch.get_num_threads()
+    return BackendStatus("cpu", True, f"numba {ver} kernels, {threads} threads, compiled once and cached")
 
 
 def probe_torch() -> BackendStatus:
+    """The reference backend is always usable."""
     return BackendStatus("torch", True, f"torch {torch.__version__} (reference, any device)")
 
 
