@@ -1,0 +1,395 @@
+"""``reconstruct``: the one path from photos or a video to Gaussians, cameras and depths.
+
+The CLI (``structsplat reconstruct`` and ``batch``) and the Python API (``structsplat.reconstruct``)
+both call :func:`reconstruct` and :meth:`Reconstruction.save`. Steps: gather candidate frames,
+sample views, decode, resize to the model size (portrait sets transposed), one forward pass,
+post-process (prune, transpose back), then write every output into a temporary folder that is
+renamed into place at the end, so a killed run leaves no half-written output folder.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import structsplat
+from structsplat.errors import StructsplatError
+from structsplat.flythrough import FlythroughOptions, write_flythrough
+from structsplat.io.atomic import write_json_atomic
+from structsplat.io.cameras import ViewMeta, write_cameras_json
+from structsplat.io.colmap import write_colmap_text
+from structsplat.io.depth import robust_near_far, write_depth_maps
+from structsplat.io.frames import Frame, gather_frames, load_frames
+from structsplat.io.nerfstudio import write_transforms_json
+from structsplat.io.ply import write_ply
+from structsplat.io.preprocess import preprocess_images
+from structsplat.io.sampling import sample_views
+from structsplat.models.presets import DEFAULT_PRESET, LoadedModel, create_model
+from structsplat.postprocess import PruneOptions, prune_mask, transpose_scene
+from structsplat.progress import Reporter
+from structsplat.types import Cameras, Gaussians
+from structsplat.weights.sources import cache_blob_sha256, sha256_file
+
+
+class OutputExistsError(StructsplatError, FileExistsError):
+    """The output folder exists and ``force`` was not given."""
+
+
+class OutOfMemory(StructsplatError, MemoryError):
+    """The forward pass ran out of memory; the message names what would fit."""
+
+
+@dataclass
+class Reconstruction:
+    """The result of one reconstruction (all tensors on the CPU).
+
+    Args:
+        gaussians: world Gaussians after pruning [N]
+        cameras: one camera per view, in the output orientation [S]
+        depths: depth of the first Gaussian layer per pixel [S, H, W]
+        views: the exact model inputs, in the output orientation [S, 3, H, W]
+        frames: the sampled frames, with why each was chosen [S]
+        model: preset or checkpoint name
+        weights: role -> weight file used
+        transposed: the views were portrait and were transposed for the model and back
+        settings: the options used (JSON-ready)
+        timings: seconds per step
+    """
+
+    gaussians: Gaussians
+    cameras: Cameras
+    depths: torch.Tensor
+    views: torch.Tensor
+    frames: list[Frame]
+    model: str
+    weights: dict[str, str] = field(default_factory=dict)
+    transposed: bool = False
+    settings: dict = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def save(self, out: str | os.PathLike, *, force: bool = False, colmap: bool = True, depth: bool = True,
+             flythrough: FlythroughOptions | None = FlythroughOptions(), rerun: str | None = None,
+             reporter: Reporter | None = None) -> dict[str, str]:
+        """Write the outputs of DESIGN.md section 6 into ``out``, atomically as a folder.
+
+        Args:
+            out: output folder (must not exist unless ``force``)
+            force: replace an existing folder
+            colmap: write ``colmap/``
+            depth: write ``depth/``
+            flythrough: fly-through settings, or None for no video
+            rerun: None, "save" (writes ``scene.rrd``), "spawn" or "connect[=ADDR]"
+            reporter: progress reporter
+
+        Returns:
+            output kind -> path (inside the final folder)
+        """
+        return save_reconstruction(self, Path(out), force=force, colmap=colmap, depth=depth,
+                                   flythrough=flythrough, rerun=rerun, reporter=reporter or Reporter())
+
+
+def resolve_device(device: str) -> torch.device:
+    """"auto" is CUDA when available, else the CPU."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise StructsplatError(f"--device {device}: CUDA is not available on this machine; use --device cpu")
+    return torch.device(device)
+
+
+def resolve_dtype(dtype: str, device: torch.device) -> torch.dtype:
+    """"auto" is bf16 on CUDA (as the official demo) and float32 on the CPU."""
+    table = {"fp32": torch.float32, "float32": torch.float32, "bf16": torch.bfloat16, "bfloat16": torch.bfloat16}
+    if dtype == "auto":
+        return torch.bfloat16 if device.type == "cuda" else torch.float32
+    if dtype not in table:
+        raise StructsplatError(f"--dtype {dtype}: choose auto, fp32 or bf16")
+    return table[dtype]
+
+
+def _as_loaded(model: str | os.PathLike | LoadedModel | None, weights, progress: bool) -> LoadedModel:
+    if isinstance(model, LoadedModel):
+        return model
+    return create_model(model if model is not None else DEFAULT_PRESET, weights=weights, progress=progress)
+
+
+def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "uniform",
+                start: int | float | str | None = None, end: int | float | str | None = None, every: int = 1,
+                model: str | os.PathLike | LoadedModel | None = None, weights=None, device: str = "auto",
+                dtype: str = "auto", prune: PruneOptions | None = None, skip_bad: bool = False,
+                reporter: Reporter | None = None) -> Reconstruction:
+    """Reconstruct a Gaussian scene from uncalibrated images or a video.
+
+    Args:
+        inputs: a folder of images, a glob, a text file of paths, an image list, or a video
+        views: number of views fed to the model (the paper uses 2)
+        strategy: view sampling: "uniform", "sharp" or "spread"
+        start: first frame or time considered ("2.5s" or 2.5 seconds, or an int frame number)
+        end: last frame or time considered
+        every: consider only every K-th frame
+        model: preset name, checkpoint folder/file, hf:// id, or an already loaded model (reuse it
+            in loops to load the weights once)
+        weights: weights for a preset (see ``create_model``)
+        device: "auto", "cpu" or "cuda[:N]"
+        dtype: "auto", "fp32" or "bf16"
+        prune: what to drop from the predicted Gaussians
+        skip_bad: skip unreadable images instead of failing
+        reporter: progress reporter
+
+    Returns:
+        The reconstruction; call ``.save(dir)`` to write the files.
+    """
+    reporter = reporter or Reporter()
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    candidates = gather_frames(inputs, min_frames=views, skip_bad=skip_bad)
+    chosen = sample_views(candidates, views, strategy, start=start, end=end, every=every)
+    task = reporter.task("decoding views", total=len(chosen))
+    images = load_frames(chosen)
+    reporter.done(task)
+    timings["decode"] = time.perf_counter() - t0
+
+    t1 = time.perf_counter()
+    task = reporter.task("loading model", total=1)
+    loaded = _as_loaded(model, weights, progress=True)
+    reporter.done(task)
+    timings["load_model"] = time.perf_counter() - t1
+    net = loaded.model
+    pre = preprocess_images(images, net.image_size)
+    dev = resolve_device(device)
+    dt = resolve_dtype(dtype, dev)
+
+    t2 = time.perf_counter()
+    task = reporter.task(f"inference ({len(chosen)} views, {dev.type}, {str(dt).removeprefix('torch.')})", total=1)
+    pred = run_model(net, pre.images, dev, dt, views)
+    reporter.done(task)
+    timings["inference"] = time.perf_counter() - t2
+
+    s = len(chosen)
+    h, w = pre.size
+    g_per_pixel = net.config.head.gaussians_per_pixel
+    gaussians = pred.gaussians(0).to(torch.float32)
+    own_depth = _own_view_depths(pred, s, g_per_pixel, h, w)
+    names = [f.name for f in chosen]
+    cameras = Cameras(pred.extrinsics[0].float(), pred.intrinsics[0].float(), w, h, names, ["source"] * s)
+    prune = prune or PruneOptions()
+    if not prune.is_noop():
+        keep = prune_mask(gaussians.opacities, own_depth, (s, g_per_pixel, h, w), prune)
+        gaussians = gaussians.subset(keep)
+    depths = pred.depth[0].float()
+    views_t = pre.images
+    if pre.transposed:
+        gaussians, cameras = transpose_scene(gaussians, cameras)
+        depths = depths.transpose(1, 2).contiguous()
+        views_t = views_t.transpose(2, 3).contiguous()
+    settings = {"views": views, "strategy": strategy, "start": start, "end": end, "every": every,
+                "device": str(dev), "dtype": str(dt).removeprefix("torch."), "prune": prune.__dict__,
+                "preprocess": pre.as_dict(), "gaussians_predicted": int(pred.means.shape[1])}
+    return Reconstruction(gaussians=gaussians, cameras=cameras, depths=depths, views=views_t, frames=chosen,
+                          model=loaded.name, weights=dict(loaded.weights), transposed=pre.transposed,
+                          settings=settings, timings=timings)
+
+
+def _own_view_depths(pred, s: int, g: int, h: int, w: int) -> torch.Tensor:
+    """Depth of every Gaussian in its own view, in the flat official order [N]."""
+    ext = pred.extrinsics[0].float()
+    means = pred.means[0].float().view(s, g * h * w, 3)
+    z = torch.einsum("sj,snj->sn", ext[:, 2, :3], means) + ext[:, 2, 3:4]
+    return z.reshape(-1)
+
+
+def run_model(net, images: torch.Tensor, device: torch.device, dtype: torch.dtype, views: int):
+    """One forward pass with the chosen device and precision, turning OOM into a clear error.
+
+    Args:
+        net: the StructSplat network
+        images: model inputs [S, 3, H, W]
+        device: where to run
+        dtype: float32, or bfloat16 (autocast; the camera head stays in float32 as officially)
+        views: number of views (for the message)
+    """
+    net.to(device)
+    try:
+        with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16,
+                                                    enabled=dtype == torch.bfloat16):
+            pred = net(images[None].to(device))
+        return _to_cpu(pred)
+    except torch.OutOfMemoryError:
+        raise OutOfMemory(f"out of memory running {views} views on {device}: try --views {max(2, views // 2)}, "
+                          "--dtype bf16, or --device cpu") from None
+    except RuntimeError as exc:
+        if "out of memory" in str(exc).lower() or "can't allocate memory" in str(exc).lower():
+            raise OutOfMemory(f"out of memory running {views} views on {device}: try --views "
+                              f"{max(2, views // 2)} or --dtype bf16") from None
+        raise
+
+
+def _to_cpu(pred):
+    for name in ("means", "quats", "scales", "opacities", "colors", "extrinsics", "intrinsics", "pose_enc",
+                 "depth", "depth_opacity"):
+        setattr(pred, name, getattr(pred, name).detach().float().cpu())
+    return pred
+
+
+# ------------------------------------------------------------------------------------------- writing
+def _image_u8(view: torch.Tensor) -> np.ndarray:
+    return (view.permute(1, 2, 0).clamp(0, 1) * 255 + 0.5).to(torch.uint8).numpy()
+
+
+def _weights_record(weights: dict[str, str]) -> dict[str, dict]:
+    out = {}
+    for role, path in weights.items():
+        p = Path(path)
+        sha = cache_blob_sha256(p) or (sha256_file(p) if p.is_file() else None)
+        out[role] = {"path": str(p), "sha256": sha, "bytes": p.stat().st_size if p.is_file() else None}
+    return out
+
+
+def _versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"structsplat": structsplat.__version__, "python": platform.python_version()}
+    for dist in ("torch", "numpy", "transformers", "gsplat", "numba", "av", "opencv-python-headless"):
+        try:
+            out[dist] = version(dist)
+        except PackageNotFoundError:
+            pass
+    return out
+
+
+def prepare_output(out: Path, force: bool) -> Path:
+    """Check the output folder can be written; return the temporary sibling folder to fill."""
+    if out.exists() and not force:
+        raise OutputExistsError(f"{out}: output folder exists; pass --force to replace it or choose another --out")
+    if out.exists() and not out.is_dir():
+        raise OutputExistsError(f"{out}: exists and is not a folder")
+    parent = out.parent if str(out.parent) else Path(".")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise StructsplatError(f"{out}: cannot create the output folder ({exc.strerror})") from None
+    if not os.access(parent, os.W_OK):
+        raise StructsplatError(f"{out}: cannot write into {parent} (permission denied)")
+    tmp = parent / f".{out.name}.partial-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    return tmp
+
+
+def _publish(tmp: Path, out: Path) -> None:
+    """Move the finished temporary folder into place (replacing ``out`` when forced)."""
+    old = None
+    if out.exists():
+        old = out.parent / f".{out.name}.old-{os.getpid()}"
+        os.replace(out, old)
+    os.replace(tmp, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def save_reconstruction(rec: Reconstruction, out: Path, *, force: bool, colmap: bool, depth: bool,
+                        flythrough: FlythroughOptions | None, rerun: str | None, reporter: Reporter) -> dict[str, str]:
+    """See :meth:`Reconstruction.save`."""
+    t0 = time.perf_counter()
+    tmp = prepare_output(out, force)
+    written: dict[str, str] = {}
+    try:
+        task = reporter.task("writing outputs", total=6)
+        names = rec.cameras.names
+        views_dir = tmp / "views"
+        views_dir.mkdir()
+        import cv2
+
+        for name, view in zip(names, rec.views, strict=True):
+            if not cv2.imwrite(str(views_dir / f"{name}.png"), cv2.cvtColor(_image_u8(view), cv2.COLOR_RGB2BGR)):
+                raise StructsplatError(f"{views_dir / name}.png: could not be written")
+        written["views"] = "views/"
+        reporter.advance(task)
+        write_ply(tmp / "gaussians.ply", rec.gaussians)
+        written["gaussians"] = "gaussians.ply"
+        reporter.advance(task)
+        scales: dict[str, float] = {}
+        if depth:
+            scales = write_depth_maps(tmp / "depth", names, rec.depths.numpy(), preview=True)
+            written["depth"] = "depth/"
+        reporter.advance(task)
+        metas = [ViewMeta(name=f.name, source_file=str(f.source), frame_index=f.index if f.video else None,
+                          depth_png_scale=scales.get(f.name)) for f in rec.frames]
+        write_cameras_json(tmp / "cameras.json", rec.cameras, metas, model_id=rec.model,
+                           weights_id=";".join(f"{k}={v}" for k, v in rec.weights.items()) or None)
+        write_transforms_json(tmp / "transforms.json", rec.cameras, [f"views/{n}.png" for n in names],
+                              ply_file_path="gaussians.ply")
+        written["cameras"] = "cameras.json"
+        written["transforms"] = "transforms.json"
+        reporter.advance(task)
+        if colmap:
+            write_colmap_text(tmp / "colmap", rec.cameras, rec.gaussians, image_names=[f"{n}.png" for n in names])
+            written["colmap"] = "colmap/"
+        reporter.advance(task)
+        reporter.done(task)
+        rec.timings["write"] = time.perf_counter() - t0
+        fly_frames = fly_cams = None
+        if flythrough is not None:
+            t1 = time.perf_counter()
+            near_far = robust_near_far(rec.depths.reshape(-1, rec.depths.shape[-1]).numpy())
+            _, fly_cams = write_flythrough(tmp / "flythrough.mp4", rec.gaussians, rec.cameras, flythrough,
+                                           reporter=reporter, depth_range=near_far)
+            written["flythrough"] = "flythrough.mp4"
+            rec.timings["flythrough"] = time.perf_counter() - t1
+            del fly_frames
+        if rerun:
+            t2 = time.perf_counter()
+            written.update(_log_rerun(rec, tmp, rerun, fly_cams, flythrough))
+            rec.timings["rerun"] = time.perf_counter() - t2
+        report = {
+            "format": "structsplat-report", "version": 1,
+            "inputs": sorted({str(f.source) for f in rec.frames}),
+            "frames": [{"name": f.name, "source": str(f.source), "index": f.index, "timestamp": f.timestamp,
+                        "reason": f.reason, "score": f.score} for f in rec.frames],
+            "settings": rec.settings, "model": rec.model, "weights": _weights_record(rec.weights),
+            "counts": {"views": len(rec.frames), "gaussians": len(rec.gaussians)},
+            "outputs": written, "transposed": rec.transposed,
+            "units": "model units (scale-free); world frame = first view's camera; OpenCV axes",
+            "versions": _versions(), "timings": rec.timings,
+        }
+        write_json_atomic(tmp / "report.json", report)
+        _publish(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return {k: str(out / v) for k, v in written.items()}
+
+
+def _log_rerun(rec: Reconstruction, tmp: Path, mode: str, fly_cams: Cameras | None,
+               flythrough: FlythroughOptions | None) -> dict[str, str]:
+    from structsplat.io.rerun import log_reconstruction
+
+    target = f"save:{tmp / 'scene.rrd'}" if mode == "save" else mode
+    fly_frames = None
+    if fly_cams is not None and flythrough is not None:
+        from structsplat.flythrough import render_frames
+
+        fly_frames = [rgb for rgb, _, _ in render_frames(rec.gaussians, fly_cams, backend=flythrough.backend)]
+    views = np.stack([_image_u8(v) for v in rec.views])
+    log_reconstruction(target, images=views, cameras=rec.cameras, depths=rec.depths.numpy(),
+                       gaussians=rec.gaussians, flythrough_frames=fly_frames, flythrough_cameras=fly_cams)
+    return {"rerun": "scene.rrd"} if mode == "save" else {}
+
+
+def summary(rec: Reconstruction, paths: dict[str, str]) -> dict:
+    """The machine-readable summary ``--json`` prints."""
+    return {"model": rec.model, "views": [f.name for f in rec.frames], "gaussians": len(rec.gaussians),
+            "transposed": rec.transposed, "outputs": paths, "timings": rec.timings}
+
+
+def dumps(obj: dict) -> str:
+    return json.dumps(obj, indent=2, default=str)
