@@ -5,13 +5,18 @@ seconds) and keeps every K-th, then applies a strategy:
 
 - ``uniform``: evenly spaced over the range, exact indices ``round(linspace(0, M-1, n))``;
 - ``sharp``: the range is cut into n equal windows, and in each the frame with the largest
-  variance of the Laplacian on a downscaled grey image is chosen (blur-free views);
+  variance of the Laplacian on a downscaled grey image is chosen (blur-free views). A window
+  longer than its share of ``max_candidates`` is scored on a run of consecutive frames at its
+  centre: neighbouring frames see the same place and differ in blur, and a short run decodes a
+  few GOPs instead of the whole video;
 - ``spread``: greedy farthest-point selection on small colour thumbnails, starting from the first
-  frame, so every new view is the one most different from all views chosen so far.
+  candidate, so every new view is the one most different from all views chosen so far. On a video
+  with at least max(4n, 8) keyframes in the range, the candidates are those keyframes (each
+  decodes alone, so scoring costs a fraction of a full decode); otherwise candidates are spread
+  evenly (at most ``max_candidates``).
 
 Every returned frame carries a ``reason`` and, where one exists, a ``score`` for report.json.
-The scoring strategies look at no more than ``max_candidates`` frames (spread evenly), so their
-cost is bounded on long videos; thumbnails are scaled inside the video decoder.
+Thumbnails are scaled inside the video decoder.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ import cv2
 import numpy as np
 
 from structsplat.io.frames import Frame, FramesError, load_image, with_reason
-from structsplat.io.video import VideoError, iter_frames, probe_video
+from structsplat.io.video import VideoError, iter_frames, keyframe_indices, probe_video
 
 __all__ = ["STRATEGIES", "sample_views", "sharpness"]
 
@@ -130,10 +135,18 @@ def _evenly(m: int, k: int) -> np.ndarray:
     return np.unique(np.rint(np.linspace(0, m - 1, k)).astype(np.int64))
 
 
+def _centred_run(m: int, k: int) -> np.ndarray:
+    """The k consecutive positions at the centre of 0..m-1 (all of them when k >= m)."""
+    if k >= m:
+        return np.arange(m)
+    start = (m - k) // 2
+    return np.arange(start, start + k)
+
+
 def _sample_sharp(pool: list[Frame], n: int, max_candidates: int) -> list[Frame]:
     windows = np.array_split(np.arange(len(pool)), n)
     per_window = max(1, max_candidates // n)
-    picks = [w[_evenly(len(w), per_window)] for w in windows]
+    picks = [w[_centred_run(len(w), per_window)] for w in windows]
     flat = [int(i) for p in picks for i in p]
     scores = dict(zip(flat, (sharpness(g) for g in _small_images([pool[i] for i in flat], "sharp")), strict=True))
     chosen = []
@@ -145,18 +158,33 @@ def _sample_sharp(pool: list[Frame], n: int, max_candidates: int) -> list[Frame]
     return chosen
 
 
+def _spread_candidates(pool: list[Frame], n: int, max_candidates: int) -> tuple[np.ndarray, str]:
+    """Positions in ``pool`` to compare: a single video's keyframes when there are enough of them
+    (each decodes on its own, so no GOP is decoded in full), else positions spread evenly."""
+    sources = {f.source for f in pool}
+    if len(sources) == 1 and pool[0].video:
+        try:
+            keys = set(keyframe_indices(pool[0].source).tolist())
+        except VideoError as exc:
+            raise FramesError(str(exc)) from exc
+        on_key = np.array([i for i, f in enumerate(pool) if f.index in keys], dtype=np.int64)
+        if len(on_key) >= max(4 * n, 8):
+            return on_key[_evenly(len(on_key), max_candidates)], "keyframe, "
+    return _evenly(len(pool), max_candidates), ""
+
+
 def _sample_spread(pool: list[Frame], n: int, max_candidates: int) -> list[Frame]:
-    sub = _evenly(len(pool), max_candidates)
+    sub, note = _spread_candidates(pool, n, max_candidates)
     thumbs = np.stack(_small_images([pool[int(i)] for i in sub], "thumb")).reshape(len(sub), -1)
     chosen = [0]
     nearest = np.abs(thumbs - thumbs[0]).mean(axis=1)  # distance of each candidate to the chosen set
-    out = [with_reason(pool[int(sub[0])], "first frame of the range (spread seed)", 0.0)]
+    out = [with_reason(pool[int(sub[0])], f"{note}first candidate of the range (spread seed)", 0.0)]
     while len(chosen) < n:
         nearest[chosen] = -1.0
         k = int(np.argmax(nearest))
         d = float(nearest[k])
-        out.append(with_reason(pool[int(sub[k])], f"most different from the views already chosen "
-                               f"(mean thumbnail difference {d:.4f})", d))
+        out.append(with_reason(pool[int(sub[k])], f"{note}most different from the views already chosen "
+                               f"(mean thumbnail difference {d:.4f}, {len(sub)} candidates)", d))
         chosen.append(k)
         nearest = np.minimum(nearest, np.abs(thumbs - thumbs[k]).mean(axis=1))
     return out

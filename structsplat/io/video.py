@@ -35,6 +35,7 @@ __all__ = [
     "colorize_depth",
     "frame_timestamps",
     "iter_frames",
+    "keyframe_indices",
     "probe_video",
     "read_frames",
     "write_video",
@@ -150,6 +151,18 @@ def frame_timestamps(path: str | os.PathLike) -> np.ndarray:
     """
     table = _frame_table(Path(path))
     return (table.pts - table.start_pts).astype(np.float64) * float(table.time_base)
+
+
+def keyframe_indices(path: str | os.PathLike) -> np.ndarray:
+    """Frame numbers of the keyframes (where decoding can start), from the demuxed packets.
+
+    Args:
+        path: video file
+
+    Returns:
+        int64 frame numbers, increasing [K].
+    """
+    return _frame_table(Path(path)).keyframes.copy()
 
 
 def _configure_threads(stream: av.video.stream.VideoStream, threads: int | None) -> None:

@@ -19,7 +19,7 @@ from structsplat.io.frames import (
     load_image,
     sample_views,
 )
-from structsplat.io.video import write_video
+from structsplat.io.video import keyframe_indices, write_video
 
 REPO = Path(__file__).resolve().parents[2]
 APPLE = REPO / "examples" / "apple_video" / "apple.mp4"
@@ -334,3 +334,25 @@ def test_jpeg_end_marker_is_found_past_appended_data(tmp_path):
     cut.write_bytes(with_thumb[: len(with_thumb) - 200])
     with pytest.raises(FramesError, match="cut_thumb.jpg.*truncated"):
         gather_frames(cut)
+
+
+def test_sharp_scores_a_centred_run_when_the_budget_is_small(tmp_path):
+    base = _textured(11)
+    images = [base if i in (2, 10) else cv2.GaussianBlur(base, (0, 0), 3.0) for i in range(40)]
+    frames = _image_frames(tmp_path, images)
+    chosen = sample_views(frames, 2, "sharp", max_candidates=4)  # 2 consecutive frames per window
+    assert chosen[0].index == 10 and chosen[1].index in (29, 30)
+    assert "of 2 candidates in window 0-19" in chosen[0].reason
+
+
+def test_spread_uses_keyframes_when_there_are_enough(tmp_path):
+    rgb = [cv2.cvtColor(_textured(200 + i // 6, 32, 32), cv2.COLOR_BGR2RGB) for i in range(60)]
+    path = write_video(tmp_path / "gop5.mp4", rgb, fps=10, gop=5)
+    keys = set(keyframe_indices(path).tolist())
+    assert 10 <= len(keys) <= 20
+    chosen = sample_views(gather_frames(path), 2, "spread")
+    assert all(f.index in keys and f.reason.startswith("keyframe") for f in chosen)
+    assert f"{len(keys)} candidates" in chosen[1].reason
+    few = gather_frames(write_video(tmp_path / "gop50.mp4", rgb, fps=10, gop=50))
+    chosen = sample_views(few, 2, "spread")
+    assert not chosen[1].reason.startswith("keyframe") and "60 candidates" in chosen[1].reason
