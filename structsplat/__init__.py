@@ -14,6 +14,10 @@ __version__ = "0.1.0"
 _LAZY = {
     "Cameras": "structsplat.types",
     "Gaussians": "structsplat.types",
+    "reconstruct": "structsplat.pipeline",
+    "Reconstruction": "structsplat.pipeline",
+    "create_model": "structsplat.models.presets",
+    "list_presets": "structsplat.models.presets",
 }
 
 __all__ = ["__version__", *_LAZY]

@@ -1,0 +1,46 @@
+"""The Python API gives the same files and numbers as the CLI."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+from typer.testing import CliRunner
+
+import structsplat
+from structsplat.io.ply import read_ply
+from structsplat_cli.main import app
+
+
+def test_reconstruct_api_matches_cli(tmp_path, fox, small_checkpoint):
+    model = structsplat.create_model(small_checkpoint)
+    rec = structsplat.reconstruct(fox, views=2, model=model)
+    assert isinstance(rec, structsplat.Reconstruction)
+    assert len(rec.gaussians) == 2 * 7 * 56 * 98
+    assert rec.cameras.names == [f.name for f in rec.frames]
+    assert rec.depths.shape == (2, 98, 56) and rec.views.shape == (2, 3, 98, 56)
+    paths = rec.save(tmp_path / "api", flythrough=None)
+    assert Path(paths["gaussians"]).is_file() and "flythrough" not in paths
+    result = CliRunner().invoke(app, ["reconstruct", str(fox), "--out", str(tmp_path / "cli"), "--model",
+                                      str(small_checkpoint), "--no-flythrough", "--quiet"])
+    assert result.exit_code == 0, result.output
+    a, b = read_ply(tmp_path / "api" / "gaussians.ply"), read_ply(tmp_path / "cli" / "gaussians.ply")
+    assert torch.equal(a.means, b.means) and torch.equal(a.colors, b.colors)
+    ja = json.loads((tmp_path / "api" / "cameras.json").read_text())
+    jb = json.loads((tmp_path / "cli" / "cameras.json").read_text())
+    assert ja == jb
+
+
+def test_batch_example_script_runs(tmp_path, fox, small_checkpoint):
+    root = tmp_path / "scenes"
+    (root / "fox").mkdir(parents=True)
+    for p in sorted(fox.iterdir())[:3]:
+        (root / "fox" / p.name).write_bytes(p.read_bytes())
+    script = Path(__file__).parents[2] / "examples" / "batch_api.py"
+    cmd = [sys.executable, str(script), str(root), str(tmp_path / "outs"), "--model", str(small_checkpoint)]
+    first = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0, first.stderr
+    assert (tmp_path / "outs" / "fox" / "flythrough.mp4").is_file()
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert "done already, skipped" in again.stdout

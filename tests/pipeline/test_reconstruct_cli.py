@@ -1,0 +1,95 @@
+"""End to end through the CLI: every input kind, every output file, the JSON summary."""
+
+import json
+
+import av
+import numpy as np
+import torch
+from plyfile import PlyData
+from typer.testing import CliRunner
+
+from structsplat.io.cameras import read_cameras_json
+from structsplat.io.colmap import read_colmap_text
+from structsplat.io.depth import read_depth_npy, read_depth_png16
+from structsplat.io.nerfstudio import read_transforms_json
+from structsplat.io.ply import read_ply
+from structsplat_cli.main import app
+
+runner = CliRunner()
+
+
+def _run(*args):
+    return runner.invoke(app, ["reconstruct", *map(str, args)])
+
+
+def test_folder_to_every_output(tmp_path, fox, small_checkpoint):
+    out = tmp_path / "fox"
+    result = _run(fox, "--out", out, "--model", small_checkpoint, "--frames", 6, "--json", "--depth-video")
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    assert summary["gaussians"] == 2 * 7 * 56 * 98
+    assert summary["transposed"] is True  # the fox photos are portrait
+    for name in ("gaussians.ply", "cameras.json", "transforms.json", "report.json", "flythrough.mp4",
+                 "colmap/cameras.txt", "colmap/images.txt", "colmap/points3D.txt"):
+        assert (out / name).is_file(), name
+    views = summary["views"]
+    for v in views:
+        for suffix in (".npy", ".png", "_preview.png"):
+            assert (out / "depth" / f"{v}{suffix}").is_file()
+        assert (out / "views" / f"{v}.png").is_file()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary folder left
+
+    cams, meta = read_cameras_json(out / "cameras.json")
+    assert (cams.width, cams.height) == (56, 98)  # back in portrait orientation
+    assert cams.names == views
+    ply = PlyData.read(str(out / "gaussians.ply"))
+    assert ply["vertex"].count == summary["gaussians"]
+    g = read_ply(out / "gaussians.ply")
+    assert torch.isfinite(g.means).all()
+    tcams, paths = read_transforms_json(out / "transforms.json")
+    assert torch.allclose(tcams.extrinsics, cams.extrinsics, atol=1e-5)
+    assert paths == [f"views/{v}.png" for v in views]
+    ccams, names = read_colmap_text(out / "colmap")
+    assert torch.allclose(ccams.extrinsics, cams.extrinsics, atol=1e-5)
+    depth = read_depth_npy(out / "depth" / f"{views[0]}.npy")
+    assert depth.shape == (98, 56)
+    scale = next(v.depth_png_scale for v in meta.views if v.name == views[0])
+    png = read_depth_png16(out / "depth" / f"{views[0]}.png", scale)
+    assert np.allclose(png, depth, rtol=1e-3, atol=2 * scale)
+    with av.open(str(out / "flythrough.mp4")) as container:
+        stream = container.streams.video[0]
+        frames = list(container.decode(stream))
+    assert len(frames) == 6
+    assert stream.codec_context.name == "h264"
+    assert (frames[0].width, frames[0].height) == (2 * 56, 98)  # RGB beside depth
+    report = json.loads((out / "report.json").read_text())
+    assert [f["name"] for f in report["frames"]] == views
+    assert all(f["reason"] for f in report["frames"])
+    assert report["weights"]["model"]["sha256"] and report["versions"]["torch"]
+    assert set(report["timings"]) >= {"decode", "inference", "write", "flythrough"}
+
+
+def test_video_input_with_sharp_sampling_and_pruning(tmp_path, apple_video, small_checkpoint):
+    out = tmp_path / "apple"
+    result = _run(apple_video, "--out", out, "--model", small_checkpoint, "--views", 3, "--strategy", "sharp",
+                  "--no-flythrough", "--no-colmap", "--max-gaussians", 5000, "--border", 2, "--quiet")
+    assert result.exit_code == 0, result.output
+    assert not (out / "flythrough.mp4").exists() and not (out / "colmap").exists()
+    report = json.loads((out / "report.json").read_text())
+    assert len(report["frames"]) == 3
+    assert all("sharp" in f["reason"] for f in report["frames"])
+    assert report["counts"]["gaussians"] == 5000
+    assert report["transposed"] is False
+
+
+def test_existing_output_needs_force(tmp_path, fox, small_checkpoint):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "precious.txt").write_text("user data")
+    result = _run(fox, "--out", out, "--model", small_checkpoint, "--no-flythrough")
+    assert result.exit_code == 2
+    assert "output folder exists; pass --force" in result.stderr
+    assert (out / "precious.txt").read_text() == "user data"
+    result = _run(fox, "--out", out, "--model", small_checkpoint, "--no-flythrough", "--force", "--quiet")
+    assert result.exit_code == 0, result.output
+    assert not (out / "precious.txt").exists() and (out / "gaussians.ply").is_file()
