@@ -11,7 +11,7 @@ seconds) and keeps every K-th, then applies a strategy:
   few GOPs instead of the whole video;
 - ``spread``: greedy farthest-point selection on small colour thumbnails, starting from the first
   candidate, so every new view is the one most different from all views chosen so far. On a video
-  with at least max(4n, 8) keyframes in the range, the candidates are those keyframes (each
+  with at least max(3n, 8) keyframes in the range, the candidates are those keyframes (each
   decodes alone, so scoring costs a fraction of a full decode); otherwise candidates are spread
   evenly (at most ``max_candidates``).
 
@@ -168,7 +168,7 @@ def _spread_candidates(pool: list[Frame], n: int, max_candidates: int) -> tuple[
         except VideoError as exc:
             raise FramesError(str(exc)) from exc
         on_key = np.array([i for i, f in enumerate(pool) if f.index in keys], dtype=np.int64)
-        if len(on_key) >= max(4 * n, 8):
+        if len(on_key) >= max(3 * n, 8):
             return on_key[_evenly(len(on_key), max_candidates)], "keyframe, "
     return _evenly(len(pool), max_candidates), ""
 

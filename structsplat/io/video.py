@@ -241,7 +241,8 @@ def iter_frames(
     """Decode selected frames in increasing frame order, seeking only where it saves decoding.
 
     For each requested frame the decoder seeks to the keyframe before it unless that keyframe
-    lies at or before the frame last decoded, in which case it decodes forward from there.
+    lies at or before the frame last decoded, in which case it decodes forward from there. When
+    every requested frame is a keyframe, non-key frames are skipped without decoding.
 
     Args:
         path: video file
@@ -263,14 +264,19 @@ def iter_frames(
     if not wanted:
         return
     pts_to_index = {int(p): k for k, p in enumerate(table.pts)}
+    # Only keyframes wanted: the decoder drops every other packet unread, so running forward is
+    # cheaper than seeking (no decoder flush) and nothing between keyframes is decoded.
+    keyframes_only = set(wanted) <= set(table.keyframes.tolist())
     with _open(path) as container:
         stream = container.streams.video[0]
         _configure_threads(stream, threads)
+        if keyframes_only:
+            stream.codec_context.skip_frame = "NONKEY"
         decoder: Iterator[av.VideoFrame] | None = None
         current = -1  # frame number last decoded
         for target in wanted:
             key = int(table.keyframes[np.searchsorted(table.keyframes, target, side="right") - 1])
-            if decoder is None or key > current or target <= current:
+            if decoder is None or target <= current or (key > current and not keyframes_only):
                 container.seek(int(table.pts[key]), stream=stream, backward=True, any_frame=False)
                 decoder = container.decode(stream)
                 current = -1

@@ -15,6 +15,7 @@ from structsplat.io.video import (
     colorize_depth,
     frame_timestamps,
     iter_frames,
+    keyframe_indices,
     probe_video,
     read_frames,
     write_video,
@@ -243,3 +244,23 @@ def test_other_containers(tmp_path, ext, codec):
     assert info.n_frames == 30 and info.fps == pytest.approx(10.0)
     for image, i in zip(read_frames(path, [29, 3, 17]), [29, 3, 17], strict=True):
         np.testing.assert_allclose(image.reshape(-1, 3).mean(0), _colour(i), atol=4.0)
+
+
+def test_keyframes_only_skip_the_frames_between(tmp_path, monkeypatch):
+    path = tmp_path / "gop.mp4"
+    _write_raw(path, _frames(100, 16, 16), gop=10)
+    keys = keyframe_indices(path)
+    assert keys.tolist() == list(range(0, 100, 10))
+    decoded = []
+    real_decode = av.container.InputContainer.decode
+
+    def counting_decode(self, *args, **kwargs):
+        for frame in real_decode(self, *args, **kwargs):
+            decoded.append(frame.pts)
+            yield frame
+
+    monkeypatch.setattr(av.container.InputContainer, "decode", counting_decode)
+    wanted = [90, 10, 40, 0]
+    for image, i in zip(read_frames(path, wanted), wanted, strict=True):
+        np.testing.assert_allclose(image.reshape(-1, 3).mean(0), _colour(i), atol=3.0)
+    assert len(decoded) <= 10  # only keyframes came out of the decoder
