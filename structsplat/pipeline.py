@@ -125,7 +125,8 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
                 start: int | float | str | None = None, end: int | float | str | None = None, every: int = 1,
                 model: str | os.PathLike | LoadedModel | None = None, weights=None, device: str = "auto",
                 dtype: str = "auto", prune: PruneOptions | None = None, skip_bad: bool = False,
-                reporter: Reporter | None = None) -> Reconstruction:
+                reporter: Reporter | None = None, prepared: tuple[list[Frame], list[np.ndarray]] | None = None,
+                prepared_seconds: float | None = None) -> Reconstruction:
     """Reconstruct a Gaussian scene from uncalibrated images or a video.
 
     Args:
@@ -143,6 +144,8 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
         prune: what to drop from the predicted Gaussians
         skip_bad: skip unreadable images instead of failing
         reporter: progress reporter
+        prepared: frames and decoded images from :func:`load_views` (decoded ahead, e.g. by ``batch``)
+        prepared_seconds: how long that decoding took, for the report
 
     Returns:
         The reconstruction; call ``.save(dir)`` to write the files.
@@ -150,12 +153,13 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
     reporter = reporter or Reporter()
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    candidates = gather_frames(inputs, min_frames=views, skip_bad=skip_bad)
-    chosen = sample_views(candidates, views, strategy, start=start, end=end, every=every)
-    task = reporter.task("decoding views", total=len(chosen))
-    images = load_frames(chosen)
-    reporter.done(task)
-    timings["decode"] = time.perf_counter() - t0
+    if prepared is None:
+        task = reporter.task("decoding views", total=1)
+        prepared = load_views(inputs, views=views, strategy=strategy, start=start, end=end, every=every,
+                              skip_bad=skip_bad)
+        reporter.done(task)
+    chosen, images = prepared
+    timings["decode"] = prepared_seconds if prepared_seconds is not None else time.perf_counter() - t0
 
     t1 = time.perf_counter()
     task = reporter.task("loading model", total=1)
@@ -196,6 +200,19 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
     return Reconstruction(gaussians=gaussians, cameras=cameras, depths=depths, views=views_t, frames=chosen,
                           model=loaded.name, weights=dict(loaded.weights), transposed=pre.transposed,
                           settings=settings, timings=timings)
+
+
+def load_views(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "uniform",
+               start: int | float | str | None = None, end: int | float | str | None = None, every: int = 1,
+               skip_bad: bool = False) -> tuple[list[Frame], list[np.ndarray]]:
+    """Gather candidate frames, sample ``views`` of them and decode them (arguments as ``reconstruct``).
+
+    Returns:
+        (the chosen frames, their RGB float32 images [H, W, 3] in [0, 1]).
+    """
+    candidates = gather_frames(inputs, min_frames=views, skip_bad=skip_bad)
+    chosen = sample_views(candidates, views, strategy, start=start, end=end, every=every)
+    return chosen, load_frames(chosen)
 
 
 def _own_view_depths(pred, s: int, g: int, h: int, w: int) -> torch.Tensor:

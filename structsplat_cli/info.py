@@ -34,8 +34,21 @@ def collect() -> dict:
     devices = ["cpu"]
     if torch.cuda.is_available():
         devices += [f"cuda:{i} ({torch.cuda.get_device_name(i)})" for i in range(torch.cuda.device_count())]
+    from structsplat.models.presets import PRESETS
+    from structsplat.weights.sources import official_cache_status
+
+    cached = official_cache_status()
+    presets = {}
+    for name, preset in PRESETS.items():
+        if preset.official_weights is None:
+            weights = "none released (use a checkpoint)"
+        else:
+            missing = [f"{role}/{f}" for role in preset.official_weights for f, p in cached[role].items() if p is None]
+            weights = "present in the cache" if not missing else "missing: " + ", ".join(missing)
+        presets[name] = {"description": preset.description, "weights": weights}
     return {
         "structsplat": structsplat.__version__,
+        "presets": presets,
         "python": platform.python_version(),
         "platform": platform.platform(),
         "packages": {name: _version(name) for name in KEY_PACKAGES},
@@ -58,6 +71,12 @@ def info(json_out: bool = typer.Option(False, "--json", help="Print a JSON objec
     table.add_column("version")
     for name, ver in data["packages"].items():
         table.add_row(name, ver or "[dim]not installed[/dim]")
+    console.print(table)
+    table = Table(title="Model presets")
+    for col in ("preset", "description", "weights"):
+        table.add_column(col)
+    for name, p in data["presets"].items():
+        table.add_row(name, p["description"], p["weights"])
     console.print(table)
     console.print("Devices: " + ", ".join(data["devices"]) + f"  (CPU threads: {data['cpu_threads']})")
     table = Table(title="Render backends (auto prefers top to bottom)")

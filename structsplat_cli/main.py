@@ -5,8 +5,10 @@ from __future__ import annotations
 import typer
 
 import structsplat
+from structsplat_cli.batch import batch
 from structsplat_cli.info import info
 from structsplat_cli.reconstruct import reconstruct
+from structsplat_cli.render import render
 from structsplat_cli.weights import app as weights_app
 
 app = typer.Typer(
@@ -34,6 +36,8 @@ def _root(
 
 app.command("info")(info)
 app.command("reconstruct")(reconstruct)
+app.command("render")(render)
+app.command("batch")(batch)
 app.add_typer(weights_app, name="weights")
 
 

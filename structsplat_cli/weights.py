@@ -10,7 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from structsplat.errors import CheckpointError
-from structsplat.weights.sources import OFFICIAL, HubRef, cache_dir, cached_file, hub_reachable, resolve
+from structsplat.weights.sources import OFFICIAL, cache_dir, hub_reachable, official_cache_status, resolve
 from structsplat_cli.errors import EXIT_FAILURE, fail
 
 app = typer.Typer(help="Fetch, list and verify weights.", no_args_is_help=True)
@@ -27,19 +27,7 @@ def _roles(roles: list[str] | None) -> list[str]:
 
 
 def _cached_files(role: str, cache: Path | None) -> dict[str, Path | None]:
-    spec = OFFICIAL[role]
-    ref = HubRef(spec.repo_id)
-    found: dict[str, Path | None] = {}
-    for i, name in enumerate(spec.files):
-        path = cached_file(ref, name, cache)
-        if path is None and i == 0:
-            for alt in spec.alternatives:
-                path = cached_file(ref, alt, cache)
-                if path is not None:
-                    name = alt
-                    break
-        found[name] = path
-    return found
+    return official_cache_status(cache)[role]
 
 
 @app.command("download")

@@ -207,3 +207,25 @@ def cache_blob_sha256(path: Path) -> str | None:
     if target.parent.name == "blobs" and re.fullmatch(r"[0-9a-f]{64}", target.name):
         return target.name
     return None
+
+
+def official_cache_status(cache: Path | None = None) -> dict[str, dict[str, Path | None]]:
+    """For each official role, file name -> its cached path (None when absent); no network access.
+
+    The first file of a role is satisfied by any of its alternatives (``model.pt`` for VGGT-1B).
+    """
+    status: dict[str, dict[str, Path | None]] = {}
+    for role, spec in OFFICIAL.items():
+        ref = HubRef(spec.repo_id)
+        found: dict[str, Path | None] = {}
+        for i, name in enumerate(spec.files):
+            path = cached_file(ref, name, cache)
+            if path is None and i == 0:
+                for alt in spec.alternatives:
+                    path = cached_file(ref, alt, cache)
+                    if path is not None:
+                        name = alt
+                        break
+            found[name] = path
+        status[role] = found
+    return status

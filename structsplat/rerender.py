@@ -1,0 +1,105 @@
+"""Re-rendering a saved scene without the model: its views, or a new fly-through.
+
+A scene is a ``reconstruct`` output folder (``gaussians.ply`` + ``cameras.json``), or a PLY plus a
+cameras file (``cameras.json``, nerfstudio ``transforms.json`` or a COLMAP text folder).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+
+from structsplat.errors import StructsplatError
+from structsplat.flythrough import FlythroughOptions, render_frames, write_flythrough
+from structsplat.io.atomic import atomic_path
+from structsplat.io.cameras import read_cameras_json, read_scene_cameras
+from structsplat.io.colmap import read_colmap_text
+from structsplat.io.depth import colorize_depth, robust_near_far
+from structsplat.io.nerfstudio import read_transforms_json
+from structsplat.io.ply import read_ply
+from structsplat.progress import Reporter
+from structsplat.types import Cameras, Gaussians
+
+
+def load_scene(scene: str | os.PathLike | None = None, *, ply: str | os.PathLike | None = None,
+               cameras: str | os.PathLike | None = None) -> tuple[Gaussians, Cameras]:
+    """Read Gaussians and cameras from a scene folder, or from explicit files.
+
+    Args:
+        scene: a ``reconstruct`` output folder
+        ply: the Gaussians file (default ``scene/gaussians.ply``)
+        cameras: ``cameras.json``, ``transforms.json`` or a COLMAP text folder (default: found in ``scene``)
+    """
+    if scene is None and (ply is None or cameras is None):
+        raise StructsplatError("give a scene folder, or both --ply and --cameras")
+    base = Path(scene) if scene is not None else None
+    if base is not None and not base.is_dir():
+        raise StructsplatError(f"{base}: not a scene folder")
+    ply_path = Path(ply) if ply is not None else base / "gaussians.ply"
+    if not ply_path.is_file():
+        raise StructsplatError(f"{ply_path}: Gaussians file not found")
+    try:
+        gaussians = read_ply(ply_path)
+    except ValueError as exc:
+        raise StructsplatError(f"{ply_path}: {exc}") from None
+    try:
+        if cameras is None:
+            cams = read_scene_cameras(base).cameras
+        else:
+            cpath = Path(cameras)
+            if cpath.is_dir():
+                cams = read_colmap_text(cpath)[0]
+            elif cpath.name == "transforms.json" or _is_nerfstudio(cpath):
+                cams = read_transforms_json(cpath)[0]
+            else:
+                cams = read_cameras_json(cpath)[0]
+    except (ValueError, OSError) as exc:
+        raise StructsplatError(str(exc).splitlines()[0]) from None
+    return gaussians, cams
+
+
+def _is_nerfstudio(path: Path) -> bool:
+    try:
+        head = path.read_text()[:4096]
+    except OSError:
+        return False
+    return '"frames"' in head and '"transform_matrix"' in head
+
+
+def render_views(gaussians: Gaussians, cameras: Cameras, out: Path, *, backend: str = "auto",
+                 depth: bool = True, reporter: Reporter | None = None) -> list[Path]:
+    """Render every camera to ``out/NAME.png`` (and ``out/NAME_depth.png``, colourised), atomically each.
+
+    Args:
+        gaussians: the scene [N]
+        cameras: the views to render [S]
+        out: output folder
+        backend: render backend
+        depth: also write colourised expected depth
+        reporter: progress reporter
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name, (rgb, d, valid) in zip(cameras.names, render_frames(gaussians, cameras, backend=backend,
+                                                                  with_depth=depth, reporter=reporter),
+                                     strict=True):
+        with atomic_path(out / f"{name}.png") as tmp:
+            cv2.imwrite(str(tmp), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        written.append(out / f"{name}.png")
+        if d is not None:
+            d = d.copy()
+            d[~valid] = 0
+            near, far = robust_near_far(d)
+            with atomic_path(out / f"{name}_depth.png") as tmp:
+                cv2.imwrite(str(tmp), cv2.cvtColor(colorize_depth(d, near, far), cv2.COLOR_RGB2BGR))
+            written.append(out / f"{name}_depth.png")
+    return written
+
+
+def render_flythrough(gaussians: Gaussians, cameras: Cameras, path: Path, options: FlythroughOptions,
+                      reporter: Reporter | None = None) -> Path:
+    """A new fly-through of a saved scene (see :func:`structsplat.flythrough.write_flythrough`)."""
+    sources = cameras.subset([i for i, r in enumerate(cameras.roles) if r == "source"] or list(range(len(cameras))))
+    return write_flythrough(path, gaussians, sources, options, reporter=reporter)[0]

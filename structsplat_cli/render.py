@@ -1,0 +1,57 @@
+"""``structsplat render SCENE_DIR``: re-render saved views or a new fly-through, without the model."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import typer
+
+from structsplat_cli.errors import fail, run_guarded
+from structsplat_cli.reconstruct import _size
+
+
+def render(
+    scene: Path = typer.Argument(None, help="A reconstruct output folder (gaussians.ply + cameras.json)."),
+    ply: Path = typer.Option(None, "--ply", help="Gaussians file, instead of SCENE/gaussians.ply."),
+    cameras: Path = typer.Option(None, "--cameras", help="cameras.json, transforms.json or a COLMAP text folder."),
+    out: Path = typer.Option(None, "--out", "-o", help="Output folder (default SCENE/renders)."),
+    views: bool = typer.Option(True, "--views/--no-views", help="Render every camera to NAME.png."),
+    flythrough: bool = typer.Option(False, "--flythrough", help="Render a new fly-through video."),
+    trajectory: str = typer.Option("interpolate", "--trajectory", help="interpolate, orbit, spiral or wander."),
+    frames: int = typer.Option(60, "--frames", help="Fly-through frames."),
+    fps: float = typer.Option(30.0, "--fps", help="Fly-through frames per second."),
+    size: str = typer.Option(None, "--size", help="Fly-through size WIDTHxHEIGHT."),
+    depth_video: bool = typer.Option(False, "--depth-video", help="Colourised depth beside the RGB."),
+    backend: str = typer.Option("auto", "--backend", help="Render backend: auto, cpu, torch or gsplat."),
+    force: bool = typer.Option(False, "--force", help="Replace existing renders."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
+    json_out: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout."),
+    debug: bool = typer.Option(False, "--debug", help="Show tracebacks."),
+) -> None:
+    """Re-render a saved scene: its views, or a new fly-through."""
+    if scene is None and (ply is None or cameras is None):
+        raise fail("give SCENE_DIR, or both --ply and --cameras")
+    target = out or (scene / "renders" if scene is not None else Path("renders"))
+    if target.exists() and any(target.iterdir()) and not force:
+        raise fail(f"{target}: output folder exists and is not empty; pass --force to replace its files")
+    fly_size = _size(size)
+
+    def job(reporter):
+        from structsplat.flythrough import FlythroughOptions
+        from structsplat.rerender import load_scene, render_flythrough, render_views
+
+        gaussians, cams = load_scene(scene, ply=ply, cameras=cameras)
+        written = []
+        if views:
+            written += [str(p) for p in render_views(gaussians, cams, target, backend=backend, reporter=reporter)]
+        if flythrough:
+            opts = FlythroughOptions(trajectory, frames, fps, fly_size, depth_video, backend)
+            written.append(str(render_flythrough(gaussians, cams, target / "flythrough.mp4", opts, reporter)))
+        if json_out:
+            print(json.dumps({"gaussians": len(gaussians), "cameras": len(cams), "written": written}, indent=2))
+        elif not quiet:
+            print(f"wrote {len(written)} files to {target}", file=sys.stderr)
+
+    run_guarded(job, quiet=quiet or json_out, debug=debug)
