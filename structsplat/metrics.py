@@ -125,13 +125,38 @@ def gaussian_window(size: int = 11, sigma: float = 1.5, *, dtype: torch.dtype = 
     return (g / g.sum()).to(dtype=dtype, device=device)
 
 
-def _blur(x: torch.Tensor, g: torch.Tensor, same: bool) -> torch.Tensor:
-    """Separable Gaussian filter of [N, C, H, W]; zero padding to keep the size when ``same``."""
-    c = x.shape[1]
+_MATMUL_MAX_SIDE = 1024  # above this the banded matrices cost more than a direct convolution
+
+
+def _band(n: int, g: torch.Tensor, same: bool) -> torch.Tensor:
+    """The 1D filter as a banded matrix [n_out, n]: row i holds the window over input i..i+k−1
+    (valid) or i−r..i+r with out-of-range taps dropped (same, i.e. zero padding)."""
+    k = g.numel()
+    rows = n if same else n - k + 1
+    off = torch.arange(n, device=g.device)[None, :] - torch.arange(rows, device=g.device)[:, None]
+    if same:
+        off = off + k // 2
+    inside = (off >= 0) & (off < k)
+    return torch.where(inside, g[off.clamp(0, k - 1)], torch.zeros((), dtype=g.dtype, device=g.device))
+
+
+def _blur(x: torch.Tensor, g: torch.Tensor, same: bool, method: str = "auto") -> torch.Tensor:
+    """Separable Gaussian filter of [N, C, H, W]; zero padding keeps the size when ``same``.
+
+    Two equal forms: banded matrix products (fast on CPU and GPU for moderate sizes) and a
+    single-channel convolution (for large images, where the matrices grow quadratically).
+    """
+    n, c, h, w = x.shape
+    if method == "auto":
+        method = "matmul" if max(h, w) <= _MATMUL_MAX_SIDE else "conv"
+    if method == "matmul":
+        return _band(h, g, same) @ x @ _band(w, g, same).T
     k = g.numel()
     pad = k // 2 if same else 0
-    x = F.conv2d(x, g.view(1, 1, 1, k).expand(c, 1, 1, k), padding=(0, pad), groups=c)
-    return F.conv2d(x, g.view(1, 1, k, 1).expand(c, 1, k, 1), padding=(pad, 0), groups=c)
+    y = x.reshape(n * c, 1, h, w)
+    y = F.conv2d(y, g.view(1, 1, 1, k), padding=(0, pad))
+    y = F.conv2d(y, g.view(1, 1, k, 1), padding=(pad, 0))
+    return y.reshape(n, c, y.shape[-2], y.shape[-1])
 
 
 def ssim(pred: torch.Tensor, target: torch.Tensor, *, data_range: float = 1.0, padding: str = "valid",

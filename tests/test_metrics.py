@@ -77,6 +77,19 @@ def test_ssim_matches_reference(padding, sample_cov):
         assert got[n].item() == pytest.approx(want, abs=1e-10)
 
 
+def test_ssim_large_images_take_the_convolution_path():
+    # a side above 1024 switches from banded matrix products to convolution; both must agree
+    from structsplat.metrics import _blur
+
+    a, b = _pair(6, (1, 3, 12, 1030))
+    got = ssim(a, b, sample_covariance=True)
+    assert got.item() == pytest.approx(_ref_ssim(a[0].numpy(), b[0].numpy(), sample_cov=True), abs=1e-10)
+    g = gaussian_window(11, 1.5, dtype=torch.float64)
+    x = a[..., :40]
+    for same in (False, True):
+        assert torch.allclose(_blur(x, g, same, "matmul"), _blur(x, g, same, "conv"), atol=1e-14)
+
+
 def test_ssim_float32_close_to_reference():
     a, b = _pair(1, (1, 3, 14, 14))
     got = ssim(a.float(), b.float())

@@ -1,0 +1,245 @@
+"""Which frames a training example or an evaluation case uses, and loading them at the model size.
+
+Training views follow the official setup (``TrainDataSet`` in the StructSplat code, config
+``dl3dv.yaml``): 2 sources a gap of 10 frames apart and 4 targets between them. The first source
+is drawn uniformly from ``0 .. n − ((S_src − 1)·gap_max + 1)``; each next source is a gap further
+(the gap drawn from ``[gap_min, gap_max]``, 10 both in the official config); the targets between
+two sources sit at ``round(i·gap / (T + 1))``, i = 1..T (Python's ``round``, as upstream), i.e. at
+offsets 2, 4, 6, 8 for the official numbers. The draws are made with ``random.Random`` in the
+same order as upstream, so ``random.Random(k)`` picks exactly what upstream's ``random.seed(k)``
+picks for the same scene length. Views are given to the model sources first, then targets;
+``ViewSample.frame_order`` sorts them back into frame order (upstream's ``sorting_idx``).
+
+:func:`load_views` decodes the chosen frames and resizes them with
+:func:`structsplat.io.preprocess.preprocess_images` (resize, never crop; a mostly-portrait set is
+transposed to landscape), and returns the matching ground-truth cameras for the model images:
+
+- intrinsics scaled from each frame's image size to the model size, per axis
+  (``fx, cx`` by ``W / W₀``, ``fy, cy`` by ``H / H₀``): the inverse of
+  ``Preprocessed.original_intrinsics``;
+- for a transposed set, K's x and y swap (``fx ↔ fy``, ``cx ↔ cy``) and the cameras are given in
+  the mirrored world ``X' = P·X`` (``P`` swaps x and y), where they are proper rotations:
+  ``R' = P R P``, ``t' = P t``. This is the scene the model reconstructs from transposed images
+  (see :mod:`structsplat.io.preprocess`); map points back with ``X = P·X'``;
+- with ``rebase=True`` (default) the world is the first view's camera (the first source), as the
+  model's predictions are (``docs/conventions.md``); scale stays the dataset's.
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+from structsplat.data.scenes import EvalEntry, Scene
+from structsplat.io.frames import load_image
+from structsplat.io.preprocess import MODEL_SIZE, Preprocessed, preprocess_images
+from structsplat.types import Cameras
+
+__all__ = [
+    "OFFICIAL_GAP",
+    "OFFICIAL_NUM_SOURCES",
+    "OFFICIAL_NUM_TARGETS",
+    "ViewSample",
+    "Views",
+    "load_views",
+    "sample_training_views",
+    "step_rng",
+    "target_offsets",
+    "views_for_entry",
+]
+
+OFFICIAL_GAP = 10
+OFFICIAL_NUM_SOURCES = 2
+OFFICIAL_NUM_TARGETS = 4
+_SWAP_XY = torch.tensor([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
+@dataclass(frozen=True)
+class ViewSample:
+    """Frame indices of one example: sources (given to the model) and targets (rendered).
+
+    Args:
+        sources: frame indices of the sources, in model order [S_src]
+        targets: frame indices of the targets [S_tar]
+    """
+
+    sources: tuple[int, ...]
+    targets: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.sources:
+            raise ValueError("a view sample needs at least one source")
+        every = self.sources + self.targets
+        if len(set(every)) != len(every):
+            raise ValueError(f"frame indices repeat in sources {self.sources} / targets {self.targets}")
+        if min(every) < 0:
+            raise ValueError(f"negative frame index in {every}")
+
+    @property
+    def indices(self) -> list[int]:
+        """Sources then targets: the order of the loaded views [S]."""
+        return list(self.sources + self.targets)
+
+    @property
+    def roles(self) -> list[str]:
+        """"source" or "target" per loaded view [S]."""
+        return ["source"] * len(self.sources) + ["target"] * len(self.targets)
+
+    @property
+    def frame_order(self) -> list[int]:
+        """Positions in ``indices`` sorted by frame index (upstream's ``sorting_idx``) [S]."""
+        idx = self.indices
+        return sorted(range(len(idx)), key=idx.__getitem__)
+
+
+def target_offsets(gap: int, num_targets: int = OFFICIAL_NUM_TARGETS) -> tuple[int, ...]:
+    """Offsets of the targets after a source, ``round(i·gap / (T + 1))`` for i = 1..T.
+
+    Args:
+        gap: frames between the two sources
+        num_targets: targets between them (T)
+
+    Returns:
+        T distinct offsets strictly between 0 and ``gap``; needs ``gap > T``.
+    """
+    if num_targets < 0:
+        raise ValueError(f"num_targets must be >= 0, got {num_targets}")
+    if gap <= num_targets:
+        raise ValueError(f"a gap of {gap} frames cannot hold {num_targets} distinct targets (needs gap > targets)")
+    return tuple(round(i * gap / (num_targets + 1)) for i in range(1, num_targets + 1))
+
+
+def step_rng(seed: int, index: int) -> random.Random:
+    """An independent, reproducible generator for example ``index`` of a run seeded with ``seed``.
+
+    Args:
+        seed: the run's seed
+        index: the example's index (e.g. global step × batch size + position)
+    """
+    return random.Random(f"structsplat:{seed}:{index}")
+
+
+def sample_training_views(num_frames: int, *, gap: int | tuple[int, int] = OFFICIAL_GAP,
+                          num_targets: int = OFFICIAL_NUM_TARGETS, num_sources: int = OFFICIAL_NUM_SOURCES,
+                          rng: random.Random | int | None = None) -> ViewSample:
+    """Draw sources ``gap`` frames apart and targets between each pair, as the official training.
+
+    Args:
+        num_frames: frames in the scene (indices 0..num_frames−1, in time order)
+        gap: frames between consecutive sources, or an inclusive range (gap_min, gap_max)
+        num_targets: targets between each pair of consecutive sources
+        num_sources: number of sources (>= 2 when there are targets)
+        rng: a ``random.Random``, a seed, or None (fresh entropy)
+
+    Returns:
+        The :class:`ViewSample` (sources in increasing order, then the targets).
+    """
+    lo, hi = (gap, gap) if isinstance(gap, int) else (int(gap[0]), int(gap[1]))
+    if not 1 <= lo <= hi:
+        raise ValueError(f"gap range must satisfy 1 <= min <= max, got {gap}")
+    if num_sources < 1 or (num_targets > 0 and num_sources < 2):
+        raise ValueError(f"{num_sources} sources cannot enclose targets; use at least 2")
+    target_offsets(lo, num_targets)  # validates that the smallest gap holds the targets
+    span = (num_sources - 1) * hi + 1
+    if num_frames < span:
+        raise ValueError(f"{num_sources} sources {hi} frames apart need {span} frames, the scene has {num_frames}")
+    if not isinstance(rng, random.Random):
+        rng = random.Random(rng)
+    sources = [rng.randint(0, num_frames - span)]
+    targets: list[int] = []
+    for _ in range(num_sources - 1):
+        d = rng.randint(lo, hi)
+        targets.extend(sources[-1] + o for o in target_offsets(d, num_targets))
+        sources.append(sources[-1] + d)
+    return ViewSample(tuple(sources), tuple(targets))
+
+
+def views_for_entry(scene: Scene, entry: EvalEntry) -> ViewSample:
+    """The frame indices of an evaluation entry's sources and targets in a scene.
+
+    Args:
+        scene: the scene read from ``entry.scene_dir(root)``
+        entry: the annotation entry
+    """
+    return ViewSample(tuple(scene.index_of(n) for n in entry.src), tuple(scene.index_of(n) for n in entry.tar))
+
+
+@dataclass
+class Views:
+    """Loaded views at the model size with their ground-truth cameras.
+
+    Args:
+        images: RGB in [0, 1] at the model size, sources then targets [S, 3, H, W]
+        cameras: ground-truth cameras of the model images (roles set; see the module doc) [S]
+        indices: frame index of each view in the scene [S]
+        preprocessed: the resize/transpose record (original sizes, ``transposed``)
+        rebased: whether the world is the first view's camera
+    """
+
+    images: torch.Tensor
+    cameras: Cameras
+    indices: list[int]
+    preprocessed: Preprocessed
+    rebased: bool
+
+    def __len__(self) -> int:
+        return int(self.images.shape[0])
+
+    @property
+    def transposed(self) -> bool:
+        """Whether the views were transposed to landscape (cameras then in the mirrored world)."""
+        return self.preprocessed.transposed
+
+
+def load_views(scene: Scene, views: ViewSample | Sequence[int], size: tuple[int, int] = MODEL_SIZE, *,
+               rebase: bool = True, transpose_portrait: bool = True) -> Views:
+    """Decode frames, resize them to the model size and give their ground-truth cameras there.
+
+    Args:
+        scene: the scene
+        views: a :class:`ViewSample` (roles from it) or frame indices (all sources) [S]
+        size: model (height, width), multiples of 14
+        rebase: express poses in the first view's camera frame
+        transpose_portrait: transpose a mostly-portrait set to landscape (as ``preprocess_images``)
+
+    Returns:
+        :class:`Views` with images [S, 3, size[0], size[1]] and cameras of that size.
+    """
+    sample = views if isinstance(views, ViewSample) else ViewSample(tuple(int(i) for i in views))
+    idx = sample.indices
+    if max(idx) >= len(scene):
+        raise IndexError(f"frame {max(idx)} is out of range: scene {scene.name!r} has {len(scene)} frames")
+    images = []
+    for i in idx:
+        img = load_image(scene.frame_paths[i])
+        if tuple(img.shape[:2]) != tuple(scene.image_sizes[i]):
+            raise ValueError(f"{scene.frame_paths[i]}: decoded {img.shape[1]}×{img.shape[0]} but the scene "
+                             f"says {scene.image_sizes[i][1]}×{scene.image_sizes[i][0]}")
+        images.append(img)
+    pre = preprocess_images(images, size, transpose_portrait=transpose_portrait)
+    h, w = pre.size
+    k = scene.cameras.intrinsics[idx].double()
+    ext = scene.cameras.extrinsics[idx].double()
+    sizes = [tuple(s) for s in pre.original_sizes]
+    if pre.transposed:
+        p = _SWAP_XY
+        k = p @ k @ p  # swaps fx <-> fy and cx <-> cy
+        ext = torch.cat([p @ ext[:, :, :3] @ p, p @ ext[:, :, 3:]], dim=2)
+        sizes = [(w0, h0) for h0, w0 in sizes]
+    for s, (h0, w0) in enumerate(sizes):
+        k[s, 0, :] *= w / w0
+        k[s, 1, :] *= h / h0
+    k[:, 2] = torch.tensor([0.0, 0.0, 1.0], dtype=k.dtype)
+    if rebase:
+        first = torch.eye(4, dtype=ext.dtype)
+        first[:3] = ext[0]
+        c2w0 = torch.linalg.inv(first)
+        ext = ext @ c2w0
+        ext[0, :, :3] = torch.eye(3, dtype=ext.dtype)  # exact identity for the reference view
+        ext[0, :, 3] = 0.0
+    cameras = Cameras(extrinsics=ext.float(), intrinsics=k.float(), width=w, height=h,
+                      names=[scene.cameras.names[i] for i in idx], roles=sample.roles)
+    return Views(images=pre.images, cameras=cameras, indices=idx, preprocessed=pre, rebased=rebase)
