@@ -70,6 +70,7 @@ __all__ = [
 
 COLMAP_FOLDERS = ("sparse/0", "colmap/sparse/0", "colmap", "sparse")
 _DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
+_HEAD_BYTES = 1 << 18  # image_size reads this much first; headers and EXIF sit there
 
 
 @dataclass
@@ -148,13 +149,19 @@ def image_size(path: str | os.PathLike[str]) -> tuple[int, int]:
     Returns:
         (height, width), EXIF orientation applied (orientations 5–8 swap the axes).
     """
-    data = Path(path).read_bytes()
-    size = None
-    if data.startswith(b"\x89PNG\r\n\x1a\n") and data[12:16] == b"IHDR":
-        w, h = struct.unpack(">II", data[16:24])
-        size = (h, w)
-    elif data.startswith(b"\xff\xd8\xff"):
-        size = _jpeg_size(data)
+    with open(path, "rb") as f:
+        data = f.read(_HEAD_BYTES)
+        whole = len(data) < _HEAD_BYTES
+        size = None
+        if data.startswith(b"\x89PNG\r\n\x1a\n") and data[12:16] == b"IHDR":
+            w, h = struct.unpack(">II", data[16:24])
+            size = (h, w)
+            complete = whole or b"IDAT" in data  # every chunk that may hold EXIF is in the head
+        elif data.startswith(b"\xff\xd8\xff"):
+            size = _jpeg_size(data)  # found in the head: the segments before it (EXIF) are too
+            complete = True
+        if size is not None and not complete:
+            data += f.read()
     if size is None:
         return tuple(load_image(path).shape[:2])  # type: ignore[return-value]
     return (size[1], size[0]) if exif_orientation(data) in (5, 6, 7, 8) else size

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 import struct
+import zlib
 from pathlib import Path
 
 import cv2
@@ -180,7 +181,16 @@ def test_image_size_from_headers_with_exif(tmp_path):
     (tmp_path / "plain.jpg").write_bytes(data)
     _png(tmp_path / "a.png", 13, 17)
     assert cv2.imwrite(str(tmp_path / "b.bmp"), np.zeros((9, 11, 3), np.uint8))
-    for name in ("rot.jpg", "plain.jpg", "a.png", "b.bmp"):
+    # a PNG whose eXIf chunk sits behind 300 KB of text, past the header bytes read first
+    png = cv2.imencode(".png", img)[1].tobytes()
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    big = png[:33] + chunk(b"tEXt", b"note\x00" + b"x" * 300_000) + chunk(b"eXIf", tiff) + png[33:]
+    (tmp_path / "big.png").write_bytes(big)
+    assert image_size(tmp_path / "big.png") == (40, 24)
+    for name in ("rot.jpg", "plain.jpg", "a.png", "b.bmp", "big.png"):
         assert image_size(tmp_path / name) == load_image(tmp_path / name).shape[:2], name
     assert image_size(tmp_path / "rot.jpg") == (40, 24)
 
