@@ -166,7 +166,11 @@ def ssim(pred: torch.Tensor, target: torch.Tensor, *, data_range: float = 1.0, p
 
     Local statistics are Gaussian-weighted (11×11, σ = 1.5); ``C1 = (k1·L)²``, ``C2 = (k2·L)²``
     with ``L = data_range``; the SSIM map is averaged over channels and positions. See the module
-    doc for the border (``padding``) and ``sample_covariance`` choices.
+    doc for the border (``padding``) and ``sample_covariance`` choices. The local sums are matrix
+    products (a convolution above 1024 px), computed in float32, or float64 for float64 inputs. On
+    CUDA they follow torch's float32 matmul precision: with TF32 on
+    (``set_float32_matmul_precision("high")``) the variances ``E[x²] − μ²`` lose accuracy, so
+    pass float64 for evaluation numbers there.
 
     Args:
         pred: predicted images [..., C, H, W]
