@@ -7,11 +7,15 @@ scale, quaternion normalisation, mean). The expected-depth division happens in `
 so its gradient (numerator and alpha) reaches this backward as gradients of Σwᵢzᵢ and of alpha.
 
 Gradients flow to means, quats, scales, opacities and colors; not to viewmats or Ks (use ``backend="torch"``
-to optimise cameras). The kernels compute in float64 whatever the input dtype; outputs come back in the
-input dtype and on the input device.
+to optimise cameras). Outputs come back in the
+input dtype and on the input device. Large arrays are stored in float32 for float32 inputs (scalar
+arithmetic stays float64) and in float64 for float64 inputs; each dtype is its own compiled specialisation.
+Meta tensors ``means2d`` and ``conics`` are views of the saved projection: read them, do not write them.
 """
 
 from __future__ import annotations
+
+import threading
 
 import numba
 import numpy as np
@@ -21,16 +25,44 @@ from structsplat.render import cpu_kernels as ck
 from structsplat.render.meta import EPS2D, TILE_SIZE, RasterMeta
 
 
-def _np(t: torch.Tensor) -> np.ndarray:
-    return np.ascontiguousarray(t.detach().to(device="cpu", dtype=torch.float64).numpy())
+def _work_dtype(t: torch.Tensor) -> np.dtype:
+    """float64 inputs run in float64, everything else in float32 (scalar arithmetic is float64 either way)."""
+    return np.float64 if t.dtype == torch.float64 else np.float32
+
+
+_TORCH_DTYPE = {np.float32: torch.float32, np.float64: torch.float64}
+
+
+def _np(t: torch.Tensor, dtype) -> np.ndarray:
+    """A numpy view of a tensor, converted only when needed (zero-copy for contiguous CPU inputs)."""
+    return np.ascontiguousarray(t.detach().to(device="cpu", dtype=_TORCH_DTYPE[np.dtype(dtype).type]).numpy())
 
 
 def _set_threads() -> None:
     numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
 
 
+class _Workspace(threading.local):
+    """Scratch buffers reused across calls (per thread): first-touch page faults of large fresh arrays cost
+    about as much as the kernels that fill them. Only buffers that do not outlive a call live here."""
+
+    def __init__(self):
+        self.bufs: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], dtype) -> np.ndarray:
+        size = int(np.prod(shape))
+        buf = self.bufs.get(name)
+        if buf is None or buf.dtype != dtype or buf.size < size:
+            buf = np.empty(max(size, int(size * 1.25)), dtype=dtype)
+            self.bufs[name] = buf
+        return buf[:size].reshape(shape)
+
+
+_WS = _Workspace()
+
+
 class _Saved:
-    """Forward state kept for the backward pass (numpy, float64)."""
+    """Forward state kept for the backward pass (numpy)."""
 
     def __init__(self, **kw):
         self.__dict__.update(kw)
@@ -38,46 +70,40 @@ class _Saved:
 
 def _forward_arrays(means, quats, scales, opac, colors, viewmats, Ks, width, height, near, far, use_depth):
     C, N = viewmats.shape[0], means.shape[0]
-    means2d = np.empty((C, N, 2))
-    depths = np.empty((C, N))
-    conics = np.empty((C, N, 3))
-    radii = np.empty((C, N, 2), dtype=np.int32)
-    ck.project_forward(means, quats, scales, opac, viewmats, Ks, width, height, near, far, EPS2D,
-                       means2d, depths, conics, radii)
+    wd = means.dtype
+    pack = np.empty((C, N, 8), dtype=wd)
+    depths = np.empty((C, N), dtype=wd)
+    ck.project_forward(means, quats, scales, opac, viewmats, Ks, width, height, near, far, EPS2D, pack, depths)
+    packf = pack.reshape(C * N, 8)
     tw = (width + TILE_SIZE - 1) // TILE_SIZE
     th = (height + TILE_SIZE - 1) // TILE_SIZE
     n_tiles = C * tw * th
-    boxes = np.empty((C * N, 4), dtype=np.int32)
-    counts = np.empty(C * N, dtype=np.int64)
-    ck.tile_boxes(means2d, radii, TILE_SIZE, tw, th, boxes, counts)
-    goff = np.zeros(C * N + 1, dtype=np.int64)
-    np.cumsum(counts, out=goff[1:])
+    goff = np.empty(C * N + 1, dtype=np.int64)
+    ck.tile_counts(packf, TILE_SIZE, tw, th, goff)
     M = int(goff[-1])
-    pair_tile = np.empty(M, dtype=np.int32)
-    pair_fid = np.empty(M, dtype=np.int32)
-    ck.fill_pairs(boxes, goff, N, tw, th, pair_tile, pair_fid)
-    del boxes
+    pair_tile = _WS.get("pair_tile", (M,), np.int32)
+    pair_fid = _WS.get("pair_fid", (M,), np.int32)
+    ck.fill_pairs(packf, goff, N, TILE_SIZE, tw, th, pair_tile, pair_fid)
     tile_offsets = np.empty(n_tiles + 1, dtype=np.int64)
     perm = np.empty(M, dtype=np.int32)
     ck.bucket_by_tile(pair_tile, n_tiles, tile_offsets, perm)
-    del pair_tile
     sorted_fid = np.empty(M, dtype=np.int32)
     sorted_keys = np.empty(M, dtype=np.int64)
     ck.sort_tiles_by_depth(tile_offsets, perm, pair_fid, depths.reshape(-1), tw * th, (tw * th).bit_length(),
                            sorted_fid, sorted_keys)
-    del pair_fid
     DO = colors.shape[1] + int(use_depth)
-    out_feat = np.empty((C, height, width, DO))
-    out_t = np.empty((C, height, width))
+    out_feat = np.empty((C, height, width, DO), dtype=wd)
+    out_alpha = np.empty((C, height, width, 1), dtype=wd)
+    out_t = np.empty((C, height, width), dtype=wd)
     out_last = np.empty((C, height, width), dtype=np.int32)
     out_count = np.empty((C, height, width), dtype=np.int32)
-    m2f, cof, raf = means2d.reshape(C * N, 2), conics.reshape(C * N, 3), radii.reshape(C * N, 2)
-    ck.composite_forward(m2f, cof, opac, raf, colors, depths.reshape(-1), int(use_depth), sorted_fid,
-                         tile_offsets, width, height, TILE_SIZE, tw, th, out_feat, out_t, out_last, out_count)
+    ck.composite_forward(packf, colors, depths.reshape(-1), int(use_depth), sorted_fid, tile_offsets, width,
+                         height, TILE_SIZE, tw, th, out_feat, out_alpha[..., 0], out_t, out_last, out_count)
     return _Saved(
-        means2d=means2d, depths=depths, conics=conics, radii=radii, counts=counts, goff=goff, perm=perm,
-        sorted_fid=sorted_fid, sorted_keys=sorted_keys, tile_offsets=tile_offsets, tw=tw, th=th,
-        out_feat=out_feat, out_t=out_t, out_last=out_last, out_count=out_count,
+        pack=pack, depths=depths, goff=goff, perm=perm, sorted_fid=sorted_fid, sorted_keys=sorted_keys,
+        tile_offsets=tile_offsets, tw=tw, th=th, out_feat=out_feat, out_alpha=out_alpha, out_t=out_t,
+        out_last=out_last,
+        out_count=out_count,
     )
 
 
@@ -85,7 +111,8 @@ class _CpuRasterize(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means, quats, scales, opacities, colors, viewmats, Ks, width, height, near, far, use_depth):
         _set_threads()
-        ins = [_np(t) for t in (means, quats, scales, opacities, colors, viewmats, Ks)]
+        wd = _work_dtype(means)
+        ins = [_np(t, wd) for t in (means, quats, scales, opacities, colors, viewmats, Ks)]
         st = _forward_arrays(*ins, width, height, near, far, use_depth)
         ctx.ins = ins
         ctx.st = st
@@ -97,16 +124,15 @@ class _CpuRasterize(torch.autograd.Function):
             return torch.from_numpy(a).to(device=dev, dtype=dtype)
 
         C, N = st.depths.shape
-        feats = out(st.out_feat)
-        alphas = out(1.0 - st.out_t[..., None])
+        pack = torch.from_numpy(st.pack)
         extras = (
-            out(st.radii, torch.int32), out(st.means2d), out(st.depths), out(st.conics),
-            out(st.out_count, torch.int32), out(st.counts.reshape(C, N), torch.int32),
-            out(st.sorted_keys, torch.int64), out(st.sorted_fid, torch.int64),
-            out(st.tile_offsets[:-1].reshape(C, st.th, st.tw), torch.int64),
+            pack[..., 6:8].to(device=dev, dtype=torch.int32), pack[..., 0:2].to(device=dev, dtype=dt),
+            out(st.depths), pack[..., 2:5].to(device=dev, dtype=dt), out(st.out_count, torch.int32),
+            out(np.diff(st.goff).reshape(C, N), torch.int32), out(st.sorted_keys, torch.int64),
+            out(st.sorted_fid, torch.int64), out(st.tile_offsets[:-1].reshape(C, st.th, st.tw), torch.int64),
         )
         ctx.mark_non_differentiable(*extras)
-        return (feats, alphas, *extras)
+        return (out(st.out_feat), out(st.out_alpha), *extras)
 
     @staticmethod
     def backward(ctx, v_feat, v_alpha, *_unused):
@@ -115,39 +141,36 @@ class _CpuRasterize(torch.autograd.Function):
         st = ctx.st
         width, height, use_depth = ctx.geom
         dt, dev = ctx.like
+        wd = means.dtype
         C, N = st.depths.shape
         D = colors.shape[1]
         DO = D + int(use_depth)
-        vf = _np(v_feat) if v_feat is not None else np.zeros((C, height, width, DO))
-        va = _np(v_alpha)[..., 0] if v_alpha is not None else np.zeros((C, height, width))
+        vf = _np(v_feat, wd) if v_feat is not None else np.zeros((C, height, width, DO), dtype=wd)
+        va = np.ascontiguousarray(_np(v_alpha, wd)[..., 0]) if v_alpha is not None else np.zeros(
+            (C, height, width), dtype=wd)
         M = st.sorted_fid.shape[0]
-        g_m2 = np.empty((M, 2))
-        g_co = np.empty((M, 3))
-        g_op = np.empty(M)
-        g_ft = np.empty((M, DO))
-        m2f, cof, raf = st.means2d.reshape(C * N, 2), st.conics.reshape(C * N, 3), st.radii.reshape(C * N, 2)
-        ck.composite_backward(m2f, cof, opac, raf, colors, st.depths.reshape(-1), int(use_depth), st.sorted_fid,
-                              st.perm, st.tile_offsets, width, height, TILE_SIZE, st.tw, st.th, st.out_t,
-                              st.out_last, vf, va, g_m2, g_co, g_op, g_ft)
-        v_m2 = np.empty((C * N, 2))
-        v_co = np.empty((C * N, 3))
-        v_op = np.empty(C * N)
-        v_ft = np.empty((C * N, DO))
-        ck.reduce_pairs(st.goff, g_m2, g_co, g_op, g_ft, v_m2, v_co, v_op, v_ft)
-        del g_m2, g_co, g_op, g_ft
-        v_ft = v_ft.reshape(C, N, DO)
-        v_depths = np.ascontiguousarray(v_ft[..., D]) if use_depth else np.zeros((C, N))
-        v_means = np.empty((N, 3))
-        v_quats = np.empty((N, 4))
-        v_scales = np.empty((N, 3))
-        ck.project_backward(means, quats, scales, viewmats, Ks, width, height, EPS2D, st.radii,
-                            v_m2.reshape(C, N, 2), v_depths, v_co.reshape(C, N, 3), v_means, v_quats, v_scales)
+        g_pair = _WS.get("g_pair", (M, 6 + DO), wd)
+        ck.composite_backward(st.pack.reshape(C * N, 8), colors, st.depths.reshape(-1), int(use_depth),
+                              st.sorted_fid, st.perm, st.tile_offsets, width, height, TILE_SIZE, st.tw, st.th,
+                              st.out_t, st.out_last, vf, va, g_pair)
+        v_sum = _WS.get("v_sum", (C * N, 6 + DO), wd)
+        ck.reduce_pairs(st.goff, g_pair, v_sum)
+        v_sum = v_sum.reshape(C, N, 6 + DO)
+        v_depths = np.ascontiguousarray(v_sum[..., 6 + D]) if use_depth else np.zeros((C, N), dtype=wd)
+        v_means = np.empty((N, 3), dtype=wd)
+        v_quats = np.empty((N, 4), dtype=wd)
+        v_scales = np.empty((N, 3), dtype=wd)
+        ck.project_backward(means, quats, scales, viewmats, Ks, width, height, EPS2D, st.pack,
+                            np.ascontiguousarray(v_sum[..., 0:2]), v_depths, np.ascontiguousarray(v_sum[..., 2:5]),
+                            v_means, v_quats, v_scales)
+        v_opac = v_sum[..., 5].sum(0)
+        v_colors = v_sum[..., 6:6 + D].sum(0)
 
         def out(a: np.ndarray) -> torch.Tensor:
             return torch.from_numpy(np.ascontiguousarray(a)).to(device=dev, dtype=dt)
 
-        return (out(v_means), out(v_quats), out(v_scales), out(v_op.reshape(C, N).sum(0)),
-                out(v_ft[..., :D].sum(0)), None, None, None, None, None, None, None)
+        return (out(v_means), out(v_quats), out(v_scales), out(v_opac), out(v_colors),
+                None, None, None, None, None, None, None)
 
 
 def rasterize_cpu(
@@ -172,7 +195,7 @@ def rasterize_cpu(
         use_depth: append camera z as a last composited channel
 
     Returns:
-        (Σwᵢfᵢ with the depth channel last when asked, 1 − T_final, meta) [C, H, W, D(+1)], [C, H, W, 1]
+        (Σwᵢfᵢ with the depth channel last when asked, Σwᵢ = 1 − T_final, meta) [C, H, W, D(+1)], [C, H, W, 1]
     """
     if viewmats.requires_grad or Ks.requires_grad:
         raise NotImplementedError(

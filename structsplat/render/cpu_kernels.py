@@ -70,6 +70,37 @@ def _mm_tn(a, b, out):
 
 
 @njit(cache=True, inline="always")
+def _sandwich(viewmats, c, S, T1, out):
+    """out = Rv·S·Rvᵀ with Rv the rotation of camera c (indexed in place: no array views in hot loops)."""
+    for i in range(3):
+        for j in range(3):
+            T1[i, j] = viewmats[c, i, 0] * S[0, j] + viewmats[c, i, 1] * S[1, j] + viewmats[c, i, 2] * S[2, j]
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = T1[i, 0] * viewmats[c, j, 0] + T1[i, 1] * viewmats[c, j, 1] + T1[i, 2] * viewmats[c, j, 2]
+
+
+@njit(cache=True, inline="always")
+def _sandwich_t(viewmats, c, S, T1, out):
+    """out = Rvᵀ·S·Rv with Rv the rotation of camera c."""
+    for i in range(3):
+        for j in range(3):
+            T1[i, j] = viewmats[c, 0, i] * S[0, j] + viewmats[c, 1, i] * S[1, j] + viewmats[c, 2, i] * S[2, j]
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = T1[i, 0] * viewmats[c, 0, j] + T1[i, 1] * viewmats[c, 1, j] + T1[i, 2] * viewmats[c, 2, j]
+
+
+@njit(cache=True, inline="always")
+def _to_camera(viewmats, c, means, n):
+    """Camera-space position of Gaussian n in camera c."""
+    x, y, z = means[n, 0], means[n, 1], means[n, 2]
+    return (viewmats[c, 0, 0] * x + viewmats[c, 0, 1] * y + viewmats[c, 0, 2] * z + viewmats[c, 0, 3],
+            viewmats[c, 1, 0] * x + viewmats[c, 1, 1] * y + viewmats[c, 1, 2] * z + viewmats[c, 1, 3],
+            viewmats[c, 2, 0] * x + viewmats[c, 2, 1] * y + viewmats[c, 2, 2] * z + viewmats[c, 2, 3])
+
+
+@njit(cache=True, inline="always")
 def _rotmat(w, x, y, z, R):
     """Rotation matrix of a unit quaternion (w, x, y, z) into R [3, 3]."""
     R[0, 0] = 1.0 - 2.0 * (y * y + z * z)
@@ -112,8 +143,7 @@ def _clamp_limits(K, c, width, height):
 
 
 @njit(parallel=True, cache=True, fastmath=False)
-def project_forward(means, quats, scales, opacities, viewmats, Ks, width, height, near, far, eps2d,
-                    means2d, depths, conics, radii):
+def project_forward(means, quats, scales, opacities, viewmats, Ks, width, height, near, far, eps2d, pack, depths):
     """EWA projection of every Gaussian into every camera, with gsplat's CUDA culling rules.
 
     Args:
@@ -128,10 +158,9 @@ def project_forward(means, quats, scales, opacities, viewmats, Ks, width, height
         near: near plane
         far: far plane
         eps2d: low-pass blur (px²)
-        means2d: output projected means [C, N, 2]
+        pack: output per (camera, Gaussian), one 64-byte row in float64: (mean2d x, y, conic A, B, C,
+            opacity, radius x, y), radii 0 when culled; what compositing reads per pair [C, N, 8]
         depths: output camera z, written for every entry [C, N]
-        conics: output (A, B, C) [C, N, 3]
-        radii: output box half-extents, 0 when culled [C, N, 2] int32
     """
     N = means.shape[0]
     C = viewmats.shape[0]
@@ -149,27 +178,19 @@ def project_forward(means, quats, scales, opacities, viewmats, Ks, width, height
             _world_covar(quats, scales, n, R, M, S)
             o = opacities[n]
             for c in range(C):
-                V = viewmats[c]
-                px = V[0, 0] * means[n, 0] + V[0, 1] * means[n, 1] + V[0, 2] * means[n, 2] + V[0, 3]
-                py = V[1, 0] * means[n, 0] + V[1, 1] * means[n, 1] + V[1, 2] * means[n, 2] + V[1, 3]
-                pz = V[2, 0] * means[n, 0] + V[2, 1] * means[n, 1] + V[2, 2] * means[n, 2] + V[2, 3]
+                px, py, pz = _to_camera(viewmats, c, means, n)
                 depths[c, n] = pz
-                radii[c, n, 0] = 0
-                radii[c, n, 1] = 0
+                for q in range(8):
+                    pack[c, n, q] = 0.0
+                pack[c, n, 5] = o
                 if pz < near or pz > far:
-                    means2d[c, n, 0] = 0.0
-                    means2d[c, n, 1] = 0.0
-                    conics[c, n, 0] = 0.0
-                    conics[c, n, 1] = 0.0
-                    conics[c, n, 2] = 0.0
                     continue
                 fx, fy, cx, cy = Ks[c, 0, 0], Ks[c, 1, 1], Ks[c, 0, 2], Ks[c, 1, 2]
                 mx = fx * px / pz + cx
                 my = fy * py / pz + cy
-                means2d[c, n, 0] = mx
-                means2d[c, n, 1] = my
-                _mm(V[:3, :3], S, T1)
-                _mm_nt(T1, V[:3, :3], Sc)
+                pack[c, n, 0] = mx
+                pack[c, n, 1] = my
+                _sandwich(viewmats, c, S, T1, Sc)
                 lxn, lxp, lyn, lyp = _clamp_limits(Ks, c, width, height)
                 tx = pz * min(lxp, max(-lxn, px / pz))
                 ty = pz * min(lyp, max(-lyn, py / pz))
@@ -185,9 +206,9 @@ def project_forward(means, quats, scales, opacities, viewmats, Ks, width, height
                 det = a * d - b * cov[1, 0]
                 if det <= 0.0:
                     continue
-                conics[c, n, 0] = d / det
-                conics[c, n, 1] = -b / det
-                conics[c, n, 2] = a / det
+                pack[c, n, 2] = d / det
+                pack[c, n, 3] = -b / det
+                pack[c, n, 4] = a / det
                 if o < ALPHA_THRESHOLD:
                     continue
                 k = min(RADIUS_K_MAX, math.sqrt(2.0 * math.log(o / ALPHA_THRESHOLD)))
@@ -197,12 +218,12 @@ def project_forward(means, quats, scales, opacities, viewmats, Ks, width, height
                     continue
                 if mx + rx <= 0.0 or mx - rx >= width or my + ry <= 0.0 or my - ry >= height:
                     continue
-                radii[c, n, 0] = np.int32(rx)
-                radii[c, n, 1] = np.int32(ry)
+                pack[c, n, 6] = rx
+                pack[c, n, 7] = ry
 
 
 @njit(parallel=True, cache=True, fastmath=False)
-def project_backward(means, quats, scales, viewmats, Ks, width, height, eps2d, radii,
+def project_backward(means, quats, scales, viewmats, Ks, width, height, eps2d, pack,
                      v_means2d, v_depths, v_conics, v_means, v_quats, v_scales):
     """Vector-Jacobian product of ``project_forward`` for the visible entries.
 
@@ -219,7 +240,7 @@ def project_backward(means, quats, scales, viewmats, Ks, width, height, eps2d, r
         width: image width
         height: image height
         eps2d: low-pass blur (px²)
-        radii: box half-extents from the forward [C, N, 2]
+        pack: the forward's per-(camera, Gaussian) rows; radii in columns 6, 7 [C, N, 8]
         v_means2d: dL/d means2d [C, N, 2]
         v_depths: dL/d camera z [C, N]
         v_conics: dL/d conics [C, N, 3]
@@ -254,16 +275,12 @@ def project_backward(means, quats, scales, viewmats, Ks, width, height, eps2d, r
             vm2 = 0.0
             any_vis = False
             for c in range(C):
-                if radii[c, n, 0] <= 0 or radii[c, n, 1] <= 0:
+                if pack[c, n, 6] <= 0 or pack[c, n, 7] <= 0:
                     continue
                 any_vis = True
-                V = viewmats[c]
-                px = V[0, 0] * means[n, 0] + V[0, 1] * means[n, 1] + V[0, 2] * means[n, 2] + V[0, 3]
-                py = V[1, 0] * means[n, 0] + V[1, 1] * means[n, 1] + V[1, 2] * means[n, 2] + V[1, 3]
-                pz = V[2, 0] * means[n, 0] + V[2, 1] * means[n, 1] + V[2, 2] * means[n, 2] + V[2, 3]
+                px, py, pz = _to_camera(viewmats, c, means, n)
                 fx, fy = Ks[c, 0, 0], Ks[c, 1, 1]
-                _mm(V[:3, :3], S, T1)
-                _mm_nt(T1, V[:3, :3], Sc)
+                _sandwich(viewmats, c, S, T1, Sc)
                 lxn, lxp, lyn, lyp = _clamp_limits(Ks, c, width, height)
                 rxz = px / pz
                 ryz = py / pz
@@ -318,12 +335,11 @@ def project_backward(means, quats, scales, viewmats, Ks, width, height, eps2d, r
                     vpy += vty
                 else:
                     vpz += (ty * iz) * vty
-                vm0 += V[0, 0] * vpx + V[1, 0] * vpy + V[2, 0] * vpz
-                vm1 += V[0, 1] * vpx + V[1, 1] * vpy + V[2, 1] * vpz
-                vm2 += V[0, 2] * vpx + V[1, 2] * vpy + V[2, 2] * vpz
+                vm0 += viewmats[c, 0, 0] * vpx + viewmats[c, 1, 0] * vpy + viewmats[c, 2, 0] * vpz
+                vm1 += viewmats[c, 0, 1] * vpx + viewmats[c, 1, 1] * vpy + viewmats[c, 2, 1] * vpz
+                vm2 += viewmats[c, 0, 2] * vpx + viewmats[c, 1, 2] * vpy + viewmats[c, 2, 2] * vpz
                 # Σc = Rv·Σ·Rvᵀ  ->  v_Σ += Rvᵀ·v_Σc·Rv
-                _mm_tn(V[:3, :3], vSc, T1)
-                _mm(T1, V[:3, :3], Sc)
+                _sandwich_t(viewmats, c, vSc, T1, Sc)
                 for i in range(3):
                     for j in range(3):
                         vS[i, j] += Sc[i, j]
@@ -363,65 +379,68 @@ def project_backward(means, quats, scales, viewmats, Ks, width, height, eps2d, r
 # tile binning
 
 
+@njit(cache=True, inline="always")
+def _tile_range(pack, f, tile_size, tile_w, tile_h):
+    """Tiles (x0, x1, y0, y1), ends exclusive, touched by the box of row f; empty when culled.
+
+    float32 arithmetic, as gsplat computes the tile range: it decides ties on exact tile lines.
+    """
+    rx, ry = pack[f, 6], pack[f, 7]
+    if rx <= 0 or ry <= 0:
+        return 0, 0, 0, 0
+    ts = np.float32(tile_size)
+    mx, my = np.float32(pack[f, 0]) / ts, np.float32(pack[f, 1]) / ts
+    ex, ey = np.float32(rx) / ts, np.float32(ry) / ts
+    x0 = min(max(math.floor(mx - ex), 0), tile_w)
+    x1 = min(max(math.ceil(mx + ex), 0), tile_w)
+    y0 = min(max(math.floor(my - ey), 0), tile_h)
+    y1 = min(max(math.ceil(my + ey), 0), tile_h)
+    return x0, max(x0, x1), y0, max(y0, y1)
+
+
 @njit(parallel=True, cache=True, fastmath=False)
-def tile_boxes(means2d, radii, tile_size, tile_w, tile_h, boxes, counts):
-    """Tile range of every (camera, Gaussian) and the number of tiles it touches.
+def tile_counts(pack, tile_size, tile_w, tile_h, gauss_offsets):
+    """Tiles touched by every (camera, Gaussian), as an inclusive prefix sum: the pair offsets.
 
     Args:
-        means2d: projected means [C, N, 2]
-        radii: box half-extents, 0 when culled [C, N, 2]
+        pack: per-row (mx, my, A, B, C, o, rx, ry) [C*N, 8]
         tile_size: tile edge in pixels
         tile_w: tiles per row
         tile_h: tiles per column
-        boxes: output (x0, x1, y0, y1), end exclusive [C*N, 4] int32
-        counts: output tiles touched [C*N] int64
+        gauss_offsets: output first pair of each row; entry 0 is 0, entry f+1 ends row f [C*N + 1] int64
     """
-    C, N = radii.shape[0], radii.shape[1]
-    for f in prange(C * N):
-        c = f // N
-        n = f - c * N
-        rx, ry = radii[c, n, 0], radii[c, n, 1]
-        if rx <= 0 or ry <= 0:
-            counts[f] = 0
-            for q in range(4):
-                boxes[f, q] = 0
-            continue
-        # float32, as gsplat computes the tile range (it decides ties on exact tile lines)
-        ts = np.float32(tile_size)
-        mx, my = np.float32(means2d[c, n, 0]) / ts, np.float32(means2d[c, n, 1]) / ts
-        fx, fy = np.float32(rx) / ts, np.float32(ry) / ts
-        x0 = min(max(math.floor(mx - fx), 0), tile_w)
-        x1 = min(max(math.ceil(mx + fx), 0), tile_w)
-        y0 = min(max(math.floor(my - fy), 0), tile_h)
-        y1 = min(max(math.ceil(my + fy), 0), tile_h)
-        boxes[f, 0] = x0
-        boxes[f, 1] = x1
-        boxes[f, 2] = y0
-        boxes[f, 3] = y1
-        counts[f] = max(x1 - x0, 0) * max(y1 - y0, 0)
+    CN = pack.shape[0]
+    gauss_offsets[0] = 0
+    for f in prange(CN):
+        x0, x1, y0, y1 = _tile_range(pack, f, tile_size, tile_w, tile_h)
+        gauss_offsets[f + 1] = (x1 - x0) * (y1 - y0)
+    for f in range(CN):
+        gauss_offsets[f + 1] += gauss_offsets[f]
 
 
 @njit(parallel=True, cache=True, fastmath=False)
-def fill_pairs(boxes, gauss_offsets, N, tile_w, tile_h, pair_tile, pair_fid):
+def fill_pairs(pack, gauss_offsets, N, tile_size, tile_w, tile_h, pair_tile, pair_fid):
     """Write every (Gaussian, tile) pair, grouped by flatten id (the "unsorted" order).
 
     Args:
-        boxes: tile ranges [C*N, 4]
-        gauss_offsets: first pair of each flatten id, exclusive prefix sum of the counts [C*N + 1]
+        pack: per-row (mx, my, A, B, C, o, rx, ry) [C*N, 8]
+        gauss_offsets: first pair of each flatten id [C*N + 1]
         N: Gaussians per camera
+        tile_size: tile edge in pixels
         tile_w: tiles per row
         tile_h: tiles per column
         pair_tile: output global tile id (camera-major) of each pair [M] int32
         pair_fid: output flatten id of each pair [M] int32
     """
-    CN = boxes.shape[0]
+    CN = pack.shape[0]
     for f in prange(CN):
         k = gauss_offsets[f]
         if gauss_offsets[f + 1] == k:
             continue
+        x0, x1, y0, y1 = _tile_range(pack, f, tile_size, tile_w, tile_h)
         base = (f // N) * tile_w * tile_h
-        for ty in range(boxes[f, 2], boxes[f, 3]):
-            for tx in range(boxes[f, 0], boxes[f, 1]):
+        for ty in range(y0, y1):
+            for tx in range(x0, x1):
                 pair_tile[k] = base + ty * tile_w + tx
                 pair_fid[k] = f
                 k += 1
@@ -469,18 +488,23 @@ def sort_tiles_by_depth(tile_offsets, perm, pair_fid, depths_flat, tiles_per_cam
         s, e = tile_offsets[t], tile_offsets[t + 1]
         if e == s:
             continue
-        key = np.empty(e - s, dtype=np.float32)
+        # (float32 depth bits << 32 | position in the run): unique keys, so a plain sort is stable in effect;
+        # the run is in flatten-id order before sorting, so equal depths keep flatten-id order
+        key = np.empty(e - s, dtype=np.int64)
+        one = np.empty(1, dtype=np.float32)
+        bits = one.view(np.uint32)
         for i in range(e - s):
-            key[i] = np.float32(depths_flat[pair_fid[perm[s + i]]])
-        order = np.argsort(key, kind="mergesort")
+            one[0] = np.float32(depths_flat[pair_fid[perm[s + i]]])
+            key[i] = (np.int64(bits[0]) << 32) | i
+        key.sort()
         run = perm[s:e].copy()
-        bits = key.view(np.uint32)
         cam = t // tiles_per_cam
         head = (np.int64(cam) << (32 + key_bits)) | (np.int64(t - cam * tiles_per_cam) << 32)
         for i in range(e - s):
-            perm[s + i] = run[order[i]]
-            sorted_fid[s + i] = pair_fid[perm[s + i]]
-            sorted_keys[s + i] = head | np.int64(bits[order[i]])
+            j = key[i] & 0xFFFFFFFF
+            perm[s + i] = run[j]
+            sorted_fid[s + i] = pair_fid[run[j]]
+            sorted_keys[s + i] = head | (key[i] >> 32)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -496,15 +520,12 @@ def _pixel_span(m, r, lo, hi):
 
 
 @njit(parallel=True, cache=True, fastmath=False)
-def composite_forward(means2d, conics, opacities, radii, colors, depths, use_depth, sorted_fid, tile_offsets,
-                      width, height, tile_size, tile_w, tile_h, out_feat, out_t, out_last, out_count):
+def composite_forward(pack, colors, depths, use_depth, sorted_fid, tile_offsets, width, height, tile_size, tile_w,
+                      tile_h, out_feat, out_alpha, out_t, out_last, out_count):
     """Front-to-back compositing of every tile (gsplat's alpha cap, skip and stop rules).
 
     Args:
-        means2d: projected means [C*N, 2]
-        conics: (A, B, C) [C*N, 3]
-        opacities: activated opacities [N]
-        radii: box half-extents [C*N, 2]
+        pack: (mx, my, A, B, C, opacity, rx, ry) from ``project_forward`` [C*N, 8]
         colors: colour features [N, D]
         depths: camera z, the extra channel when ``use_depth`` [C*N]
         use_depth: 1 to composite camera z as a last channel
@@ -516,12 +537,13 @@ def composite_forward(means2d, conics, opacities, radii, colors, depths, use_dep
         tile_w: tiles per row
         tile_h: tiles per column
         out_feat: output Σwᵢfᵢ [C, H, W, D + use_depth]
+        out_alpha: output Σwᵢ, which equals 1 − T_final but keeps its precision where alpha is small [C, H, W]
         out_t: output final transmittance [C, H, W]
         out_last: output exclusive end (sorted slot) of each pixel's composited run [C, H, W] int32
         out_count: output composited Gaussians per pixel [C, H, W] int32
     """
     n_tiles = tile_offsets.shape[0] - 1
-    N = opacities.shape[0]
+    N = colors.shape[0]
     D = colors.shape[1]
     DO = D + use_depth
     per_cam = tile_w * tile_h
@@ -538,6 +560,7 @@ def composite_forward(means2d, conics, opacities, radii, colors, depths, use_dep
         s, e = tile_offsets[t], tile_offsets[t + 1]
         T = np.ones(npix)
         acc = np.zeros((npix, DO))
+        asum = np.zeros(npix)
         last = np.full(npix, s, dtype=np.int32)
         cnt = np.zeros(npix, dtype=np.int32)
         done = np.zeros(npix, dtype=np.bool_)
@@ -547,11 +570,11 @@ def composite_forward(means2d, conics, opacities, radii, colors, depths, use_dep
                 break
             f = sorted_fid[k]
             g = f % N
-            mx, my = means2d[f, 0], means2d[f, 1]
-            cA, cB, cC = conics[f, 0], conics[f, 1], conics[f, 2]
-            o = opacities[g]
-            i0, i1 = _pixel_span(my, radii[f, 1], y_lo, y_hi)
-            j0, j1 = _pixel_span(mx, radii[f, 0], x_lo, x_hi)
+            mx, my = pack[f, 0], pack[f, 1]
+            cA, cB, cC = pack[f, 2], pack[f, 3], pack[f, 4]
+            o = pack[f, 5]
+            i0, i1 = _pixel_span(my, pack[f, 7], y_lo, y_hi)
+            j0, j1 = _pixel_span(mx, pack[f, 6], x_lo, x_hi)
             for i in range(i0, i1):
                 dy = my - (i + 0.5)
                 for j in range(j0, j1):
@@ -575,6 +598,7 @@ def composite_forward(means2d, conics, opacities, radii, colors, depths, use_dep
                         acc[p, ch] += wgt * colors[g, ch]
                     if use_depth:
                         acc[p, D] += wgt * depths[f]
+                    asum[p] += wgt
                     T[p] = t_next
                     last[p] = k + 1
                     cnt[p] += 1
@@ -583,22 +607,19 @@ def composite_forward(means2d, conics, opacities, radii, colors, depths, use_dep
                 p = (i - y_lo) * pw + (j - x_lo)
                 for ch in range(DO):
                     out_feat[c, i, j, ch] = acc[p, ch]
+                out_alpha[c, i, j] = asum[p]
                 out_t[c, i, j] = T[p]
                 out_last[c, i, j] = last[p]
                 out_count[c, i, j] = cnt[p]
 
 
 @njit(parallel=True, cache=True, fastmath=False)
-def composite_backward(means2d, conics, opacities, radii, colors, depths, use_depth, sorted_fid, perm,
-                       tile_offsets, width, height, tile_size, tile_w, tile_h, out_t, out_last,
-                       v_feat, v_alpha, g_mean2d, g_conic, g_opac, g_feat):
-    """Back-to-front gradient pass, per pair (Gaussian, tile); alpha = 1 − T_final.
+def composite_backward(pack, colors, depths, use_depth, sorted_fid, perm, tile_offsets, width, height, tile_size,
+                       tile_w, tile_h, out_t, out_last, v_feat, v_alpha, g_pair):
+    """Back-to-front gradient pass, per pair (Gaussian, tile); alpha = Σwᵢ = 1 − T_final.
 
     Args:
-        means2d: projected means [C*N, 2]
-        conics: (A, B, C) [C*N, 3]
-        opacities: activated opacities [N]
-        radii: box half-extents [C*N, 2]
+        pack: (mx, my, A, B, C, opacity, rx, ry) from ``project_forward`` [C*N, 8]
         colors: colour features [N, D]
         depths: camera z [C*N]
         use_depth: 1 when a depth channel was composited
@@ -614,13 +635,10 @@ def composite_backward(means2d, conics, opacities, radii, colors, depths, use_de
         out_last: exclusive end of each pixel's composited run [C, H, W]
         v_feat: dL/d Σwᵢfᵢ [C, H, W, D + use_depth]
         v_alpha: dL/d alpha [C, H, W]
-        g_mean2d: output dL/d mean2d per unsorted pair [M, 2]
-        g_conic: output dL/d conic per unsorted pair [M, 3]
-        g_opac: output dL/d opacity per unsorted pair [M]
-        g_feat: output dL/d feature per unsorted pair [M, D + use_depth]
+        g_pair: output per unsorted pair: dL/d (mx, my, A, B, C, opacity, features...) [M, 6 + D + use_depth]
     """
     n_tiles = tile_offsets.shape[0] - 1
-    N = opacities.shape[0]
+    N = colors.shape[0]
     D = colors.shape[1]
     DO = D + use_depth
     per_cam = tile_w * tile_h
@@ -656,28 +674,20 @@ def composite_backward(means2d, conics, opacities, radii, colors, depths, use_de
                 va[p] = v_alpha[c, i, j]
                 for ch in range(DO):
                     vf[p, ch] = v_feat[c, i, j, ch]
-        for k in range(s, e):
-            u = perm[k]
-            g_mean2d[u, 0] = 0.0
-            g_mean2d[u, 1] = 0.0
-            g_conic[u, 0] = 0.0
-            g_conic[u, 1] = 0.0
-            g_conic[u, 2] = 0.0
-            g_opac[u] = 0.0
-            for ch in range(DO):
-                g_feat[u, ch] = 0.0
+        for k in range(k_end, e):
+            g_pair[perm[k], :] = 0.0
         for k in range(k_end - 1, s - 1, -1):
             f = sorted_fid[k]
             g = f % N
-            mx, my = means2d[f, 0], means2d[f, 1]
-            cA, cB, cC = conics[f, 0], conics[f, 1], conics[f, 2]
-            o = opacities[g]
+            mx, my = pack[f, 0], pack[f, 1]
+            cA, cB, cC = pack[f, 2], pack[f, 3], pack[f, 4]
+            o = pack[f, 5]
             for ch in range(D):
                 feat[ch] = colors[g, ch]
             if use_depth:
                 feat[D] = depths[f]
-            i0, i1 = _pixel_span(my, radii[f, 1], y_lo, y_hi)
-            j0, j1 = _pixel_span(mx, radii[f, 0], x_lo, x_hi)
+            i0, i1 = _pixel_span(my, pack[f, 7], y_lo, y_hi)
+            j0, j1 = _pixel_span(mx, pack[f, 6], x_lo, x_hi)
             gmx = 0.0
             gmy = 0.0
             gA = 0.0
@@ -717,53 +727,29 @@ def composite_backward(means2d, conics, opacities, radii, colors, depths, use_de
                         gB += v_sig * dx * dy
                         gC += 0.5 * v_sig * dy * dy
             u = perm[k]
-            g_mean2d[u, 0] = gmx
-            g_mean2d[u, 1] = gmy
-            g_conic[u, 0] = gA
-            g_conic[u, 1] = gB
-            g_conic[u, 2] = gC
-            g_opac[u] = go
+            g_pair[u, 0] = gmx
+            g_pair[u, 1] = gmy
+            g_pair[u, 2] = gA
+            g_pair[u, 3] = gB
+            g_pair[u, 4] = gC
+            g_pair[u, 5] = go
             for ch in range(DO):
-                g_feat[u, ch] = gf[ch]
+                g_pair[u, 6 + ch] = gf[ch]
 
 
 @njit(parallel=True, cache=True, fastmath=False)
-def reduce_pairs(gauss_offsets, g_mean2d, g_conic, g_opac, g_feat, v_means2d, v_conics, v_opac, v_feat):
+def reduce_pairs(gauss_offsets, g_pair, v_sum):
     """Sum the per-pair gradients of each flatten id (its pairs are contiguous in the unsorted order).
 
     Args:
         gauss_offsets: first unsorted pair of each flatten id [C*N + 1]
-        g_mean2d: per-pair dL/d mean2d [M, 2]
-        g_conic: per-pair dL/d conic [M, 3]
-        g_opac: per-pair dL/d opacity [M]
-        g_feat: per-pair dL/d features [M, DO]
-        v_means2d: output [C*N, 2]
-        v_conics: output [C*N, 3]
-        v_opac: output [C*N]
-        v_feat: output [C*N, DO]
+        g_pair: per-pair gradients from ``composite_backward`` [M, K]
+        v_sum: output per flatten id [C*N, K]
     """
-    DO = g_feat.shape[1]
+    K = g_pair.shape[1]
     for f in prange(gauss_offsets.shape[0] - 1):
-        a0 = 0.0
-        a1 = 0.0
-        b0 = 0.0
-        b1 = 0.0
-        b2 = 0.0
-        oo = 0.0
-        for ch in range(DO):
-            v_feat[f, ch] = 0.0
-        for k in range(gauss_offsets[f], gauss_offsets[f + 1]):
-            a0 += g_mean2d[k, 0]
-            a1 += g_mean2d[k, 1]
-            b0 += g_conic[k, 0]
-            b1 += g_conic[k, 1]
-            b2 += g_conic[k, 2]
-            oo += g_opac[k]
-            for ch in range(DO):
-                v_feat[f, ch] += g_feat[k, ch]
-        v_means2d[f, 0] = a0
-        v_means2d[f, 1] = a1
-        v_conics[f, 0] = b0
-        v_conics[f, 1] = b1
-        v_conics[f, 2] = b2
-        v_opac[f] = oo
+        for q in range(K):
+            acc = 0.0
+            for k in range(gauss_offsets[f], gauss_offsets[f + 1]):
+                acc += g_pair[k, q]
+            v_sum[f, q] = acc
