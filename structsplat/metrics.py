@@ -51,6 +51,7 @@ from torch import nn
 __all__ = [
     "LPIPS",
     "LPIPS_EVAL_NET",
+    "LPIPS_DIR_ENV",
     "LPIPS_FILES",
     "LPIPS_TRAIN_NET",
     "LpipsUnavailable",
@@ -59,6 +60,7 @@ __all__ = [
     "lpips_available",
     "lpips_from_features",
     "lpips_missing_message",
+    "lpips_paths",
     "psnr",
     "ssim",
 ]
@@ -467,6 +469,31 @@ def lpips_available(paths: Sequence[str | os.PathLike[str] | None]) -> bool:
         paths: the backbone and linear-layer files [2]
     """
     return len(paths) > 0 and all(p is not None and Path(p).is_file() for p in paths)
+
+
+LPIPS_DIR_ENV = "STRUCTSPLAT_LPIPS_DIR"
+
+
+def lpips_paths(net: str = LPIPS_EVAL_NET, folder: str | os.PathLike[str] | None = None) -> tuple[Path, Path]:
+    """Where the two LPIPS files of ``net`` are expected (they may not exist; nothing is fetched).
+
+    The folder is, in order: ``folder``, the ``STRUCTSPLAT_LPIPS_DIR`` environment variable, or
+    torch's hub checkpoint folder (``$TORCH_HOME/hub/checkpoints``, where torchvision caches its
+    backbones). File names are those of :data:`LPIPS_FILES`.
+
+    Args:
+        net: ``"alex"`` or ``"vgg"``
+        folder: folder holding both files
+
+    Returns:
+        (backbone path, linear-layer path).
+    """
+    if net not in LPIPS_FILES:
+        raise ValueError(f"LPIPS net must be one of {sorted(LPIPS_FILES)}, got {net!r}")
+    if folder is None:
+        folder = os.environ.get(LPIPS_DIR_ENV) or Path(torch.hub.get_dir()) / "checkpoints"
+    backbone, linear = LPIPS_FILES[net]
+    return Path(folder) / backbone, Path(folder) / linear
 
 
 _WARNED: set[str] = set()

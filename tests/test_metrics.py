@@ -19,6 +19,7 @@ from structsplat.metrics import (
     lpips_available,
     lpips_from_features,
     lpips_missing_message,
+    lpips_paths,
     psnr,
     ssim,
 )
@@ -327,3 +328,16 @@ def test_lpips_missing_files_message_once(tmp_path):
         assert load_lpips(bp, gone, net="alex") is None
     assert len([w for w in caught if "unavailable" in str(w.message)]) == 1
     assert isinstance(load_lpips(bp, lp), LPIPS)
+
+
+def test_lpips_paths(tmp_path, monkeypatch):
+    assert lpips_paths("vgg", tmp_path) == (tmp_path / "vgg16-397923af.pth", tmp_path / "vgg.pth")
+    monkeypatch.setenv("STRUCTSPLAT_LPIPS_DIR", str(tmp_path / "env"))
+    assert lpips_paths("alex") == (tmp_path / "env" / "alexnet-owt-7be5be79.pth", tmp_path / "env" / "alex.pth")
+    monkeypatch.delenv("STRUCTSPLAT_LPIPS_DIR")
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "th"))
+    assert lpips_paths("alex")[0] == tmp_path / "th" / "hub" / "checkpoints" / "alexnet-owt-7be5be79.pth"
+    with pytest.raises(ValueError, match="net"):
+        lpips_paths("squeeze")
+    bp, lp, *_ = _alex_files(tmp_path)
+    assert (bp, lp) == lpips_paths("alex", tmp_path) and lpips_available(lpips_paths("alex", tmp_path))
