@@ -295,9 +295,9 @@ def main(argv: list[str] | None = None) -> int:
     if len(args) != 1:
         print("usage: python -m structsplat.compat FOLDER", file=sys.stderr)
         return 2
-    torch.set_grad_enabled(False)
     try:
-        diffs, bounds = check_fixture_with_bounds(args[0])
+        with torch.no_grad():
+            diffs, bounds = check_fixture_with_bounds(args[0])
     except (OSError, ValueError, KeyError) as exc:
         print(f"structsplat.compat: error: {exc}", file=sys.stderr)
         return 2

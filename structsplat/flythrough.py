@@ -84,7 +84,8 @@ def render_frames(gaussians: Gaussians, cameras: Cameras, *, backend: str = "aut
 
 def write_flythrough(path: Path, gaussians: Gaussians, cameras: Cameras, options: FlythroughOptions,
                      reporter: Reporter | None = None,
-                     depth_range: tuple[float, float] | None = None) -> tuple[Path, Cameras]:
+                     depth_range: tuple[float, float] | None = None,
+                     keep_frames: list[np.ndarray] | None = None) -> tuple[Path, Cameras]:
     """Make the camera path, render it and write the video atomically.
 
     Args:
@@ -94,6 +95,7 @@ def write_flythrough(path: Path, gaussians: Gaussians, cameras: Cameras, options
         options: fly-through settings
         reporter: progress reporter
         depth_range: fixed (near, far) for colourising depth, so colours do not flicker between frames
+        keep_frames: if given, receives every RGB frame (uint8 [H, W, 3]), e.g. for a rerun recording
 
     Returns:
         (the video path, the path's cameras).
@@ -104,6 +106,8 @@ def write_flythrough(path: Path, gaussians: Gaussians, cameras: Cameras, options
     with VideoWriter(path, options.fps, frames_dir=options.frames_dir, depth_range=depth_range) as writer:
         for rgb, depth, valid in render_frames(gaussians, path_cams, backend=options.backend,
                                                with_depth=options.with_depth, reporter=reporter):
+            if keep_frames is not None:
+                keep_frames.append(rgb)
             if depth is not None:
                 writer.write(rgb, depth=np.nan_to_num(depth), valid=valid)
             else:

@@ -354,18 +354,18 @@ def save_reconstruction(rec: Reconstruction, out: Path, *, force: bool, colmap: 
         reporter.advance(task)
         reporter.done(task)
         rec.timings["write"] = time.perf_counter() - t0
-        fly_frames = fly_cams = None
+        fly_frames: list[np.ndarray] | None = [] if rerun else None
+        fly_cams = None
         if flythrough is not None:
             t1 = time.perf_counter()
             near_far = robust_near_far(rec.depths.reshape(-1, rec.depths.shape[-1]).numpy())
             _, fly_cams = write_flythrough(tmp / "flythrough.mp4", rec.gaussians, rec.cameras, flythrough,
-                                           reporter=reporter, depth_range=near_far)
+                                           reporter=reporter, depth_range=near_far, keep_frames=fly_frames)
             written["flythrough"] = "flythrough.mp4"
             rec.timings["flythrough"] = time.perf_counter() - t1
-            del fly_frames
         if rerun:
             t2 = time.perf_counter()
-            written.update(_log_rerun(rec, tmp, rerun, fly_cams, flythrough))
+            written.update(_log_rerun(rec, tmp, rerun, fly_cams, fly_frames or None))
             rec.timings["rerun"] = time.perf_counter() - t2
         report = {
             "format": "structsplat-report", "version": 1,
@@ -387,18 +387,14 @@ def save_reconstruction(rec: Reconstruction, out: Path, *, force: bool, colmap: 
 
 
 def _log_rerun(rec: Reconstruction, tmp: Path, mode: str, fly_cams: Cameras | None,
-               flythrough: FlythroughOptions | None) -> dict[str, str]:
+               fly_frames: list[np.ndarray] | None) -> dict[str, str]:
     from structsplat.io.rerun import log_reconstruction
 
     target = f"save:{tmp / 'scene.rrd'}" if mode == "save" else mode
-    fly_frames = None
-    if fly_cams is not None and flythrough is not None:
-        from structsplat.flythrough import render_frames
-
-        fly_frames = [rgb for rgb, _, _ in render_frames(rec.gaussians, fly_cams, backend=flythrough.backend)]
     views = np.stack([_image_u8(v) for v in rec.views])
     log_reconstruction(target, images=views, cameras=rec.cameras, depths=rec.depths.numpy(),
-                       gaussians=rec.gaussians, flythrough_frames=fly_frames, flythrough_cameras=fly_cams)
+                       gaussians=rec.gaussians, flythrough_frames=fly_frames,
+                       flythrough_cameras=fly_cams if fly_frames else None)
     return {"rerun": "scene.rrd"} if mode == "save" else {}
 
 

@@ -93,3 +93,32 @@ def test_existing_output_needs_force(tmp_path, fox, small_checkpoint):
     result = _run(fox, "--out", out, "--model", small_checkpoint, "--no-flythrough", "--force", "--quiet")
     assert result.exit_code == 0, result.output
     assert not (out / "precious.txt").exists() and (out / "gaussians.ply").is_file()
+
+
+def test_rerun_recording_holds_views_cameras_gaussians_and_flythrough(tmp_path, fox, small_checkpoint):
+    import rerun as rr
+
+    out = tmp_path / "rr"
+    result = _run(fox, "--out", out, "--model", small_checkpoint, "--frames", 4, "--rerun", "save", "--quiet")
+    assert result.exit_code == 0, result.output
+    reader = rr.chunk.RrdReader(out / "scene.rrd")
+    reader.store()  # complete file (footer written before the rename)
+    entities: dict[str, set] = {}
+    frames = set()
+    for chunk in reader.stream():
+        rb = chunk.to_record_batch()
+        entities.setdefault(chunk.entity_path, set()).update(n for n in rb.schema.names if ":" in n)
+        if chunk.entity_path == "/world/flythrough" and "frame" in rb.schema.names:
+            frames.update(rb.column("frame").to_pylist())
+    cams, _ = read_cameras_json(out / "cameras.json")
+    for name in cams.names:
+        path = "/world/cameras/" + rr.escape_entity_path_part(name)
+        assert any("Pinhole" in c for c in entities[path])
+        assert any("Transform3D" in c for c in entities[path])
+        assert any("Image" in c for c in entities[path + "/image"])
+        assert any("DepthImage" in c for c in entities[path + "/depth"])
+    assert any("Points3D" in c for c in entities["/world/gaussians/points"])
+    assert any("Ellipsoids3D" in c for c in entities["/world/gaussians/ellipsoids"])
+    assert frames == {0, 1, 2, 3}
+    report = json.loads((out / "report.json").read_text())
+    assert report["outputs"]["rerun"] == "scene.rrd"

@@ -1,0 +1,20 @@
+"""Suite-wide guards: no test may leave global torch state changed for the tests after it."""
+
+import pytest
+import torch
+
+
+@pytest.fixture(autouse=True)
+def _torch_global_state_is_restored():
+    grad, dtype, threads = torch.is_grad_enabled(), torch.get_default_dtype(), torch.get_num_threads()
+    yield
+    leaked = []
+    if torch.is_grad_enabled() != grad:
+        leaked.append("grad mode")
+        torch.set_grad_enabled(grad)
+    if torch.get_default_dtype() != dtype:
+        leaked.append("default dtype")
+        torch.set_default_dtype(dtype)
+    if torch.get_num_threads() != threads:
+        torch.set_num_threads(threads)  # restored silently: thread count changes are legitimate in benchmarks
+    assert not leaked, f"the test left global torch state changed: {', '.join(leaked)}"
