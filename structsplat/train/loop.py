@@ -1,0 +1,262 @@
+"""The training loop: ``train(config)`` for one process or many (torchrun + DDP).
+
+Per optimizer step: set the WSD learning rate; for each of ``grad_accum`` micro-steps draw a
+batch (a pure function of seed and example number, see :mod:`structsplat.train.data`), run
+:class:`~structsplat.train.step.TrainStep` and back-propagate ``loss / grad_accum`` (DDP
+synchronises gradients on the last micro-step only); clip the global gradient norm; AdamW step.
+Every ``log_every`` steps the loss terms (averaged over micro-steps and processes), learning
+rate, gradient norm and throughput go to ``metrics.jsonl``; every ``ckpt_every`` steps and at
+the end a checkpoint is written (:mod:`structsplat.train.checkpoint`). Resuming restores model,
+optimizer, schedule step and RNG state, so N steps straight and N/2 + resume + N/2 give the same
+parameters.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import platform
+import time
+from collections.abc import Callable
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+
+import structsplat
+from structsplat.models.presets import PRESETS, create_model
+from structsplat.train.checkpoint import (
+    find_latest,
+    load_training_state,
+    prune_checkpoints,
+    restore_rng,
+    save_training_checkpoint,
+)
+from structsplat.train.config import ConfigError, TrainConfig, dump_config
+from structsplat.train.data import TrainingData, example_index
+from structsplat.train.losses import StructSplatLoss, wsd_factor
+from structsplat.train.runtime import (
+    DistInfo,
+    MetricsLog,
+    autocast_dtype,
+    init_distributed,
+    pick_device,
+    shutdown_distributed,
+)
+from structsplat.train.step import TrainStep, freeze, trainable_parameters
+
+__all__ = ["TrainResult", "train"]
+
+log = logging.getLogger("structsplat.train")
+
+
+@dataclass
+class TrainResult:
+    """What a run did.
+
+    Args:
+        run_dir: the run folder
+        step: optimizer steps done
+        checkpoint: the last checkpoint folder
+        last: the last logged metric record
+        notes: one-line notes (LPIPS off, TensorBoard skipped, ...)
+    """
+
+    run_dir: Path
+    step: int
+    checkpoint: Path | None
+    last: dict[str, Any] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+
+def _load_model(config: TrainConfig, resume_folder: Path | None):
+    if resume_folder is not None:
+        return create_model(resume_folder, progress=False).model
+    spec = config.model.preset
+    if spec in PRESETS:
+        if config.model.weights == "random":
+            return create_model(spec, random_init=True).model
+        return create_model(spec, weights=config.model.weights, progress=False).model
+    return create_model(spec, progress=False).model
+
+
+class _Progress:
+    """Rich progress bar with loss and throughput on stderr, or nothing."""
+
+    def __init__(self, enabled: bool, total: int, start: int) -> None:
+        self.bar = None
+        if not enabled:
+            return
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        self.bar = Progress(TextColumn("train"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                            TimeRemainingColumn(), console=Console(stderr=True))
+        self.bar.start()
+        self.task = self.bar.add_task("train", total=total, completed=start, info="")
+
+    def update(self, step: int, info: str | None = None) -> None:
+        if self.bar is not None:
+            self.bar.update(self.task, completed=step, **({"info": info} if info is not None else {}))
+
+    def print(self, text: str) -> None:
+        if self.bar is not None:
+            self.bar.console.print(text)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+def train(config: TrainConfig, *, resume: bool | str | os.PathLike[str] = False, quiet: bool = False,
+          say: Callable[[str], None] | None = None) -> TrainResult:
+    """Train (or fine-tune) a StructSplat decoder; one process, or each process of a torchrun job.
+
+    Args:
+        config: the validated configuration
+        resume: True continues from the latest checkpoint in ``config.output_dir``; a path names a
+            checkpoint folder (or run folder); False starts fresh
+        quiet: no progress bar and no notes on the terminal (files are still written)
+        say: where notes go (default: the progress console, or ``logging``)
+
+    Returns:
+        The :class:`TrainResult` (on every rank; metrics only on rank 0).
+    """
+    config.validate()
+    info = init_distributed(config.device)
+    try:
+        return _train(config, info, resume, quiet, say)
+    finally:
+        shutdown_distributed(info)
+
+
+def _mean_over_ranks(values: dict[str, float], info: DistInfo, device: torch.device) -> dict[str, float]:
+    if not info.distributed:
+        return values
+    keys = sorted(values)
+    t = torch.tensor([values[k] for k in keys], dtype=torch.float64, device=device)
+    dist.all_reduce(t)
+    return {k: float(v) / info.world_size for k, v in zip(keys, t.tolist(), strict=True)}
+
+
+def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> TrainResult:
+    if config.strategy == "deepspeed":
+        try:
+            import deepspeed  # noqa: F401
+        except ImportError:
+            raise ConfigError("strategy 'deepspeed' needs the deepspeed package, which is not installed "
+                              "(pip install deepspeed); use strategy: ddp") from None
+        raise ConfigError("strategy 'deepspeed' is not wired into this training loop yet; use strategy: ddp")
+    run_dir = Path(config.output_dir)
+    device = pick_device(config.device, info.local_rank)
+    torch.manual_seed(config.seed)
+    state = None
+    if resume:
+        source = run_dir if resume is True else Path(resume)
+        if resume is True and find_latest(run_dir) is None:
+            raise ConfigError(f"--resume: {run_dir} has no checkpoint to resume from")
+        state = load_training_state(source, info.rank)
+    model = _load_model(config, state.folder if state else None).to(device)
+    frozen = freeze(model, config.model.unfreeze)
+    loss = StructSplatLoss(config.loss, announce=False)
+    amp = autocast_dtype(config.precision, device)
+    module = TrainStep(model, loss, config.model.render_backend, amp).to(device)
+    module.train()
+    wrapped: torch.nn.Module = module
+    if info.distributed:
+        from torch.nn.parallel import DistributedDataParallel
+
+        wrapped = DistributedDataParallel(module, device_ids=[device.index] if device.type == "cuda" else None)
+    params = [p for _, p in trainable_parameters(model)]
+    opt = torch.optim.AdamW(params, lr=config.optim.lr, betas=tuple(config.optim.betas),
+                            weight_decay=config.optim.weight_decay, eps=config.optim.eps)
+    start = 0
+    notes = [loss.note]
+    if state is not None:
+        opt.load_state_dict(state.optimizer)
+        start = int(state.schedule.get("step", state.step))
+        restore_rng(state.rng, device)
+        if state.world_size != info.world_size:
+            notes.append(f"resumed a {state.world_size}-process run on {info.world_size} processes: "
+                         "later examples differ from an uninterrupted run")
+    data = TrainingData.from_config(config.data, model.image_size)
+    logs = MetricsLog(run_dir, resume_step=start if state else None, tensorboard=config.tensorboard,
+                      enabled=info.main)
+    notes += logs.notes
+    if info.main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.yaml").write_text(dump_config(config))
+        (run_dir / "run.json").write_text(json.dumps({
+            "structsplat": structsplat.__version__, "torch": torch.__version__, "python": platform.python_version(),
+            "device": str(device), "world_size": info.world_size, "autocast": str(amp) if amp else "fp32",
+            "frozen": frozen, "trainable_parameters": sum(p.numel() for p in params),
+            "scenes": [s.name for s in data.scenes], "resumed_from": str(state.folder) if state else None,
+            "notes": notes}, indent=2))
+    bar = _Progress(not quiet and info.main, config.steps, start)
+    emit = say or (bar.print if bar.bar is not None else log.info)
+    if info.main and not quiet:
+        for n in notes:
+            emit(n)
+    cfg = config
+    views_per_step = cfg.batch_size * cfg.grad_accum * info.world_size * (cfg.data.num_sources + cfg.data.num_targets)
+    last: dict[str, Any] = {}
+    checkpoint = state.folder if state else None
+    t_log, steps_since = time.perf_counter(), 0
+    try:
+        for step in range(start, cfg.steps):
+            lr = cfg.optim.lr * wsd_factor(step, cfg.steps, cfg.schedule)
+            for group in opt.param_groups:
+                group["lr"] = lr
+            opt.zero_grad(set_to_none=True)
+            sums: dict[str, float] = {}
+            for micro in range(cfg.grad_accum):
+                first = example_index(step, micro, info.rank, 0, grad_accum=cfg.grad_accum,
+                                      world_size=info.world_size, batch_size=cfg.batch_size)
+                batch = data.batch(first, cfg.batch_size).to(device)
+                sync = wrapped.no_sync() if info.distributed and micro < cfg.grad_accum - 1 else nullcontext()
+                with sync:
+                    terms = wrapped(batch.sources, batch.targets, batch.frame_order)
+                    if not torch.isfinite(terms.total):
+                        raise FloatingPointError(f"training loss is not finite at step {step + 1} "
+                                                 f"({terms.as_floats()}); lower optim.lr or check the data")
+                    (terms.total / cfg.grad_accum).backward()
+                for k, v in terms.as_floats().items():
+                    sums[k] = sums.get(k, 0.0) + v / cfg.grad_accum
+            if cfg.optim.grad_clip > 0:
+                grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip))
+            else:
+                grad_norm = float(torch.linalg.vector_norm(torch.stack(
+                    [torch.linalg.vector_norm(p.grad) for p in params if p.grad is not None])))
+            opt.step()
+            done = step + 1
+            steps_since += 1
+            if done % cfg.log_every == 0 or done == cfg.steps:
+                now = time.perf_counter()
+                rate = steps_since / max(now - t_log, 1e-9)
+                t_log, steps_since = now, 0
+                avg = _mean_over_ranks(sums, info, device)
+                last = {"step": done, **{k: round(v, 8) for k, v in avg.items()}, "lr": lr,
+                        "grad_norm": grad_norm if math.isfinite(grad_norm) else None,
+                        "steps_per_s": rate, "images_per_s": rate * views_per_step}
+                logs.write(last)
+                bar.update(done, f"loss {avg['loss']:.4f}  psnr {avg['psnr']:.2f}  {rate:.2f} step/s  "
+                                 f"{rate * views_per_step:.1f} img/s")
+            else:
+                bar.update(done)
+            if done % cfg.ckpt_every == 0 or done == cfg.steps:
+                checkpoint = save_training_checkpoint(
+                    run_dir, done, model, opt, {"kind": "wsd", "step": done, "base_lr": cfg.optim.lr},
+                    config.to_dict(), rank=info.rank, world_size=info.world_size, device=device,
+                    preset=cfg.model.preset if cfg.model.preset in PRESETS else None,
+                    barrier=info.barrier if info.distributed else None)
+                if info.main:
+                    prune_checkpoints(run_dir, cfg.keep_checkpoints)
+    finally:
+        bar.close()
+        logs.close()
+    return TrainResult(run_dir, cfg.steps, checkpoint, last, notes)

@@ -1,0 +1,174 @@
+"""One training forward pass: sources → Gaussians, two-stream target cameras, renders, loss.
+
+:class:`TrainStep` is the module that ``DistributedDataParallel`` wraps, so everything that
+touches trainable parameters runs inside its ``forward``. The Gaussians come from the source
+views only; the target cameras come from :meth:`StructSplat.predict_target_cameras` (the joint
+run only feeds the frozen aggregator and camera head and is aligned back onto the source-only
+frame), so the decoder never sees a target image. Renders cover the sources (with their
+predicted cameras) and the targets, at the model resolution, and the loss compares them with
+the ground-truth images.
+
+Freezing: the aggregator, camera head and DINOv3 encoder are frozen (``requires_grad=False``,
+eval mode) unless listed in ``unfreeze``; the Gaussian decoder always trains. Frozen parts run
+under ``torch.no_grad`` when nothing upstream of them trains, so no activations are kept.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from contextlib import nullcontext
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from structsplat.models.structsplat import StructSplat
+from structsplat.render import rasterize
+from structsplat.train.losses import LossTerms, StructSplatLoss
+
+__all__ = ["FROZEN_BY_DEFAULT", "Batch", "TrainStep", "freeze", "render_views", "trainable_parameters"]
+
+FROZEN_BY_DEFAULT = ("aggregator", "camera_head", "sem_encoder")
+
+
+@dataclass
+class Batch:
+    """Images of B samples at the model size, sources first.
+
+    Args:
+        sources: source views [B, S, 3, H, W]
+        targets: target views [B, T, 3, H, W]
+        frame_order: positions into ``cat(sources, targets)`` in frame order [B, S + T]
+    """
+
+    sources: torch.Tensor
+    targets: torch.Tensor
+    frame_order: torch.Tensor
+
+    def to(self, device: torch.device | str) -> Batch:
+        return Batch(self.sources.to(device), self.targets.to(device), self.frame_order.to(device))
+
+
+def freeze(model: StructSplat, unfreeze: Sequence[str] = ()) -> list[str]:
+    """Freeze the pretrained towers except those named; the decoder always trains.
+
+    Args:
+        model: the network
+        unfreeze: towers to train too ("aggregator", "camera_head", "sem_encoder")
+
+    Returns:
+        Names of the frozen towers.
+    """
+    frozen = [name for name in FROZEN_BY_DEFAULT if name not in unfreeze]
+    for name, module in model.named_children():
+        module.requires_grad_(name not in frozen)
+    return frozen
+
+
+def trainable_parameters(model: nn.Module) -> list[tuple[str, nn.Parameter]]:
+    """(name, parameter) of every parameter that requires a gradient, in module order."""
+    return [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+
+
+def _viewmats(extrinsics: torch.Tensor) -> torch.Tensor:
+    """[C, 3, 4] world-to-camera → [C, 4, 4]."""
+    bottom = torch.zeros_like(extrinsics[:, :1, :])
+    bottom[:, 0, 3] = 1.0
+    return torch.cat([extrinsics, bottom], dim=1)
+
+
+def render_views(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
+                 colors: torch.Tensor, extrinsics: torch.Tensor, intrinsics: torch.Tensor, height: int, width: int,
+                 backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
+    """Render one sample's Gaussians into C cameras in float32 (autocast off).
+
+    Args:
+        means: world positions [N, 3]
+        quats: rotations w,x,y,z [N, 4]
+        scales: linear scales [N, 3]
+        opacities: opacities [N]
+        colors: RGB [N, 3]
+        extrinsics: world-to-camera [C, 3, 4]
+        intrinsics: pixel intrinsics [C, 3, 3]
+        height: image height
+        width: image width
+        backend: rasterizer backend
+
+    Returns:
+        (rgb [C, 3, H, W], expected depth [C, H, W])
+    """
+    dev_type = means.device.type
+    ctx = torch.autocast(dev_type, enabled=False) if dev_type in ("cpu", "cuda") else nullcontext()
+    with ctx:
+        out, _, _ = rasterize(means.float(), quats.float(), scales.float(), opacities.float(), colors.float(),
+                              _viewmats(extrinsics.float()), intrinsics.float(), width, height, mode="RGB+ED",
+                              backend=backend)
+    return out[..., :3].permute(0, 3, 1, 2), out[..., 3]
+
+
+class TrainStep(nn.Module):
+    """Model + loss: ``forward(batch)`` returns the loss terms of a batch.
+
+    Args:
+        model: the network (its towers frozen or not by :func:`freeze`)
+        loss: the loss module
+        render_backend: rasterizer backend
+        autocast_dtype: dtype of autocast around the network (None: full precision)
+    """
+
+    def __init__(self, model: StructSplat, loss: StructSplatLoss, render_backend: str = "auto",
+                 autocast_dtype: torch.dtype | None = None) -> None:
+        super().__init__()
+        self.model = model
+        self.loss = loss
+        self.render_backend = render_backend
+        self.autocast_dtype = autocast_dtype
+
+    def train(self, mode: bool = True) -> TrainStep:
+        """Train mode for the trainable parts; frozen towers (and LPIPS) stay in eval mode."""
+        super().train(mode)
+        for module in self.model.children():
+            if not any(p.requires_grad for p in module.parameters()):
+                module.eval()
+        self.loss.eval()
+        return self
+
+    def _autocast(self, device: torch.device):
+        if self.autocast_dtype is None:
+            return nullcontext()
+        return torch.autocast(device.type, dtype=self.autocast_dtype)
+
+    def forward(self, sources: torch.Tensor, targets: torch.Tensor, frame_order: torch.Tensor) -> LossTerms:
+        """Loss of one batch.
+
+        Args:
+            sources: source views [B, S, 3, H, W]
+            targets: target views [B, T, 3, H, W]
+            frame_order: positions into ``cat(sources, targets)`` in frame order [B, S + T]
+
+        Returns:
+            The loss terms (``total`` has the gradient).
+        """
+        m = self.model
+        b, s, _, h, w = sources.shape
+        geometry_trains = any(p.requires_grad for p in m.aggregator.parameters()) or \
+            any(p.requires_grad for p in m.camera_head.parameters())
+        with self._autocast(sources.device):
+            pred = m(sources, return_maps=True)
+            cams_ctx = nullcontext() if geometry_trains else torch.no_grad()
+            with cams_ctx:
+                tc = m.predict_target_cameras(sources, targets, frame_order=frame_order,
+                                              source_pose_enc=pred.pose_enc) if targets.shape[1] else None
+        renders = []
+        for i in range(b):
+            ext, k = pred.extrinsics[i], pred.intrinsics[i]
+            if tc is not None:
+                ext = torch.cat([ext, tc.extrinsics[i].to(ext.dtype)])
+                k = torch.cat([k, tc.intrinsics[i].to(k.dtype)])
+            rgb, _ = render_views(pred.means[i], pred.quats[i], pred.scales[i], pred.opacities[i], pred.colors[i],
+                                  ext, k, h, w, self.render_backend)
+            renders.append(rgb)
+        rendered = torch.cat(renders)
+        truth = torch.cat([sources, targets], dim=1).reshape(-1, 3, h, w)
+        assert pred.maps is not None
+        return self.loss(rendered, truth, pred.maps.depth)
