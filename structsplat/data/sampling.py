@@ -23,6 +23,11 @@ transposed to landscape), and returns the matching ground-truth cameras for the 
   (see :mod:`structsplat.io.preprocess`); map points back with ``X = P·X'``;
 - with ``rebase=True`` (default) the world is the first view's camera (the first source), as the
   model's predictions are (``docs/conventions.md``); scale stays the dataset's.
+
+``resample="official"`` swaps the resize for the official loader's (torch bilinear with
+``align_corners=True`` and antialiasing), to reproduce the paper's numbers; K then scales by
+``(n − 1)/(n₀ − 1)`` (see :func:`load_views`). The official loader decides the transposition per
+image; here it is decided for the set in both modes, so that all views share one geometry.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 
 from structsplat.data.scenes import EvalEntry, Scene
 from structsplat.io.frames import load_image
@@ -194,9 +200,34 @@ class Views:
         return self.preprocessed.transposed
 
 
+def _official_resize(images: list, size: tuple[int, int], transpose_portrait: bool) -> Preprocessed:
+    """Upstream's ``load_and_preprocess_images`` resampling: torch bilinear, align_corners=True,
+    antialias=True, to ``size``; the transposition is decided for the set as ``preprocess_images``."""
+    sizes = [(int(im.shape[0]), int(im.shape[1])) for im in images]
+    portrait = sum(h > w for h, w in sizes)
+    transposed = transpose_portrait and portrait * 2 > len(images)
+    out = []
+    for im in images:
+        t = torch.from_numpy(im).permute(2, 0, 1)[None].float()
+        if transposed:
+            t = t.transpose(-1, -2)
+        out.append(F.interpolate(t, size=size, mode="bilinear", align_corners=True, antialias=True))
+    return Preprocessed(images=torch.cat(out).contiguous(), original_sizes=sizes, transposed=transposed,
+                        size=tuple(size), notes=["resampled as the official loader (bilinear, align_corners, "
+                                                 "antialias); K scaled by (n - 1) / (n0 - 1)"])
+
+
 def load_views(scene: Scene, views: ViewSample | Sequence[int], size: tuple[int, int] = MODEL_SIZE, *,
-               rebase: bool = True, transpose_portrait: bool = True) -> Views:
+               rebase: bool = True, transpose_portrait: bool = True, resample: str = "area") -> Views:
     """Decode frames, resize them to the model size and give their ground-truth cameras there.
+
+    ``resample="area"`` (default) is :func:`preprocess_images` (INTER_AREA down, bicubic up), the
+    resize of ``structsplat reconstruct``; its pixels scale about the image corner, so K scales by
+    ``n / n₀`` per axis. ``resample="official"`` is the official loader's torch call (bilinear,
+    ``align_corners=True``, ``antialias=True``), for reproducing the paper's numbers; that
+    kernel maps input edge coordinate x to ``x·(n − 1)/(n₀ − 1)`` (see
+    :mod:`structsplat.data.eval_crop`), so K scales by ``(n − 1)/(n₀ − 1)`` instead, and
+    ``Views.preprocessed.original_intrinsics`` (which assumes ``n / n₀``) does not apply.
 
     Args:
         scene: the scene
@@ -204,10 +235,13 @@ def load_views(scene: Scene, views: ViewSample | Sequence[int], size: tuple[int,
         size: model (height, width), multiples of 14
         rebase: express poses in the first view's camera frame
         transpose_portrait: transpose a mostly-portrait set to landscape (as ``preprocess_images``)
+        resample: ``"area"`` (our preprocessing) or ``"official"`` (the official loader's resize)
 
     Returns:
         :class:`Views` with images [S, 3, size[0], size[1]] and cameras of that size.
     """
+    if resample not in ("area", "official"):
+        raise ValueError(f"resample must be 'area' or 'official', got {resample!r}")
     sample = views if isinstance(views, ViewSample) else ViewSample(tuple(int(i) for i in views))
     idx = sample.indices
     if max(idx) >= len(scene):
@@ -219,7 +253,12 @@ def load_views(scene: Scene, views: ViewSample | Sequence[int], size: tuple[int,
             raise ValueError(f"{scene.frame_paths[i]}: decoded {img.shape[1]}×{img.shape[0]} but the scene "
                              f"says {scene.image_sizes[i][1]}×{scene.image_sizes[i][0]}")
         images.append(img)
-    pre = preprocess_images(images, size, transpose_portrait=transpose_portrait)
+    if resample == "area":
+        pre = preprocess_images(images, size, transpose_portrait=transpose_portrait)
+    else:
+        if size[0] % 14 or size[1] % 14:
+            raise ValueError(f"model size {size[0]}x{size[1]} must be multiples of 14")
+        pre = _official_resize(images, size, transpose_portrait)
     h, w = pre.size
     k = scene.cameras.intrinsics[idx].double()
     ext = scene.cameras.extrinsics[idx].double()
@@ -230,8 +269,12 @@ def load_views(scene: Scene, views: ViewSample | Sequence[int], size: tuple[int,
         ext = torch.cat([p @ ext[:, :, :3] @ p, p @ ext[:, :, 3:]], dim=2)
         sizes = [(w0, h0) for h0, w0 in sizes]
     for s, (h0, w0) in enumerate(sizes):
-        k[s, 0, :] *= w / w0
-        k[s, 1, :] *= h / h0
+        if resample == "area":
+            k[s, 0, :] *= w / w0
+            k[s, 1, :] *= h / h0
+        else:
+            k[s, 0, :] *= (w - 1) / max(w0 - 1, 1)
+            k[s, 1, :] *= (h - 1) / max(h0 - 1, 1)
     k[:, 2] = torch.tensor([0.0, 0.0, 1.0], dtype=k.dtype)
     if rebase:
         first = torch.eye(4, dtype=ext.dtype)

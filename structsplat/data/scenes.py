@@ -348,7 +348,8 @@ def read_scene(folder: str | os.PathLike[str], *, images: str | os.PathLike[str]
     if rescaled:
         notes.append(f"intrinsics of {rescaled} frames rescaled to their image size")
     (h0, w0), _ = Counter(sizes).most_common(1)[0]
-    cameras = Cameras(extrinsics=cams.extrinsics, intrinsics=k, width=w0, height=h0, names=cams.names)
+    cameras = Cameras(extrinsics=cams.extrinsics, intrinsics=k, width=w0, height=h0, names=cams.names,
+                      roles=cams.roles)
     name = root.name or root.resolve().name
     return Scene(name=name, root=root, frame_paths=frame_paths, cameras=cameras, image_sizes=sizes,
                  source=source, notes=notes)

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import json
 import random
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from structsplat.data.sampling import (
     ViewSample,
@@ -17,6 +21,7 @@ from structsplat.data.sampling import (
     views_for_entry,
 )
 from structsplat.data.scenes import EvalEntry, read_scene
+from structsplat.io.frames import load_image
 
 REPO = Path(__file__).resolve().parents[2]
 DTU = REPO / "tests" / "fixtures" / "scenes" / "dtu_scan24"
@@ -150,3 +155,48 @@ def test_views_for_entry():
     assert sample == ViewSample((0, 3), (1, 2))
     with pytest.raises(KeyError):
         views_for_entry(scene, EvalEntry("dtu_scan24", ("022.png",), ("100.png",)))
+
+
+def _blob_scene(tmp_path: Path, u0: float, v0: float, h0: int = 60, w0: int = 100):
+    """One-frame scene: a Gaussian blob centred at (u0, v0) in pixel-edge coordinates."""
+    jj, ii = np.meshgrid(np.arange(w0) + 0.5, np.arange(h0) + 0.5)
+    blob = np.exp(-((jj - u0) ** 2 + (ii - v0) ** 2) / (2 * 2.0**2))
+    img = np.repeat((blob * 65535).round().astype(np.uint16)[:, :, None], 3, axis=2)
+    (tmp_path / "images").mkdir()
+    assert cv2.imwrite(str(tmp_path / "images" / "a.png"), img)
+    frame = {"file": "images/a.png", "w": w0, "h": h0, "fx": 80.0, "fy": 80.0, "cx": 50.0, "cy": 30.0,
+             "c2w": np.eye(4).tolist()}
+    (tmp_path / "cameras.json").write_text(json.dumps({"frames": [frame]}))
+    return read_scene(tmp_path)
+
+
+def _centroid(img: torch.Tensor) -> tuple[float, float]:
+    g = img[0].double()
+    h, w = g.shape
+    total = g.sum()
+    u = (g.sum(0) * (torch.arange(w, dtype=g.dtype) + 0.5)).sum() / total
+    v = (g.sum(1) * (torch.arange(h, dtype=g.dtype) + 0.5)).sum() / total
+    return u.item(), v.item()
+
+
+def test_resample_modes_scale_intrinsics_as_their_pixels_move(tmp_path):
+    u0, v0 = 70.3, 20.7
+    scene = _blob_scene(tmp_path, u0, v0)
+    area = load_views(scene, [0])
+    official = load_views(scene, [0], resample="official")
+    assert not area.transposed and official.images.shape == (1, 3, 294, 518)
+    factors = {"area": (518 / 100, 294 / 60), "official": (517 / 99, 293 / 59)}
+    for name, views in (("area", area), ("official", official)):
+        ax, ay = factors[name]
+        k = views.cameras.intrinsics[0].double()
+        assert k[0, 0].item() == pytest.approx(80 * ax) and k[0, 2].item() == pytest.approx(50 * ax)
+        assert k[1, 1].item() == pytest.approx(80 * ay) and k[1, 2].item() == pytest.approx(30 * ay)
+        u, v = _centroid(views.images[0])
+        # the blob is where the scaled K says: pixel-edge coordinates scale by the same factors
+        assert u == pytest.approx(u0 * ax, abs=0.15) and v == pytest.approx(v0 * ay, abs=0.15), name
+    assert abs(_centroid(area.images[0])[0] - _centroid(official.images[0])[0]) > 2.5
+    raw = torch.from_numpy(load_image(scene.frame_paths[0])).permute(2, 0, 1)[None]
+    want = F.interpolate(raw, size=(294, 518), mode="bilinear", align_corners=True, antialias=True)
+    assert torch.allclose(official.images, want)
+    with pytest.raises(ValueError, match="resample"):
+        load_views(scene, [0], resample="nearest")
