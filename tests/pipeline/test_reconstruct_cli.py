@@ -122,3 +122,26 @@ def test_rerun_recording_holds_views_cameras_gaussians_and_flythrough(tmp_path, 
     assert frames == {0, 1, 2, 3}
     report = json.loads((out / "report.json").read_text())
     assert report["outputs"]["rerun"] == "scene.rrd"
+
+
+def test_glob_list_file_and_bf16(tmp_path, fox, small_checkpoint):
+    names = sorted(p.name for p in fox.iterdir())
+    result = _run(f"{fox}/00[12]*.jpg", "--out", tmp_path / "g", "--model", small_checkpoint, "--no-flythrough",
+                  "--json")
+    assert result.exit_code == 0, result.output
+    chosen = json.loads(result.stdout)["views"]
+    assert all(n[:3] in ("001", "002") for n in chosen)
+    listing = tmp_path / "shots.txt"
+    listing.write_text(f"{fox / names[3]}\n{fox / names[7]}\n")
+    result = _run(listing, "--out", tmp_path / "l", "--model", small_checkpoint, "--no-flythrough", "--json")
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["views"] == [names[3][:-4], names[7][:-4]]
+    result = _run(listing, "--out", tmp_path / "b", "--model", small_checkpoint, "--no-flythrough", "--json",
+                  "--dtype", "bf16")
+    assert result.exit_code == 0, result.output
+    fp32 = read_ply(tmp_path / "l" / "gaussians.ply")
+    bf16 = read_ply(tmp_path / "b" / "gaussians.ply")
+    assert json.loads((tmp_path / "b" / "report.json").read_text())["settings"]["dtype"] == "bfloat16"
+    # the same scene, at bf16 precision: positions agree to a few percent of the scene's extent
+    extent = (fp32.means.max(0).values - fp32.means.min(0).values).norm()
+    assert (fp32.means - bf16.means).norm(dim=1).median() < 0.05 * extent
