@@ -11,8 +11,10 @@ Usage::
     python bench/render.py --scale 0.25 --backends cpu --repeat 3
     python bench/render.py --child cpu fwd 1.0 3 2   # one measurement (used internally)
 
-Prints a markdown table (seconds per frame, median of ``--repeat`` timed runs after one warm-up run, and
-the peak RSS of each measurement's process).
+Prints a markdown table: wall seconds per frame (median of ``--repeat`` timed runs, after one warm-up run for
+the numba backend), the process CPU time of the same run (both threads; on a shared machine it is the better
+guide, wall time then includes waiting for a core), the peak RSS of the measurement's process, and the
+1-minute load average at the end of the measurement.
 """
 
 from __future__ import annotations
@@ -92,24 +94,31 @@ def child(backend: str, what: str, scale: float, repeat: int, threads: int) -> d
     n = sc["means"].shape[0]
     grads = what == "fwdbwd"
     times, info = [], {}
-    for it in range(repeat + 1):
+    warm = 0 if backend == "torch" else 1  # numba loads its cached kernels on the first call; torch has no JIT
+    cpu_times = []
+    for it in range(repeat + warm):
         leaves = [sc[k].clone().requires_grad_(grads) for k in ("means", "quats", "scales", "opacities", "colors")]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         with torch.set_grad_enabled(grads):
             r, a, meta = rasterize(*leaves, sc["viewmats"], sc["Ks"], sc["width"], sc["height"], mode="RGB+ED",
                                    backend=backend)
             if grads:
                 (r.sum() + a.sum()).backward()
-        dt = time.perf_counter() - t0
-        if it > 0:
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        if it >= warm:
             times.append(dt)
+            cpu_times.append(dc)
         info = {"n_isects": meta.n_isects, "alpha_mean": float(a.mean()),
                 "mean_contrib": float(meta.n_contrib.float().mean()) if meta.n_contrib is not None else None}
         del r, a, meta, leaves
     times.sort()
+    cpu_times.sort()
+    with open("/proc/loadavg") as fh:
+        load = float(fh.read().split()[0])
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB -> MiB on Linux
     return {"backend": backend, "what": what, "N": n, "width": sc["width"], "height": sc["height"],
             "threads": threads, "seconds": times[len(times) // 2], "all_seconds": times, "peak_rss_mib": peak,
+            "cpu_seconds": cpu_times[len(cpu_times) // 2], "loadavg": load,
             **info}
 
 
@@ -146,11 +155,12 @@ def main() -> None:
     print(f"Scene: {r0['N']:,} Gaussians, {r0['height']}x{r0['width']} (HxW), {r0['threads']} threads, "
           f"{r0['n_isects']:,} (Gaussian, tile) pairs, mean alpha {r0['alpha_mean']:.3f}")
     print()
-    print("| backend | pass | s / frame (median) | runs | peak RSS (MiB) |")
-    print("| --- | --- | --- | --- | --- |")
+    print("| backend | pass | wall s / frame (median) | runs (s) | CPU s (both threads) | peak RSS (MiB) | load avg |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         runs = ", ".join(f"{x:.3f}" for x in r["all_seconds"])
-        print(f"| {r['backend']} | {r['what']} | {r['seconds']:.3f} | {runs} | {r['peak_rss_mib']:.0f} |")
+        print(f"| {r['backend']} | {r['what']} | {r['seconds']:.3f} | {runs} | {r['cpu_seconds']:.3f} | "
+              f"{r['peak_rss_mib']:.0f} | {r['loadavg']:.1f} |")
     by = {(r["backend"], r["what"]): r["seconds"] for r in rows}
     for what in args.what.split(","):
         if ("cpu", what) in by and ("torch", what) in by:
