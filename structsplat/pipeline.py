@@ -152,6 +152,11 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
     """
     reporter = reporter or Reporter()
     timings: dict[str, float] = {}
+    t1 = time.perf_counter()
+    task = reporter.task("loading model", total=1)
+    loaded = _as_loaded(model, weights, progress=True)
+    reporter.done(task)
+    timings["load_model"] = time.perf_counter() - t1
     t0 = time.perf_counter()
     if prepared is None:
         task = reporter.task("decoding views", total=1)
@@ -161,11 +166,6 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
     chosen, images = prepared
     timings["decode"] = prepared_seconds if prepared_seconds is not None else time.perf_counter() - t0
 
-    t1 = time.perf_counter()
-    task = reporter.task("loading model", total=1)
-    loaded = _as_loaded(model, weights, progress=True)
-    reporter.done(task)
-    timings["load_model"] = time.perf_counter() - t1
     net = loaded.model
     pre = preprocess_images(images, net.image_size)
     dev = resolve_device(device)

@@ -189,12 +189,22 @@ def _load_official_trio(preset: Preset, specs: Mapping[str, str], progress: bool
     missing = [r for r in OFFICIAL if r not in specs]
     if missing:
         raise CheckpointError(f"official weights need {', '.join(OFFICIAL)}; missing {', '.join(missing)}")
-    paths = {}
+    paths: dict[str, Path] = {}
+    missing_files: list[str] = []
     for role, spec in specs.items():
-        official = OFFICIAL[role]
-        files = official.files
-        path = resolve(spec, files=files, progress=progress)
-        paths[role] = path
+        try:
+            paths[role] = resolve(spec, files=OFFICIAL[role].files, progress=progress)
+        except CheckpointError as exc:
+            if "unreachable (offline)" not in str(exc):
+                raise
+            missing_files += [f"{OFFICIAL[role].repo_id}/{f}" for f in OFFICIAL[role].files]
+    if missing_files:
+        from structsplat.weights.sources import cache_dir
+
+        raise CheckpointError(
+            f"model {preset.name!r}: official weights not on this machine and the hub is unreachable: "
+            f"{', '.join(missing_files)}; run 'structsplat weights download' where online and copy the cache "
+            f"({cache_dir()}) here, or pass local files as weights")
     state: dict[str, torch.Tensor] = {}
     vggt = _weight_file(paths["vggt"], OFFICIAL["vggt"].files + OFFICIAL["vggt"].alternatives)
     for key, value in load_state_dict(vggt).items():

@@ -127,4 +127,5 @@ def test_failure_while_writing_leaves_nothing(fox, out, small_checkpoint, monkey
 def test_offline_default_model_says_what_to_place(fox, out, monkeypatch, tmp_path):
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "cache"))
-    _expect([fox, "--out", out, "-q"], 2, "facebook/VGGT-1B", "model.safetensors", out=out)
+    _expect([fox, "--out", out, "-q"], 2, "facebook/VGGT-1B/model.safetensors", "config.json",
+            "DazzlingSun/structsplat/pytorch_model.bin", "structsplat weights download", out=out)
