@@ -188,76 +188,89 @@ def _to_4x4(extrinsics: torch.Tensor) -> torch.Tensor:
     return torch.cat([extrinsics, bottom], dim=-2)
 
 
+def structsplat_outputs(model: StructSplat, inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Every tensor a StructSplat fixture stores, computed by our model from the fixture's inputs.
+
+    Args:
+        model: the network, weights loaded, in eval mode
+        inputs: ``source_images`` [B, S, 3, H, W], optionally ``target_images`` [B, T, 3, H, W] and
+            ``input_sorting_idx`` (the frame order of the joint run) [B, S + T]
+
+    Returns:
+        name -> tensor, in the fixture's layouts (crops are derived by name at comparison time).
+    """
+    src, tar = inputs["source_images"], inputs.get("target_images")
+    b = src.shape[0]
+    trace = ForwardTrace()
+    with torch.no_grad():
+        pred = model(src, return_maps=True, trace=trace)
+        targets = joint_sorted = None
+        if tar is not None and tar.shape[1] > 0:
+            order = inputs.get("input_sorting_idx")
+            if order is None:
+                order = torch.arange(src.shape[1] + tar.shape[1]).expand(b, -1)
+            targets = model.predict_target_cameras(src, tar, frame_order=order, source_pose_enc=pred.pose_enc)
+            joint = torch.cat([src, tar], 1)
+            joint_sorted = model.encode_geometry(torch.gather(
+                joint, 1, order[:, :, None, None, None].expand(-1, -1, *joint.shape[2:])))[1]
+    ours: dict[str, torch.Tensor] = {}
+    tokens = trace.tokens.tokens
+    for i, layer in enumerate(sorted(tokens)):
+        ours[f"geo_tokens_{i}"] = tokens[layer]
+    for i, p in enumerate(pred.pose_enc_list):
+        ours[f"src_pose_enc_iter{i}"] = p
+    ours["src_pose_enc"] = pred.pose_enc
+    ours["src_extrinsic_w2c"] = _to_4x4(pred.extrinsics)
+    ours["src_intrinsic"] = pred.intrinsics
+    ours["src_cam_quat_wxyz"] = camera_quats_from_pose_encoding(pred.pose_enc)
+    ours["sem_input_normalized"] = trace.sem_input
+    for i, f in enumerate(trace.sem_features):
+        ours[f"sem_feature_{i}"] = f
+    dec = trace.decoder
+    for i, f in enumerate(dec.levels_fused):
+        ours[f"dpt_level{i}_fused"] = f.flatten(0, 1)
+    for i, f in enumerate(dec.refinenet[:3]):
+        ours[f"refinenet{4 - i}_out"] = f.flatten(0, 1)
+    ours.update({"decoder_out": dec.decoder_out, "tex_out": dec.tex_out, "proj_out": dec.proj_out})
+    maps = pred.maps
+    for comp in ("depth", "opacity", "color", "scale", "rotation"):
+        ours[f"raw_{comp}"] = getattr(maps.raw, comp)
+    ours["act_depth"] = maps.depth[:, :, :, None]
+    ours["act_opacity"] = maps.opacity[:, :, :, None]
+    ours["act_color"] = maps.color
+    ours["act_scale"] = activate_scale(maps.raw.scale, 1.0)  # stored before the scale modifier
+    ours["act_rotation_cam_wxyz"] = maps.rotation
+    ours.update({"gs_means_world": pred.means, "gs_quats_world_wxyz": pred.quats, "gs_scales": pred.scales,
+                 "gs_opacities": pred.opacities, "gs_colors": pred.colors,
+                 "depth_mean_over_gaussians": maps.depth.mean(dim=2)})
+    if targets is not None:
+        a = targets.alignment
+        for i, p in enumerate(joint_sorted):
+            ours[f"joint_pose_enc_sorted_iter{i}"] = p
+        ours["joint_pose_enc"] = targets.joint_pose_enc
+        ours["align_cam_quat_joint_wxyz"] = camera_quats_from_pose_encoding(targets.joint_pose_enc)
+        ours["align_q_rel_wxyz"] = a.relative_quats
+        ours["align_dq_wxyz"] = a.rotation_delta.reshape(b, 1, 4)  # the official replay keeps singleton axes
+        ours["align_tar_quat_wxyz"] = a.target_quats
+        ours["align_scale"] = a.scale.reshape(b, 1)
+        ours["align_offset"] = a.offset.reshape(b, 3)
+        ours["tar_pose_enc"] = targets.pose_enc
+        all_pose = torch.cat([pred.pose_enc, targets.pose_enc], dim=1)
+        ours["all_pose_enc"] = all_pose
+        h, w = src.shape[-2:]
+        ext, intr = pose_encoding_to_cameras(all_pose, h, w)
+        ours["all_extrinsic_w2c"] = _to_4x4(ext)
+        ours["all_intrinsic"] = intr
+    return ours
+
+
 def _check_structsplat(folder: Path, config: dict, out: dict[str, float], bounds: dict[str, float]) -> None:
     model = StructSplat(structsplat_config_from_fixture(config)).eval()
     weights = remap_structsplat_official(load_file(str(folder / "weights.safetensors")))
     load_into(model, weights, str(folder / "weights.safetensors"))
     for io_file in sorted(folder.glob("io*.safetensors")):
         stored = load_file(str(io_file))
-        src, tar = stored["source_images"], stored.get("target_images")
-        s = src.shape[1]
-        trace = ForwardTrace()
-        with torch.no_grad():
-            pred = model(src, return_maps=True, trace=trace)
-            targets = None
-            if tar is not None and tar.shape[1] > 0:
-                order = stored.get("input_sorting_idx")
-                targets = model.predict_target_cameras(src, tar, frame_order=order, source_pose_enc=pred.pose_enc)
-                joint_sorted = model.encode_geometry(torch.gather(
-                    torch.cat([src, tar], 1), 1,
-                    order[:, :, None, None, None].expand(-1, -1, *src.shape[2:])))[1]
-        ours: dict[str, torch.Tensor] = {}
-        tokens = trace.tokens.tokens
-        for i, layer in enumerate(sorted(tokens)):
-            ours[f"geo_tokens_{i}"] = tokens[layer]
-        for i, p in enumerate(pred.pose_enc_list):
-            ours[f"src_pose_enc_iter{i}"] = p
-        ours["src_pose_enc"] = pred.pose_enc
-        ours["src_extrinsic_w2c"] = _to_4x4(pred.extrinsics)
-        ours["src_intrinsic"] = pred.intrinsics
-        ours["src_cam_quat_wxyz"] = camera_quats_from_pose_encoding(pred.pose_enc)
-        ours["sem_input_normalized"] = trace.sem_input
-        for i, f in enumerate(trace.sem_features):
-            ours[f"sem_feature_{i}"] = f
-        dec = trace.decoder
-        for i, f in enumerate(dec.levels_fused):
-            ours[f"dpt_level{i}_fused"] = f.flatten(0, 1)
-        for i, f in enumerate(dec.refinenet):
-            ours[f"refinenet{4 - i}_out"] = f.flatten(0, 1)
-        ours.update({"decoder_out": dec.decoder_out, "tex_out": dec.tex_out, "proj_out": dec.proj_out})
-        maps = pred.maps
-        for comp in ("depth", "opacity", "color", "scale", "rotation"):
-            ours[f"raw_{comp}"] = getattr(maps.raw, comp)
-        ours["act_depth"] = maps.depth[:, :, :, None]
-        ours["act_opacity"] = maps.opacity[:, :, :, None]
-        ours["act_color"] = maps.color
-        ours["act_scale"] = activate_scale(maps.raw.scale, 1.0)  # stored before the scale modifier
-        ours["act_rotation_cam_wxyz"] = maps.rotation
-        ours.update({"gs_means_world": pred.means, "gs_quats_world_wxyz": pred.quats, "gs_scales": pred.scales,
-                     "gs_opacities": pred.opacities, "gs_colors": pred.colors,
-                     "depth_mean_over_gaussians": maps.depth.mean(dim=2)})
-        if targets is not None:
-            a = targets.alignment
-            for i, p in enumerate(joint_sorted):
-                ours[f"joint_pose_enc_sorted_iter{i}"] = p
-            ours["joint_pose_enc"] = targets.joint_pose_enc
-            ours["align_cam_quat_joint_wxyz"] = camera_quats_from_pose_encoding(targets.joint_pose_enc)
-            ours["align_q_rel_wxyz"] = a.relative_quats
-            ours["align_dq_wxyz"] = a.rotation_delta
-            ours["align_tar_quat_wxyz"] = a.target_quats
-            ours["align_scale"] = a.scale
-            ours["align_offset"] = a.offset
-            for name in ("align_dq_wxyz", "align_scale", "align_offset"):  # the replay kept singleton axes
-                if name in stored and ours[name].numel() == stored[name].numel():
-                    ours[name] = ours[name].reshape(stored[name].shape)
-            ours["tar_pose_enc"] = targets.pose_enc
-            all_pose = torch.cat([pred.pose_enc, targets.pose_enc], dim=1)
-            ours["all_pose_enc"] = all_pose
-            h, w = src.shape[-2:]
-            ext, intr = pose_encoding_to_cameras(all_pose, h, w)
-            ours["all_extrinsic_w2c"] = _to_4x4(ext)
-            ours["all_intrinsic"] = intr
-        del s
+        ours = structsplat_outputs(model, stored)
         _compare(stored, ours, "" if io_file.stem == "io" else f"{io_file.stem}/",
                  lambda name, ref: Tolerance(1e-4, 1e-4), out, bounds)
 
