@@ -10,11 +10,15 @@ All arithmetic is float64 (inputs are converted by the caller); the thresholds a
 constants. Conventions and the math follow README sections 1-8 of ``tests/fixtures/raster``:
 
 - projection: one Gaussian per iteration (blocks of ``_BLOCK`` for per-thread scratch), every camera;
-- binning: per-Gaussian tile boxes, a stable counting sort by global tile id (camera-major), then a stable
-  per-tile sort by float32 depth; equal depths keep flatten-id order, as gsplat's CUB radix sort does;
-- compositing: one tile per parallel iteration; Gaussians are walked in depth order and each one touches
-  only the pixels of its own box inside the tile, which is equivalent to gsplat's per-pixel walk because
-  every pixel still sees the same Gaussians in the same order; a tile ends when all its pixels stopped;
+- binning: per-Gaussian tile boxes; one sort of the visible rows by (float32 depth, flatten id), then a
+  counting sort of the pairs by global tile id (camera-major) that visits rows in that order, so every
+  tile's run comes out depth-sorted and equal depths keep flatten-id order, as gsplat's stable CUB radix
+  sort of (camera | tile | depth) keys does;
+- compositing: one tile per parallel iteration; Gaussians are walked in depth order and each one visits only
+  the pixels of its tile where alpha ≥ 1/255 is possible (per row, the chord of the ellipse σ ≤ ln(o·255),
+  slightly widened; the usual alpha test still decides each pixel). That is equivalent to gsplat's per-pixel
+  walk, because every pixel still sees the same Gaussians in the same order; a tile ends when all its
+  pixels stopped;
 - backward: the same walk back to front, per pixel from its last composited Gaussian, recovering the
   transmittance from the final one (T ← T / (1 − α)); gradients are written per (Gaussian, tile) pair, so
   threads never write the same slot, and then summed per Gaussian, deterministically.
@@ -419,7 +423,7 @@ def tile_counts(pack, tile_size, tile_w, tile_h, gauss_offsets):
 
 
 @njit(parallel=True, cache=True, fastmath=False)
-def fill_pairs(pack, gauss_offsets, N, tile_size, tile_w, tile_h, pair_tile, pair_fid):
+def fill_pairs(pack, gauss_offsets, N, tile_size, tile_w, tile_h, pair_tile):
     """Write every (Gaussian, tile) pair, grouped by flatten id (the "unsorted" order).
 
     Args:
@@ -430,7 +434,6 @@ def fill_pairs(pack, gauss_offsets, N, tile_size, tile_w, tile_h, pair_tile, pai
         tile_w: tiles per row
         tile_h: tiles per column
         pair_tile: output global tile id (camera-major) of each pair [M] int32
-        pair_fid: output flatten id of each pair [M] int32
     """
     CN = pack.shape[0]
     for f in prange(CN):
@@ -442,19 +445,48 @@ def fill_pairs(pack, gauss_offsets, N, tile_size, tile_w, tile_h, pair_tile, pai
         for ty in range(y0, y1):
             for tx in range(x0, x1):
                 pair_tile[k] = base + ty * tile_w + tx
-                pair_fid[k] = f
                 k += 1
 
 
-@njit(cache=True, fastmath=False)
-def bucket_by_tile(pair_tile, n_tiles, tile_offsets, perm):
-    """Stable counting sort of the pairs by global tile id.
+_NO_KEY = np.iinfo(np.int64).max
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def depth_keys(depths_flat, gauss_offsets, keys):
+    """Sort keys (float32 depth bits << 32 | flatten id) of the rows that touch tiles; others get _NO_KEY.
+
+    Sorting them orders the visible rows by float32 depth, equal depths by flatten id: gsplat's order.
 
     Args:
+        depths_flat: camera z of each flatten id [C*N]
+        gauss_offsets: pair offsets, row f has pairs when entry f+1 > entry f [C*N + 1]
+        keys: output [C*N] int64
+    """
+    CN = depths_flat.shape[0]
+    nblk = (CN + _BLOCK * 16 - 1) // (_BLOCK * 16)
+    for blk in prange(nblk):
+        one = np.empty(1, dtype=np.float32)
+        bits = one.view(np.uint32)
+        for f in range(blk * _BLOCK * 16, min(CN, (blk + 1) * _BLOCK * 16)):
+            if gauss_offsets[f + 1] > gauss_offsets[f]:
+                one[0] = np.float32(depths_flat[f])
+                keys[f] = (np.int64(bits[0]) << 32) | f
+            else:
+                keys[f] = _NO_KEY
+
+
+@njit(cache=True, fastmath=False)
+def bucket_by_tile(sorted_keys_rows, gauss_offsets, pair_tile, n_tiles, tile_offsets, perm, sorted_fid):
+    """Scatter the pairs into per-tile runs, visiting rows in depth order: every run comes out depth-sorted.
+
+    Args:
+        sorted_keys_rows: ``depth_keys`` output, sorted ascending [C*N]
+        gauss_offsets: first unsorted pair of each flatten id [C*N + 1]
         pair_tile: global tile id of each unsorted pair [M]
         n_tiles: C·th·tw
         tile_offsets: output first sorted slot of each tile [n_tiles + 1] int64
         perm: output unsorted index of each sorted slot [M] int32
+        sorted_fid: output flatten id of each sorted slot [M] int32
     """
     tile_offsets[:] = 0
     for k in range(pair_tile.shape[0]):
@@ -462,49 +494,40 @@ def bucket_by_tile(pair_tile, n_tiles, tile_offsets, perm):
     for t in range(n_tiles):
         tile_offsets[t + 1] += tile_offsets[t]
     cursor = tile_offsets[:-1].copy()
-    for k in range(pair_tile.shape[0]):
-        t = pair_tile[k]
-        perm[cursor[t]] = k
-        cursor[t] += 1
+    for r in range(sorted_keys_rows.shape[0]):
+        key = sorted_keys_rows[r]
+        if key == _NO_KEY:
+            break
+        f = key & 0xFFFFFFFF
+        for k in range(gauss_offsets[f], gauss_offsets[f + 1]):
+            t = pair_tile[k]
+            slot = cursor[t]
+            cursor[t] = slot + 1
+            perm[slot] = k
+            sorted_fid[slot] = f
 
 
 @njit(parallel=True, cache=True, fastmath=False)
-def sort_tiles_by_depth(tile_offsets, perm, pair_fid, depths_flat, tiles_per_cam, key_bits, sorted_fid,
-                        sorted_keys):
-    """Stable per-tile sort of the pairs by float32 depth; writes the sorted flatten ids and gsplat's keys.
+def isect_keys(tile_offsets, sorted_fid, depths_flat, tiles_per_cam, key_bits, sorted_keys):
+    """gsplat's 64-bit keys of the sorted pairs: camera·2^(32+b) + tile·2^32 + bits32(depth).
 
     Args:
         tile_offsets: first sorted slot of each tile [n_tiles + 1]
-        perm: unsorted index of each sorted slot, reordered in place [M]
-        pair_fid: flatten id of each unsorted pair [M]
+        sorted_fid: flatten id of each sorted slot [M]
         depths_flat: camera z of each flatten id [C*N]
         tiles_per_cam: th·tw
-        key_bits: b = bit_length(th·tw), the tile field width of the key
-        sorted_fid: output flatten id of each sorted slot [M] int32
-        sorted_keys: output camera·2^(32+b) + tile·2^32 + bits32(depth) [M] int64
+        key_bits: b = bit_length(th·tw)
+        sorted_keys: output [M] int64
     """
     n_tiles = tile_offsets.shape[0] - 1
     for t in prange(n_tiles):
-        s, e = tile_offsets[t], tile_offsets[t + 1]
-        if e == s:
-            continue
-        # (float32 depth bits << 32 | position in the run): unique keys, so a plain sort is stable in effect;
-        # the run is in flatten-id order before sorting, so equal depths keep flatten-id order
-        key = np.empty(e - s, dtype=np.int64)
         one = np.empty(1, dtype=np.float32)
         bits = one.view(np.uint32)
-        for i in range(e - s):
-            one[0] = np.float32(depths_flat[pair_fid[perm[s + i]]])
-            key[i] = (np.int64(bits[0]) << 32) | i
-        key.sort()
-        run = perm[s:e].copy()
         cam = t // tiles_per_cam
         head = (np.int64(cam) << (32 + key_bits)) | (np.int64(t - cam * tiles_per_cam) << 32)
-        for i in range(e - s):
-            j = key[i] & 0xFFFFFFFF
-            perm[s + i] = run[j]
-            sorted_fid[s + i] = pair_fid[run[j]]
-            sorted_keys[s + i] = head | (key[i] >> 32)
+        for i in range(tile_offsets[t], tile_offsets[t + 1]):
+            one[0] = np.float32(depths_flat[sorted_fid[i]])
+            sorted_keys[i] = head | np.int64(bits[0])
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -517,6 +540,31 @@ def _pixel_span(m, r, lo, hi):
     i0 = max(lo, math.ceil(m - r - 0.5))
     i1 = min(hi, math.floor(m + r - 0.5) + 1)
     return i0, i1
+
+
+@njit(cache=True, inline="always")
+def _log_reach(o):
+    """σ bound ln(o / (1/255)), slightly widened: pixels with σ above it have alpha < 1/255 for sure."""
+    tau = math.log(o / ALPHA_THRESHOLD)
+    return tau + 1e-9 * max(1.0, abs(tau))
+
+
+@njit(cache=True, inline="always")
+def _row_span(mx, dy, cA, cB, cC, tau, lo, hi):
+    """Columns [j0, j1) in [lo, hi) of the pixels in row offset dy with σ ≤ tau (the exact ellipse chord).
+
+    σ(dx) = ½(A·dx² + C·dy²) + B·dx·dy ≤ tau is a quadratic in dx = mx − (j + 0.5); A > 0 for a valid conic.
+    The chord is widened by 1e-4 px; the compositing test itself still decides every pixel.
+    """
+    disc = cB * cB * dy * dy - cA * (cC * dy * dy - 2.0 * tau)
+    if disc < 0.0:
+        return lo, lo
+    sq = math.sqrt(disc)
+    dx_lo = (-cB * dy - sq) / cA - 1e-4
+    dx_hi = (-cB * dy + sq) / cA + 1e-4
+    j0 = max(lo, math.ceil(mx - 0.5 - dx_hi))
+    j1 = min(hi, math.floor(mx - 0.5 - dx_lo) + 1)
+    return j0, max(j0, j1)
 
 
 @njit(parallel=True, cache=True, fastmath=False)
@@ -573,10 +621,13 @@ def composite_forward(pack, colors, depths, use_depth, sorted_fid, tile_offsets,
             mx, my = pack[f, 0], pack[f, 1]
             cA, cB, cC = pack[f, 2], pack[f, 3], pack[f, 4]
             o = pack[f, 5]
+            if o < ALPHA_THRESHOLD:
+                continue
+            tau = _log_reach(o)
             i0, i1 = _pixel_span(my, pack[f, 7], y_lo, y_hi)
-            j0, j1 = _pixel_span(mx, pack[f, 6], x_lo, x_hi)
             for i in range(i0, i1):
                 dy = my - (i + 0.5)
+                j0, j1 = _row_span(mx, dy, cA, cB, cC, tau, x_lo, x_hi)
                 for j in range(j0, j1):
                     p = (i - y_lo) * pw + (j - x_lo)
                     if done[p]:
@@ -686,8 +737,8 @@ def composite_backward(pack, colors, depths, use_depth, sorted_fid, perm, tile_o
                 feat[ch] = colors[g, ch]
             if use_depth:
                 feat[D] = depths[f]
+            tau = _log_reach(max(o, ALPHA_THRESHOLD))
             i0, i1 = _pixel_span(my, pack[f, 7], y_lo, y_hi)
-            j0, j1 = _pixel_span(mx, pack[f, 6], x_lo, x_hi)
             gmx = 0.0
             gmy = 0.0
             gA = 0.0
@@ -697,6 +748,7 @@ def composite_backward(pack, colors, depths, use_depth, sorted_fid, perm, tile_o
             gf[:] = 0.0
             for i in range(i0, i1):
                 dy = my - (i + 0.5)
+                j0, j1 = _row_span(mx, dy, cA, cB, cC, tau, x_lo, x_hi)
                 for j in range(j0, j1):
                     p = (i - y_lo) * pw + (j - x_lo)
                     if k >= last[p]:

@@ -73,3 +73,18 @@ def test_cpu_float32_matches_torch_float32():
     rc, ac, _ = rasterize(*ins, vm, K, 37, 29, mode="RGB+ED", backend="cpu")
     assert rc.dtype == torch.float32
     assert (rt[..., :3] - rc[..., :3]).abs().max() < 5e-5 and (at - ac).abs().max() < 5e-5
+
+
+def test_equal_depths_keep_flatten_order():
+    """Exact duplicates (bitwise-equal depths) keep flatten-id order in both backends, as gsplat's stable sort."""
+    ins, vm, K = random_scene(21, ["bulk"] * 3, 30, 22)
+    dup = [torch.cat([t, t.flip(0), t]) for t in ins]
+    dup[4] = torch.rand(dup[4].shape, generator=torch.Generator().manual_seed(0), dtype=dup[4].dtype)
+    rt, at, mt = rasterize(*dup, vm, K, 30, 22, mode="RGB+ED", backend="torch")
+    rc, ac, mc = rasterize(*dup, vm, K, 30, 22, mode="RGB+ED", backend="cpu")
+    assert torch.equal(mt.isect_ids, mc.isect_ids) and torch.equal(mt.flatten_ids, mc.flatten_ids)
+    keys = mc.isect_ids
+    ties = (keys[1:] == keys[:-1]).nonzero()[:, 0]
+    assert ties.numel() > 0
+    assert bool((mc.flatten_ids[ties + 1] > mc.flatten_ids[ties]).all())
+    assert (rt - rc).abs().max() < 1e-9 and (at - ac).abs().max() < 1e-10
