@@ -6,9 +6,11 @@ import typer
 
 import structsplat
 from structsplat_cli.batch import batch
+from structsplat_cli.eval import eval_command
 from structsplat_cli.info import info
 from structsplat_cli.reconstruct import reconstruct
 from structsplat_cli.render import render
+from structsplat_cli.train import TRAIN_CONTEXT, train
 from structsplat_cli.weights import app as weights_app
 
 app = typer.Typer(
@@ -38,6 +40,8 @@ app.command("info")(info)
 app.command("reconstruct")(reconstruct)
 app.command("render")(render)
 app.command("batch")(batch)
+app.command("train", context_settings=TRAIN_CONTEXT)(train)
+app.command("eval")(eval_command)
 app.add_typer(weights_app, name="weights")
 
 

@@ -162,7 +162,9 @@ class TrainConfig:
         loss: loss section
         optim: optimizer section
         schedule: learning-rate schedule section
-        steps: optimizer steps
+        steps: optimizer steps of the whole run (the schedule spans them)
+        stop_after: end this invocation after this many steps (checkpointed; continue with
+            ``--resume``), or None to run to ``steps``
         batch_size: samples per process per micro-step
         grad_accum: micro-steps per optimizer step
         precision: "auto" (bf16 autocast where supported, i.e. CUDA with bf16; fp32 on CPU), "bf16"
@@ -184,6 +186,7 @@ class TrainConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     steps: int = 60000
+    stop_after: int | None = None
     batch_size: int = 4
     grad_accum: int = 1
     precision: str = "auto"
@@ -203,7 +206,8 @@ class TrainConfig:
     def validate(self) -> TrainConfig:
         """Check ranges and names; raises :class:`ConfigError` naming the key."""
         checks = [
-            ("steps", self.steps >= 1), ("batch_size", self.batch_size >= 1), ("grad_accum", self.grad_accum >= 1),
+            ("steps", self.steps >= 1), ("stop_after", self.stop_after is None or self.stop_after >= 1),
+            ("batch_size", self.batch_size >= 1), ("grad_accum", self.grad_accum >= 1),
             ("log_every", self.log_every >= 1), ("ckpt_every", self.ckpt_every >= 1),
             ("keep_checkpoints", self.keep_checkpoints >= 0),
             ("data.gap", self.data.gap >= 1), ("data.num_sources", self.data.num_sources >= 2),

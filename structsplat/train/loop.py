@@ -30,6 +30,7 @@ import torch.distributed as dist
 
 import structsplat
 from structsplat.models.presets import PRESETS, create_model
+from structsplat.models.structsplat import StructSplat
 from structsplat.train.checkpoint import (
     find_latest,
     load_training_state,
@@ -65,6 +66,7 @@ class TrainResult:
         checkpoint: the last checkpoint folder
         last: the last logged metric record
         notes: one-line notes (LPIPS off, TensorBoard skipped, ...)
+        model: the trained network (this process's copy)
     """
 
     run_dir: Path
@@ -72,6 +74,7 @@ class TrainResult:
     checkpoint: Path | None
     last: dict[str, Any] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    model: StructSplat | None = None
 
 
 def _load_model(config: TrainConfig, resume_folder: Path | None):
@@ -207,8 +210,9 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
     last: dict[str, Any] = {}
     checkpoint = state.folder if state else None
     t_log, steps_since = time.perf_counter(), 0
+    end = cfg.steps if cfg.stop_after is None else min(cfg.steps, cfg.stop_after)
     try:
-        for step in range(start, cfg.steps):
+        for step in range(start, end):
             lr = cfg.optim.lr * wsd_factor(step, cfg.steps, cfg.schedule)
             for group in opt.param_groups:
                 group["lr"] = lr
@@ -235,7 +239,7 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
             opt.step()
             done = step + 1
             steps_since += 1
-            if done % cfg.log_every == 0 or done == cfg.steps:
+            if done % cfg.log_every == 0 or done == end:
                 now = time.perf_counter()
                 rate = steps_since / max(now - t_log, 1e-9)
                 t_log, steps_since = now, 0
@@ -248,7 +252,7 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
                                  f"{rate * views_per_step:.1f} img/s")
             else:
                 bar.update(done)
-            if done % cfg.ckpt_every == 0 or done == cfg.steps:
+            if done % cfg.ckpt_every == 0 or done == end:
                 checkpoint = save_training_checkpoint(
                     run_dir, done, model, opt, {"kind": "wsd", "step": done, "base_lr": cfg.optim.lr},
                     config.to_dict(), rank=info.rank, world_size=info.world_size, device=device,
@@ -259,4 +263,4 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
     finally:
         bar.close()
         logs.close()
-    return TrainResult(run_dir, cfg.steps, checkpoint, last, notes)
+    return TrainResult(run_dir, max(end, start), checkpoint, last, notes, model)

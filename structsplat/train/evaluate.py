@@ -1,0 +1,276 @@
+"""The paper's evaluation: Gaussians from the sources, aligned target cameras, metrics on targets.
+
+Per case (a scene with source and target frames): the views are resized to the model size; the
+Gaussians come from the sources alone; the target cameras come from one of three alignments;
+the targets are rendered at the model size, and renders and ground truth are resized and
+centre-cropped to 256×256 (:func:`structsplat.data.eval_crop.target_metrics`) for PSNR, SSIM and
+LPIPS-VGG (when its files are given; otherwise reported as unavailable). Only targets count.
+When the scene has ground-truth cameras, the ATE of the target cameras used for rendering is
+reported too (:func:`structsplat.geometry.alignment.ate`, Sim(3)-aligned, degrees and GT units).
+
+Alignments (``align``):
+
+- ``ours``: the two-stream alignment (:meth:`StructSplat.predict_target_cameras`): rotation delta
+  and scale + offset fitted on the sources of the joint and the source-only runs;
+- ``anysplat``: AnySplat's scale-only alignment: the joint run's target cameras with their
+  translations multiplied by ``Σ|t_B,src| / Σ|t_A,src|`` (source translations of the source-only
+  run B over those of the joint run A); rotations and offsets as the joint run has them;
+- ``umeyama``: ground-truth target poses brought into the Gaussians' frame by a Sim(3) fitted
+  with Umeyama on the centres of **all** cameras (sources of the source-only run, targets of the
+  two-stream alignment) against ground truth; needs ground-truth cameras.
+
+``refine`` adds test-time pose refinement (:mod:`structsplat.train.refine`) of the target cameras.
+Everything is deterministic: the same checkpoint and data give the same numbers.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from structsplat.data.eval_crop import EvalSummary, target_metrics
+from structsplat.data.sampling import ViewSample, load_views, target_offsets, views_for_entry
+from structsplat.data.scenes import Scene, read_eval_annotations, read_scene
+from structsplat.geometry.alignment import ate, umeyama_sim3
+from structsplat.geometry.pose_encoding import camera_centers, pose_encoding_to_cameras
+from structsplat.io.atomic import write_json_atomic
+from structsplat.metrics import LPIPS
+from structsplat.models.structsplat import StructSplat
+from structsplat.train.refine import RefineConfig, refine_target_poses
+from structsplat.train.step import render_views
+
+__all__ = ["ALIGNMENTS", "CaseResult", "EvalCase", "EvalReport", "cases_from_data", "evaluate", "write_report"]
+
+ALIGNMENTS = ("ours", "anysplat", "umeyama")
+
+
+@dataclass
+class EvalCase:
+    """One evaluation case.
+
+    Args:
+        name: case name (scene path, or scene and frames)
+        scene: the scene
+        views: frame indices of sources and targets
+    """
+
+    name: str
+    scene: Scene
+    views: ViewSample
+
+
+@dataclass
+class CaseResult:
+    """Numbers of one case (means over its targets).
+
+    Args:
+        name: case name
+        sources: source frame names [S]
+        targets: target frame names [T]
+        psnr: mean PSNR in dB
+        ssim: mean SSIM
+        lpips: mean LPIPS, or None when unavailable
+        ate_rot_deg: ATE rotation of the target cameras in degrees, or None without ground truth
+        ate_pos: ATE position in ground-truth units, or None
+        refine_loss: refinement loss before and after, or None without refinement [2]
+    """
+
+    name: str
+    sources: list[str]
+    targets: list[str]
+    psnr: float
+    ssim: float
+    lpips: float | None
+    ate_rot_deg: float | None = None
+    ate_pos: float | None = None
+    refine_loss: list[float] | None = None
+
+
+@dataclass
+class EvalReport:
+    """All cases and their means.
+
+    Args:
+        cases: per-case results [K]
+        summary: means over cases (``psnr``, ``ssim``, ``lpips`` (None if unavailable), ATE)
+        settings: how the numbers were made (alignment, refinement, sizes, LPIPS)
+    """
+
+    cases: list[CaseResult]
+    summary: dict[str, Any]
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"summary": self.summary, "settings": self.settings, "cases": [asdict(c) for c in self.cases]}
+
+
+def cases_from_data(roots: Sequence[str | os.PathLike[str]], *, annotations: str | os.PathLike[str] | None = None,
+                    gap: int = 10, num_targets: int = 4, allow_distortion: bool = True) -> list[EvalCase]:
+    """Evaluation cases from an official annotation file, or one per scene with the official spacing.
+
+    Args:
+        roots: with ``annotations``: the dataset root (first entry); otherwise scene folders [R]
+        annotations: official evaluation JSON (``[{path, src, tar}]``)
+        gap: without annotations: sources at frames 0 and ``gap`` (clamped to the scene)
+        num_targets: without annotations: targets at ``round(i·gap/(T+1))`` between them
+        allow_distortion: ignore lens distortion in camera files
+
+    Returns:
+        The cases, in file / root order.
+    """
+    if annotations is not None:
+        root = Path(roots[0]) if roots else Path(".")
+        cases = []
+        for entry in read_eval_annotations(annotations):
+            scene = read_scene(entry.scene_dir(root), allow_distortion=allow_distortion)
+            cases.append(EvalCase(entry.path, scene, views_for_entry(scene, entry)))
+        return cases
+    cases = []
+    for r in roots:
+        scene = read_scene(r, allow_distortion=allow_distortion)
+        g = min(gap, len(scene) - 1)
+        sample = ViewSample((0, g), tuple(target_offsets(g, num_targets)))
+        cases.append(EvalCase(str(r), scene, sample))
+    return cases
+
+
+def _extrinsics_4x4(ext: torch.Tensor) -> torch.Tensor:
+    bottom = torch.zeros_like(ext[..., :1, :])
+    bottom[..., 0, 3] = 1.0
+    return torch.cat([ext, bottom], dim=-2)
+
+
+def _umeyama_targets(src_ext: torch.Tensor, tar_ext: torch.Tensor, gt: torch.Tensor, n_src: int) -> torch.Tensor:
+    """GT target poses mapped into the prediction's frame by a Sim(3) on all camera centres."""
+    pred_all = torch.cat([src_ext, tar_ext]).double()
+    scale, rot, trans = umeyama_sim3(camera_centers(gt.double()), camera_centers(pred_all))
+    gt_t = gt[n_src:].double()
+    r_new = gt_t[:, :, :3] @ rot.T
+    t_new = scale * gt_t[:, :, 3] - (r_new @ trans[:, None]).squeeze(-1)
+    return torch.cat([r_new, t_new[..., None]], dim=-1).float()
+
+
+@torch.no_grad()
+def _target_cameras(model: StructSplat, src: torch.Tensor, tar: torch.Tensor, pred, order: list[int], align: str,
+                    gt: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    h, w = src.shape[-2:]
+    tc = model.predict_target_cameras(src, tar, frame_order=torch.tensor(order), source_pose_enc=pred.pose_enc)
+    if align == "ours":
+        return tc.extrinsics[0], tc.intrinsics[0]
+    s = src.shape[1]
+    if align == "anysplat":
+        joint_ext, joint_k = pose_encoding_to_cameras(tc.joint_pose_enc, h, w)
+        t_b, t_a = pred.pose_enc[0, :, :3], tc.joint_pose_enc[0, :s, :3]
+        ratio = t_b.norm(dim=-1).sum() / t_a.norm(dim=-1).sum().clamp_min(1e-12)
+        ext = joint_ext[0, s:].clone()
+        ext[:, :, 3] *= ratio
+        return ext, joint_k[0, s:]
+    if gt is None:
+        raise ValueError("align 'umeyama' needs ground-truth cameras of the case")
+    return _umeyama_targets(pred.extrinsics[0], tc.extrinsics[0], gt, s), tc.intrinsics[0]
+
+
+def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "ours", refine: RefineConfig | None = None,
+             lpips: LPIPS | None = None, render_backend: str = "auto", device: str | torch.device = "cpu",
+             progress=None) -> EvalReport:
+    """Evaluate a model on cases with the paper's protocol (see the module doc).
+
+    Args:
+        model: the network (put in eval mode here)
+        cases: the evaluation cases [K]
+        align: "ours", "anysplat" or "umeyama"
+        refine: test-time pose refinement settings, or None
+        lpips: LPIPS-VGG for the metric (and the refinement's perceptual term), or None
+        render_backend: rasterizer backend
+        device: where the model runs
+        progress: callable(case_index, case_result) called after each case
+
+    Returns:
+        The :class:`EvalReport`.
+    """
+    if align not in ALIGNMENTS:
+        raise ValueError(f"align must be one of {', '.join(ALIGNMENTS)}, got {align!r}")
+    if not cases:
+        raise ValueError("no evaluation cases")
+    device = torch.device(device)
+    model = model.eval().to(device)
+    summary = EvalSummary()
+    results: list[CaseResult] = []
+    for ci, case in enumerate(cases):
+        n_src = len(case.views.sources)
+        if not case.views.targets:
+            raise ValueError(f"case {case.name!r} has no target views")
+        views = load_views(case.scene, case.views, model.image_size)
+        images = views.images.to(device)
+        src, tar = images[None, :n_src], images[None, n_src:]
+        gt = views.cameras.extrinsics.to(device)
+        with torch.no_grad():
+            pred = model(src)
+        ext, k = _target_cameras(model, src, tar, pred, case.views.frame_order, align, gt)
+        g = (pred.means[0], pred.quats[0], pred.scales[0], pred.opacities[0], pred.colors[0])
+        refine_loss = None
+        if refine is not None:
+            r = refine_target_poses(*g, ext, k, tar[0], config=refine, lpips=lpips, backend=render_backend)
+            ext, refine_loss = r.extrinsics, [r.losses[0], r.losses[-1]] if r.losses else None
+        h, w = model.image_size
+        with torch.no_grad():
+            rgb, _ = render_views(*g, ext, k, h, w, render_backend)
+            m = target_metrics(rgb, tar[0], lpips)
+        means = summary.add(case.name, m)
+        errors = ate(ext.double(), gt[n_src:].double())
+        names = case.scene.names
+        res = CaseResult(case.name, [names[i] for i in case.views.sources], [names[i] for i in case.views.targets],
+                         means["psnr"], means["ssim"], means["lpips"], float(errors.rotation_deg),
+                         float(errors.position), refine_loss)
+        results.append(res)
+        if progress is not None:
+            progress(ci, res)
+    totals = summary.summary()
+    totals["ate_rot_deg"] = sum(r.ate_rot_deg for r in results) / len(results)
+    totals["ate_pos"] = sum(r.ate_pos for r in results) / len(results)
+    settings = {"align": align, "refine": None if refine is None else asdict(refine),
+                "model_size": list(model.image_size), "eval_size": [256, 256],
+                "lpips": "vgg" if lpips is not None else "unavailable (no LPIPS weight files given)",
+                "render_backend": render_backend}
+    return EvalReport(results, totals, settings)
+
+
+_CSV_FIELDS = ("name", "sources", "targets", "psnr", "ssim", "lpips", "ate_rot_deg", "ate_pos")
+
+
+def write_report(report: EvalReport, folder: str | os.PathLike[str]) -> tuple[Path, Path]:
+    """Write ``metrics.csv`` (one row per case) and ``metrics.json`` (summary, settings, cases).
+
+    Args:
+        report: the evaluation report
+        folder: output folder (created)
+
+    Returns:
+        (csv path, json path)
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    csv_path = folder / "metrics.csv"
+    tmp = csv_path.with_suffix(".csv.tmp")
+    with tmp.open("w", newline="", encoding="utf-8") as f:
+        writer = csv.writer(f)
+        writer.writerow(_CSV_FIELDS)
+        for c in report.cases:
+            row = asdict(c)
+            writer.writerow(["" if row[k] is None else (" ".join(row[k]) if isinstance(row[k], list) else row[k])
+                             for k in _CSV_FIELDS])
+    os.replace(tmp, csv_path)
+    json_path = write_json_atomic(folder / "metrics.json", report.to_dict(), indent=2)
+    return csv_path, Path(json_path)
+
+
+def report_json(report: EvalReport) -> str:
+    """The report as JSON text (what ``metrics.json`` holds)."""
+    return json.dumps(report.to_dict(), indent=2)

@@ -1,0 +1,104 @@
+"""``structsplat eval MODEL SCENE...``: the paper's evaluation protocol on scenes with cameras.
+
+Gaussians from the sources, target cameras by the two-stream alignment (or ``--align anysplat`` /
+``umeyama``), renders and ground truth resized and centre-cropped to 256×256, PSNR / SSIM (and
+LPIPS-VGG when its files are given) on the targets only, ATE of the target cameras. Writes
+``metrics.csv`` and ``metrics.json`` to ``--out`` and prints a summary table. The numbers are
+those of :func:`structsplat.train.evaluate`.
+"""
+
+from __future__ import annotations
+
+import sys
+import traceback
+from pathlib import Path
+
+import typer
+
+from structsplat_cli.errors import EXIT_FAILURE, classify, fail
+
+
+def _fmt(value: float | None, digits: int = 4) -> str:
+    return "n/a" if value is None else f"{value:.{digits}f}"
+
+
+def eval_command(
+    model: str = typer.Argument(..., help="Preset name (with --weights) or a structsplat checkpoint folder."),
+    data: list[Path] = typer.Argument(..., help="Scene folders (or, with --annotations, the dataset root)."),
+    weights: str | None = typer.Option(None, "--weights", help="Weight file for a preset."),
+    annotations: Path | None = typer.Option(None, "--annotations", help="Official evaluation JSON [{path, src, tar}]."),
+    align: str = typer.Option("ours", "--align", help="Target camera alignment: ours, anysplat or umeyama."),
+    refine: bool = typer.Option(False, "--refine", help="Test-time refinement of the target poses."),
+    refine_steps: int = typer.Option(100, "--refine-steps", min=1, help="Refinement iterations (Adam)."),
+    refine_lr: float = typer.Option(5e-3, "--refine-lr", help="Refinement learning rate."),
+    gap: int = typer.Option(10, "--gap", min=1, help="Without annotations: frames between the two sources."),
+    targets: int = typer.Option(4, "--targets", min=1, help="Without annotations: targets between the sources."),
+    lpips_backbone: Path | None = typer.Option(None, "--lpips-backbone", help="torchvision vgg16-397923af.pth."),
+    lpips_linear: Path | None = typer.Option(None, "--lpips-linear", help="lpips v0.1 vgg.pth."),
+    out: Path | None = typer.Option(None, "--out", "-o", help="Folder for metrics.csv and metrics.json."),
+    backend: str = typer.Option("auto", "--backend", help="Render backend: auto, torch, cpu, gsplat."),
+    device: str = typer.Option("cpu", "--device", help="Device of the model, e.g. cpu or cuda."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Print nothing but errors."),
+    debug: bool = typer.Option(False, "--debug", help="Print tracebacks of errors."),
+) -> None:
+    """Evaluate novel-view synthesis on target views (PSNR, SSIM, LPIPS, ATE)."""
+    try:
+        report = _run(model, data, weights, annotations, align, refine, refine_steps, refine_lr, gap, targets,
+                      lpips_backbone, lpips_linear, backend, device, quiet)
+        if out is not None:
+            from structsplat.train.evaluate import write_report
+
+            write_report(report, out)
+    except typer.Exit:
+        raise
+    except Exception as exc:
+        code = classify(exc)
+        if code is None and isinstance(exc, (ValueError, FileNotFoundError, KeyError)):
+            code = 2
+        if debug:
+            traceback.print_exc()
+        raise fail(f"{type(exc).__name__}: {exc}" if code is None else str(exc).splitlines()[0],
+                   code or EXIT_FAILURE) from None
+    if not quiet:
+        _print_table(report)
+
+
+def _run(model, data, weights, annotations, align, refine, refine_steps, refine_lr, gap, targets, lpips_backbone,
+         lpips_linear, backend, device, quiet):
+    from structsplat.metrics import LPIPS_EVAL_NET, load_lpips, lpips_available, lpips_missing_message
+    from structsplat.models.presets import PRESETS, create_model
+    from structsplat.train.evaluate import ALIGNMENTS, cases_from_data, evaluate
+    from structsplat.train.refine import RefineConfig
+
+    if align not in ALIGNMENTS:
+        raise fail(f"--align must be one of {', '.join(ALIGNMENTS)}, got {align!r}")
+    lp = None
+    files = [lpips_backbone, lpips_linear]
+    if lpips_available(files):
+        lp = load_lpips(lpips_backbone, lpips_linear, LPIPS_EVAL_NET).to(device)
+    elif not quiet:
+        print(lpips_missing_message(files, LPIPS_EVAL_NET) if any(files) else
+              "LPIPS unavailable: no --lpips-backbone/--lpips-linear files given; LPIPS is reported as n/a",
+              file=sys.stderr)
+    if model in PRESETS and weights is None:
+        raise fail(f"preset {model!r} needs --weights (or give a checkpoint folder)")
+    net = create_model(model, weights=weights, progress=not quiet).model
+    cases = cases_from_data(data, annotations=annotations, gap=gap, num_targets=targets)
+    cfg = RefineConfig(iterations=refine_steps, lr=refine_lr) if refine else None
+    return evaluate(net, cases, align=align, refine=cfg, lpips=lp, render_backend=backend, device=device)
+
+
+def _print_table(report) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"structsplat eval (align {report.settings['align']}"
+                        f"{', refined' if report.settings['refine'] else ''}; targets only, 256×256)")
+    for col in ("case", "PSNR", "SSIM", "LPIPS", "ATE rot °", "ATE pos"):
+        table.add_column(col, justify="left" if col == "case" else "right")
+    for c in report.cases:
+        table.add_row(c.name, _fmt(c.psnr, 3), _fmt(c.ssim), _fmt(c.lpips), _fmt(c.ate_rot_deg, 3), _fmt(c.ate_pos))
+    s = report.summary
+    table.add_row(f"mean ({s['cases']} cases)", _fmt(s["psnr"], 3), _fmt(s["ssim"]), _fmt(s["lpips"]),
+                  _fmt(s["ate_rot_deg"], 3), _fmt(s["ate_pos"]), style="bold")
+    Console().print(table)

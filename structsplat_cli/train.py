@@ -1,0 +1,54 @@
+"""``structsplat train CONFIG.yaml [--key=value ...]``: train or fine-tune the Gaussian decoder.
+
+Extra arguments are dotted config overrides (``--data.gap=5``, ``steps=200``); see
+:mod:`structsplat.train.config` for the keys. For several processes launch with torchrun, e.g.
+``torchrun --nproc_per_node 2 -m structsplat_cli.main train run.yaml``.
+"""
+
+from __future__ import annotations
+
+import sys
+import traceback
+from pathlib import Path
+
+import typer
+
+from structsplat_cli.errors import EXIT_FAILURE, classify, fail
+
+#: context settings the command is registered with: unknown ``--key=value`` options are overrides
+TRAIN_CONTEXT = {"allow_extra_args": True, "ignore_unknown_options": True}
+
+
+def train(
+    ctx: typer.Context,
+    config: Path = typer.Argument(..., exists=True, dir_okay=False, help="YAML training configuration."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from the latest checkpoint in output_dir."),
+    resume_from: Path | None = typer.Option(None, "--resume-from", help="Continue from this checkpoint folder."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar or notes (files are still written)."),
+    debug: bool = typer.Option(False, "--debug", help="Print tracebacks of errors."),
+) -> None:
+    """Train the StructSplat decoder on scene folders (official loss, WSD schedule, checkpoints)."""
+    from structsplat.train.config import ConfigError, load_config
+    from structsplat.train.loop import train as run_training
+
+    overrides = list(ctx.args)
+    try:
+        cfg = load_config(config, overrides)
+        result = run_training(cfg, resume=resume_from if resume_from is not None else resume, quiet=quiet)
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+    except (Exception, KeyboardInterrupt) as exc:
+        if isinstance(exc, KeyboardInterrupt):
+            raise fail("interrupted; resume with --resume from the last checkpoint", EXIT_FAILURE) from None
+        code = classify(exc)
+        if code is None and isinstance(exc, (ValueError, FileNotFoundError)):
+            code = 2
+        if debug:
+            traceback.print_exc()
+        raise fail(f"{type(exc).__name__}: {exc}" if code is None else str(exc).splitlines()[0],
+                   code or EXIT_FAILURE) from None
+    if not quiet:
+        last = result.last
+        summary = ", ".join(f"{k} {last[k]:.4g}" for k in ("loss", "psnr") if k in last)
+        print(f"trained {result.step} steps{': ' + summary if summary else ''}; checkpoint {result.checkpoint}",
+              file=sys.stderr)

@@ -1,0 +1,120 @@
+"""End to end on real photos (examples/fox): CLI training lowers the loss, resumes exactly, and
+``structsplat eval`` reproduces its numbers from the checkpoint, equal to the Python API's."""
+
+from __future__ import annotations
+
+import json
+import textwrap
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+from typer.testing import CliRunner
+
+from structsplat.models.presets import create_model
+from structsplat.train.evaluate import cases_from_data, evaluate
+from structsplat.train.runtime import read_metrics
+from structsplat_cli.main import app
+
+ROOT = Path(__file__).resolve().parents[2]
+WEIGHTS = ROOT / "tests/fixtures/structsplat_small/weights.safetensors"
+FOX = ROOT / "examples/fox"
+DTU = ROOT / "tests/fixtures/scenes/dtu_scan24"
+
+
+def _config(tmp_path: Path) -> Path:
+    # gap 10 on 12 frames leaves two windows: a near-overfit setting, so 4 steps lower the loss surely.
+    # The schedule decays in the last half, so a resume that lost the step would use other learning rates.
+    cfg = tmp_path / "fox.yaml"
+    cfg.write_text(textwrap.dedent(f"""
+        model: {{preset: structsplat-small, weights: {WEIGHTS}, render_backend: cpu}}
+        data: {{roots: [{FOX}], gap: 10, num_targets: 1, seed: 0}}
+        optim: {{lr: 1.0e-4, weight_decay: 0.01}}
+        schedule: {{warmup_steps: 0, stable_ratio: 0.5, decay_ratio: 0.5, decay_type: linear}}
+        steps: 4
+        batch_size: 1
+        log_every: 1
+        ckpt_every: 2
+        device: cpu
+        precision: fp32
+    """))
+    return cfg
+
+
+def _invoke(args: list[str]):
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, (result.output, repr(result.exception))
+    return result
+
+
+@pytest.mark.slow
+def test_train_resume_eval_from_cli(tmp_path):
+    torch.set_num_threads(2)
+    cfg = _config(tmp_path)
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    _invoke(["train", str(cfg), f"--output_dir={straight}", "--quiet"])
+    records = read_metrics(straight)
+    assert [r["step"] for r in records] == [1, 2, 3, 4]
+    assert records[-1]["loss"] < records[0]["loss"] and records[-1]["mse"] < records[0]["mse"]
+    assert [r["lr"] for r in records] == pytest.approx([1e-4, 1e-4, 1e-4, 5e-5])
+    assert "lpips" not in records[0] and records[0]["images_per_s"] > 0
+
+    # stop after step 3 of a run resumed from the straight run's step-2 checkpoint, then --resume to 4
+    _invoke(["train", str(cfg), f"--output_dir={split}", "--resume-from", str(straight / "checkpoints/step_0000002"),
+             "stop_after=3", "--quiet"])
+    assert (split / "checkpoints/latest").read_text().strip() == "step_0000003"
+    _invoke(["train", str(cfg), f"--output_dir={split}", "--resume", "--quiet"])
+    a = load_file(straight / "checkpoints/step_0000004/model.safetensors")
+    b = load_file(split / "checkpoints/step_0000004/model.safetensors")
+    init = create_model("structsplat-small", weights=WEIGHTS).model.state_dict()
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.allclose(a[k], b[k], rtol=0, atol=1e-6), k
+        if not k.startswith("gaussian_predictor."):
+            assert torch.equal(a[k], init[k]), f"frozen {k} changed"
+    assert sum(not torch.equal(a[k], init[k]) for k in a) > 50
+    assert [r["step"] for r in read_metrics(split)] == [3, 4]
+    assert read_metrics(split)[-1]["loss"] == pytest.approx(records[-1]["loss"], abs=1e-6)
+    state = torch.load(straight / "checkpoints/step_0000004/training_state.pt", weights_only=True)
+    assert state["step"] == 4 and state["schedule"]["step"] == 4 and state["optimizer"]["state"]
+
+    ckpt = straight / "checkpoints/step_0000004"
+    outs = []
+    for i in range(2):
+        out = tmp_path / f"eval{i}"
+        res = _invoke(["eval", str(ckpt), str(FOX), "--gap", "10", "--targets", "2", "--backend", "cpu",
+                       "--out", str(out)])
+        assert "PSNR" in res.output and "n/a" in res.output  # LPIPS unavailable here, never invented
+        outs.append(json.loads((out / "metrics.json").read_text()))
+        assert (out / "metrics.csv").read_text().splitlines()[0].startswith("name,sources,targets,psnr")
+    assert outs[0]["summary"] == outs[1]["summary"] and outs[0]["cases"] == outs[1]["cases"]
+    case = outs[0]["cases"][0]
+    assert case["sources"] == ["0004", "0030"] and case["targets"] == ["0012", "0022"] and case["lpips"] is None
+
+    model = create_model(ckpt).model
+    api = evaluate(model, cases_from_data([FOX], gap=10, num_targets=2), render_backend="cpu")
+    assert api.summary == outs[0]["summary"]
+
+
+@pytest.mark.slow
+def test_eval_alignments_and_refinement(tmp_path):
+    torch.set_num_threads(2)
+    model = create_model("structsplat-small", weights=WEIGHTS).model
+    cases = cases_from_data([DTU], gap=6, num_targets=3)  # 3 targets: ATE rotation determined
+    from structsplat.train.refine import RefineConfig
+
+    ours = evaluate(model, cases, align="ours", render_backend="cpu")
+    anysplat = evaluate(model, cases, align="anysplat", render_backend="cpu")
+    umeyama = evaluate(model, cases, align="umeyama", render_backend="cpu")
+    # umeyama renders from the ground-truth targets (Sim(3)-mapped), whose ATE is zero up to float error
+    assert umeyama.summary["ate_pos"] < 1e-4 and umeyama.summary["ate_rot_deg"] < 1e-2
+    assert ours.summary["ate_pos"] > 1e-4 and ours.summary["psnr"] != anysplat.summary["psnr"]
+    refined = evaluate(model, cases, align="ours", render_backend="cpu", refine=RefineConfig(iterations=4))
+    before, after = refined.cases[0].refine_loss
+    assert after < before
+    assert refined.settings["refine"]["iterations"] == 4 and refined.summary["psnr"] != ours.summary["psnr"]
+    res = CliRunner().invoke(app, ["eval", "structsplat-small", str(DTU), "--align", "umeyama"])
+    assert res.exit_code == 2 and "needs --weights" in res.output
+    res = CliRunner().invoke(app, ["eval", "structsplat-small", str(DTU), "--weights", str(WEIGHTS), "--align", "x"])
+    assert res.exit_code == 2 and "--align must be one of" in res.output
