@@ -152,8 +152,14 @@ def _composite_piece(
 def composite_tiles(
     means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tensor, features: torch.Tensor,
     bins: TileBins, width: int, height: int, tile_size: int = TILE_SIZE, chunk_elems: int = 1 << 22,
+    radii: torch.Tensor | None = None, block: int = 8, prune_min_run: int = 128,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Front-to-back compositing of every tile's sorted run.
+
+    With ``radii``, each tile is split into blocks of ``block``×``block`` pixels and every block walks only the
+    pairs whose radius box contains one of its pixel centres (in order). The pairs left out can only be
+    skipped there (alpha < 1/255 outside the box), so the same pairs are composited with the same weights;
+    only the summation order of the weighted sums changes (float rounding).
 
     Args:
         means2d: projected means in pixels [C, N, 2]
@@ -165,6 +171,9 @@ def composite_tiles(
         height: image height in pixels
         tile_size: tile edge in pixels
         chunk_elems: bound on the elements of one [tiles, pixels, run] intermediate
+        radii: box half-extents used for the tiles, enables the per-block pruning [C, N, 2]
+        block: pixel block edge (divides ``tile_size``)
+        prune_min_run: prune only groups whose longest run has at least this many pairs (it costs a sort)
 
     Returns:
         (features Σwᵢfᵢ, alpha Σwᵢ, composited count) [C, H, W, D], [C, H, W, 1], [C, H, W] int32
@@ -183,11 +192,21 @@ def composite_tiles(
     m2 = means2d.reshape(C * N, 2)
     co = conics.reshape(C * N, 3)
     ft = features.reshape(C * N, D)
-    local = torch.arange(P, device=dev)
+    if radii is None or tile_size % block:
+        block = tile_size
+    nb = (tile_size // block) ** 2
+    PB = block * block
+    rr = None if radii is None else radii.reshape(C * N, 2).to(dt)
+    # tile-local pixel index of each (block, pixel-in-block) slot, and its inverse
+    b_idx = torch.arange(nb * PB, device=dev)
+    blk, inb = b_idx // PB, b_idx % PB
+    per_row = tile_size // block
+    loc_y = (blk // per_row) * block + inb // block
+    loc_x = (blk % per_row) * block + inb % block
+    to_tile = torch.argsort(loc_y * tile_size + loc_x)
     need_grad = torch.is_grad_enabled() and any(
         t.requires_grad for t in (means2d, conics, opacities, features)
     )
-    seg_max = max(1, chunk_elems // P)
 
     out_tiles, alpha_tiles, count_tiles, tile_index = [], [], [], []
     t = 0
@@ -202,22 +221,45 @@ def composite_tiles(
             longest = max(longest, lengths[t])
             group.append(t)
             t += 1
+        G = len(group)
         g_idx = torch.tensor(group, device=dev)
         g_start = torch.tensor([starts[i] for i in group], device=dev)
         g_len = torch.tensor([lengths[i] for i in group], device=dev)
         tile_y = (g_idx % (th * tw)) // tw
         tile_x = g_idx % tw
-        px = (tile_x[:, None] * tile_size + local[None] % tile_size).to(dt) + 0.5
-        py = (tile_y[:, None] * tile_size + local[None] // tile_size).to(dt) + 0.5
-        t_run = torch.ones(len(group), P, device=dev, dtype=dt)
+        # pixel centres of every (tile, block, pixel) [G, nb, PB]
+        px = (tile_x[:, None] * tile_size + loc_x[None]).to(dt).reshape(G, nb, PB) + 0.5
+        py = (tile_y[:, None] * tile_size + loc_y[None]).to(dt).reshape(G, nb, PB) + 0.5
+        slot = torch.arange(longest, device=dev)
+        valid = slot[None] < g_len[:, None]
+        pos = torch.where(valid, g_start[:, None] + slot[None], torch.zeros_like(valid, dtype=torch.int64))
+        valid = valid[:, None, :].expand(G, nb, longest)
+        pos = pos[:, None, :].expand(G, nb, longest)
+        if nb > 1 and longest >= prune_min_run:
+            with torch.no_grad():
+                fid = flat_ids[pos[:, 0]]
+                m, r = m2[fid].detach(), rr[fid]
+                lo_x, hi_x = px.amin(-1, keepdim=True), px.amax(-1, keepdim=True)
+                lo_y, hi_y = py.amin(-1, keepdim=True), py.amax(-1, keepdim=True)
+                hit = ((m[:, None, :, 0] + r[:, None, :, 0] >= lo_x) & (m[:, None, :, 0] - r[:, None, :, 0] <= hi_x)
+                       & (m[:, None, :, 1] + r[:, None, :, 1] >= lo_y) & (m[:, None, :, 1] - r[:, None, :, 1] <= hi_y))
+                keep = valid & hit
+                n_keep = keep.sum(-1)
+                longest_b = max(1, int(n_keep.max()))
+                order = torch.argsort((~keep).to(torch.int8), dim=-1, stable=True)[..., :longest_b]
+                pos = pos.gather(-1, order)
+                valid = torch.arange(longest_b, device=dev) < n_keep[..., None]
+        pos, valid = pos.reshape(G * nb, -1), valid.reshape(G * nb, -1)
+        px, py = px.reshape(G * nb, PB), py.reshape(G * nb, PB)
+        run = pos.shape[1]
+        seg_max = max(1, chunk_elems // (G * P))
+        t_run = torch.ones(G * nb, PB, device=dev, dtype=dt)
         acc_f, acc_a, acc_n = 0, 0, 0
-        for s0 in range(0, longest, seg_max):
-            s1 = min(longest, s0 + seg_max)
-            slot = torch.arange(s0, s1, device=dev)
-            valid = slot[None] < g_len[:, None]
-            pos = torch.where(valid, g_start[:, None] + slot[None], torch.zeros_like(valid, dtype=torch.int64))
-            fid = flat_ids[pos]
-            args = (px, py, valid, m2[fid], co[fid], opacities[gauss_ids[pos]], ft[fid], t_run)
+        for s0 in range(0, run, seg_max):
+            s1 = min(run, s0 + seg_max)
+            p_seg, v_seg = pos[:, s0:s1], valid[:, s0:s1]
+            fid = flat_ids[p_seg]
+            args = (px, py, v_seg, m2[fid], co[fid], opacities[gauss_ids[p_seg]], ft[fid], t_run)
             if need_grad:
                 f, a, t_run, n = checkpoint(_composite_piece, *args, use_reentrant=False)
             else:
@@ -225,9 +267,9 @@ def composite_tiles(
             acc_f, acc_a, acc_n = acc_f + f, acc_a + a, acc_n + n
             if bool((t_run <= T_STOP).all()):
                 break
-        out_tiles.append(acc_f)
-        alpha_tiles.append(acc_a)
-        count_tiles.append(acc_n)
+        out_tiles.append(acc_f.reshape(G, nb * PB, D)[:, to_tile])
+        alpha_tiles.append(acc_a.reshape(G, nb * PB)[:, to_tile])
+        count_tiles.append(acc_n.reshape(G, nb * PB)[:, to_tile])
         tile_index.append(g_idx)
 
     full_f = torch.zeros(n_tiles, P, D, device=dev, dtype=dt)

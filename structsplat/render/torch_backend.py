@@ -41,7 +41,7 @@ def rasterize_torch(
         feats = torch.cat([feats, proj.depths[..., None]], dim=-1)
     bins = intersect_tiles(proj.means2d, proj.radii, proj.depths, width, height, TILE_SIZE)
     img, alpha, n_contrib = composite_tiles(
-        proj.means2d, proj.conics, opacities, feats, bins, width, height, TILE_SIZE, chunk_elems
+        proj.means2d, proj.conics, opacities, feats, bins, width, height, TILE_SIZE, chunk_elems, radii=proj.radii
     )
     meta = RasterMeta(
         backend="torch", width=width, height=height, tile_size=TILE_SIZE, radii=proj.radii,

@@ -109,6 +109,26 @@ def test_gradients_match_fixture(scene_loader, name, dtype, backend):
         assert err <= tol, (k, err)
 
 
+def test_block_pruning_is_identical(scene_loader):
+    """Walking only the pairs whose box reaches an 8×8 block composites exactly the same pairs as the full walk."""
+    from structsplat.render.projection_torch import project_gaussians
+    from structsplat.render.raster_torch import composite_tiles
+
+    s = scene_loader("medium")
+    W, H = int(s["width"]), int(s["height"])
+    proj = project_gaussians(s["means"], s["quats"], s["scales"], s["opacities"], s["viewmats"], s["Ks"], W, H)
+    bins = intersect_tiles(proj.means2d, proj.radii, proj.depths, W, H)
+    feats = torch.cat([s["colors"][None].expand(2, -1, -1), proj.depths[..., None]], dim=-1)
+    args = (proj.means2d, proj.conics, s["opacities"], feats, bins, W, H)
+    full = composite_tiles(*args)
+    pruned = composite_tiles(*args, radii=proj.radii, block=8, prune_min_run=1)
+    small_blocks = composite_tiles(*args, radii=proj.radii, block=4, prune_min_run=1)
+    for other in (pruned, small_blocks):
+        assert torch.equal(full[2], other[2])  # the same pairs composited at every pixel
+        # the same weights; only the summation order of the final weighted sums differs
+        assert (full[0] - other[0]).abs().max() < 2e-6 and (full[1] - other[1]).abs().max() < 2e-6
+
+
 def test_chunked_compositing_is_identical(scene_loader):
     """Tiny memory chunks (several segments per tile, one tile per group) give the same images."""
     from structsplat.render.torch_backend import rasterize_torch
@@ -136,8 +156,12 @@ def test_gradcheck_float64_tiny():
     vm = torch.eye(4, dtype=torch.float64)[None]
     ins = [t.clone().requires_grad_(True) for t in (means, quats, scales, opac, colors)]
 
+    wr = torch.randn(1, 12, 16, 4, generator=g, dtype=torch.float64)
+    wa = torch.randn(1, 12, 16, 1, generator=g, dtype=torch.float64)
+
     def f(*args):
+        # random per-pixel weights, summed along rows: few outputs (one backward each), every pixel involved
         r, a, _ = rasterize(*args, vm, K, 16, 12, mode="RGB+ED", backend="torch")
-        return r, a
+        return (r * wr).sum(dim=2), (a * wa).sum(dim=2)
 
     assert torch.autograd.gradcheck(f, ins, eps=1e-6, atol=1e-5, rtol=1e-4)
