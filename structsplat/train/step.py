@@ -22,8 +22,9 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from structsplat.geometry.quaternions import matrix_to_quat, quat_multiply
 from structsplat.models.structsplat import StructSplat
-from structsplat.render import rasterize
+from structsplat.render import rasterize, resolve_backend
 from structsplat.train.losses import LossTerms, StructSplatLoss
 
 __all__ = ["FROZEN_BY_DEFAULT", "Batch", "TrainStep", "freeze", "render_views", "trainable_parameters"]
@@ -77,10 +78,22 @@ def _viewmats(extrinsics: torch.Tensor) -> torch.Tensor:
     return torch.cat([extrinsics, bottom], dim=1)
 
 
+def _in_camera(means: torch.Tensor, quats: torch.Tensor, extrinsic: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gaussians moved into a camera's frame (``x_c = R·x + t``, ``q_c = q(R) ⊗ q``), differentiable in R, t."""
+    rot, trans = extrinsic[:, :3], extrinsic[:, 3]
+    cam_quats = quat_multiply(matrix_to_quat(rot)[None].expand_as(quats), quats)
+    return means @ rot.T + trans, cam_quats
+
+
 def render_views(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
                  colors: torch.Tensor, extrinsics: torch.Tensor, intrinsics: torch.Tensor, height: int, width: int,
                  backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
     """Render one sample's Gaussians into C cameras in float32 (autocast off).
+
+    Cameras that carry gradients (an unfrozen camera head) are handled on every backend: the
+    Gaussians are moved into each camera's frame and rendered from the origin, which gives the
+    same image with gradients to the extrinsics. The intrinsics get gradients only with the
+    "torch" backend (the cpu and gsplat kernels do not differentiate K; there K is detached).
 
     Args:
         means: world positions [N, 3]
@@ -100,9 +113,19 @@ def render_views(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor,
     dev_type = means.device.type
     ctx = torch.autocast(dev_type, enabled=False) if dev_type in ("cpu", "cuda") else nullcontext()
     with ctx:
-        out, _, _ = rasterize(means.float(), quats.float(), scales.float(), opacities.float(), colors.float(),
-                              _viewmats(extrinsics.float()), intrinsics.float(), width, height, mode="RGB+ED",
-                              backend=backend)
+        g = [t.float() for t in (means, quats, scales, opacities, colors)]
+        ext, k = extrinsics.float(), intrinsics.float()
+        name = resolve_backend(backend, means.device)
+        if name == "torch" or not (ext.requires_grad or k.requires_grad):
+            out, _, _ = rasterize(*g, _viewmats(ext), k, width, height, mode="RGB+ED", backend=name)
+        else:
+            eye = torch.eye(4, dtype=ext.dtype, device=ext.device)[None]
+            views = []
+            for c in range(ext.shape[0]):
+                cam_means, cam_quats = _in_camera(g[0], g[1], ext[c])
+                views.append(rasterize(cam_means, cam_quats, *g[2:], eye, k[c:c + 1].detach(), width, height,
+                                       mode="RGB+ED", backend=name)[0])
+            out = torch.cat(views)
     return out[..., :3].permute(0, 3, 1, 2), out[..., 3]
 
 
