@@ -1,4 +1,4 @@
-"""gsplat (CUDA) against the ``torch`` and ``cpu`` backends on the fixture scenes; prints max diffs and timings.
+"""gsplat (CUDA) against the ``torch`` and ``cpu`` backends on the fixture scenes: max diffs and timings.
 
 Run on a machine with CUDA and gsplat (``pip install 'structsplat[cuda]'``)::
 
@@ -6,11 +6,13 @@ Run on a machine with CUDA and gsplat (``pip install 'structsplat[cuda]'``)::
     python bench/gsplat_parity.py --bench-scale 1 # the full 2.13 M benchmark scene too
     python bench/gsplat_parity.py --strict        # exit 1 when a difference exceeds the README tolerance
 
-For every scene it renders RGB+ED with each backend (gsplat and torch on the GPU, cpu on the host) and reports,
+For every scene it renders RGB+ED with each backend (gsplat and torch on the GPU, cpu on the host) and
+reports,
 against gsplat: max |Δ| of colours and alphas on robust pixels and on knife-edge pixels, the max relative ED
 difference on robust pixels, and for ``tiny`` / ``small`` the gradients of the fixture loss (max |Δ| / max |g|
-per input). Against the stored fixture it reports gsplat's own colour/alpha difference, so that a CUDA-vs-torch
-reference gap (``__expf``, float32 order) is visible. Timings are the median of ``--repeat`` runs after a warm-up,
+per input). Against the stored fixture it reports gsplat's own colour/alpha difference, so that a
+CUDA-vs-torch reference gap (``__expf``, float32 order) is visible. Timings are the median of ``--repeat``
+runs after a warm-up,
 with ``torch.cuda.synchronize()``.
 """
 
@@ -31,8 +33,14 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 INPUTS = ("means", "quats", "scales", "opacities", "colors")
-TOL = {"colors_robust": 5e-5, "alphas_robust": 5e-5, "ed_rel_robust": 1e-4, "colors_knife": 6e-3,
-       "alphas_knife": 6e-3, "grad": 1e-4}
+TOL = {
+    "colors_robust": 5e-5,
+    "alphas_robust": 5e-5,
+    "ed_rel_robust": 1e-4,
+    "colors_knife": 6e-3,
+    "alphas_knife": 6e-3,
+    "grad": 1e-4,
+}
 
 
 def _time(fn, repeat: int, cuda: bool) -> tuple[float, object]:
@@ -54,8 +62,15 @@ def _render(backend: str, scene: dict, device: str, grads: bool, weights=None):
 
     leaves = [scene[k].to(device).clone().requires_grad_(grads) for k in INPUTS]
     with torch.set_grad_enabled(grads):
-        r, a, meta = rasterize(*leaves, scene["viewmats"].to(device), scene["Ks"].to(device), int(scene["width"]),
-                               int(scene["height"]), mode="RGB+ED", backend=backend)
+        r, a, meta = rasterize(
+            *leaves,
+            scene["viewmats"].to(device),
+            scene["Ks"].to(device),
+            int(scene["width"]),
+            int(scene["height"]),
+            mode="RGB+ED",
+            backend=backend,
+        )
         if grads:
             wc, wd, wa = (w.to(device) for w in weights)
             loss = (r[..., :3] * wc).sum() + (r[..., 3:] * wd).sum() + (a * wa).sum()
@@ -72,7 +87,8 @@ def _image_diffs(ref, other, robust: torch.Tensor) -> dict[str, float]:
     ed0, ed1 = r0[..., 3], r1[..., 3]
     ed = ((ed1 - ed0).abs() / ed0.abs().clamp_min(1e-6))[robust & (a0[..., 0] > 0)]
     return {
-        "colors_robust": float(col[robust].max()), "alphas_robust": float(alp[robust].max()),
+        "colors_robust": float(col[robust].max()),
+        "alphas_robust": float(alp[robust].max()),
         "ed_rel_robust": float(ed.max()) if ed.numel() else 0.0,
         "colors_knife": float(col[knife].max()) if knife.any() else 0.0,
         "alphas_knife": float(alp[knife].max()) if knife.any() else 0.0,
@@ -83,7 +99,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", default="tiny,small,medium,pixel_aligned")
     ap.add_argument("--repeat", type=int, default=5)
-    ap.add_argument("--bench-scale", type=float, default=0.5, help="benchmark-scene scale for timings, 0 = skip")
+    ap.add_argument(
+        "--bench-scale", type=float, default=0.5, help="benchmark-scene scale for timings, 0 = skip"
+    )
     ap.add_argument("--strict", action="store_true", help="exit 1 when a diff exceeds the README tolerance")
     ap.add_argument("--reference", default="gsplat", help="backend compared against (smoke test: torch)")
     ap.add_argument("--gpu-device", default="cuda", help="device of the GPU runs (smoke test: cpu)")
@@ -100,7 +118,9 @@ def main() -> int:
         print(f"gsplat backend not usable here: {status.detail}", file=sys.stderr)
         return 2
     gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none"
-    print(f"reference {args.reference} ({status.detail}); GPU: {gpu}; torch threads {torch.get_num_threads()}")
+    print(
+        f"reference {args.reference} ({status.detail}); GPU: {gpu}; torch threads {torch.get_num_threads()}"
+    )
     failed = []
     for name in args.scenes.split(","):
         s = load_file(str(FIXTURES / f"{name}.safetensors"))
@@ -113,21 +133,30 @@ def main() -> int:
             t_fwd, (r, a, meta, _) = _time(partial(_render, backend, s, device, False), args.repeat, cuda)
             t_bwd, g = None, None
             if has_grads:
-                t_bwd, (_, _, _, g) = _time(partial(_render, backend, s, device, True, weights), args.repeat, cuda)
+                t_bwd, (_, _, _, g) = _time(
+                    partial(_render, backend, s, device, True, weights), args.repeat, cuda
+                )
             results.append((f"{backend} ({device})", r, a, g, t_fwd, t_bwd))
         ref_r, ref_a, ref_g = results[0][1:4]
         stored = (torch.cat([s["render_colors"], s["render_depths"]], -1), s["render_alphas"])
         fix = _image_diffs(stored, (ref_r, ref_a), robust)
-        print(f"\n## {name}: {args.reference} vs stored fixture: " + ", ".join(f"{k} {v:.2e}" for k, v in fix.items()))
-        print("| backend | fwd ms | fwd+bwd ms | colors robust | alphas robust | ED rel robust | colors knife "
-              "| alphas knife | grads (max rel per input) |")
+        print(
+            f"\n## {name}: {args.reference} vs stored fixture: "
+            + ", ".join(f"{k} {v:.2e}" for k, v in fix.items())
+        )
+        print(
+            "| backend | fwd ms | fwd+bwd ms | colors robust | alphas robust | ED rel robust | colors knife "
+            "| alphas knife | grads (max rel per input) |"
+        )
         print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
         for i, (backend, r, a, g, t_fwd, t_bwd) in enumerate(results):
             d = _image_diffs((ref_r, ref_a), (r, a), robust)
             gtxt = "-"
             if g is not None and i > 0:
-                rel = {k: float((x - y).abs().max() / y.abs().max().clamp_min(1e-12))
-                       for k, x, y in zip(INPUTS, g, ref_g, strict=True)}
+                rel = {
+                    k: float((x - y).abs().max() / y.abs().max().clamp_min(1e-12))
+                    for k, x, y in zip(INPUTS, g, ref_g, strict=True)
+                }
                 gtxt = " ".join(f"{k} {v:.1e}" for k, v in rel.items())
                 if max(rel.values()) > TOL["grad"]:
                     failed.append((name, backend, "grads", rel))
@@ -136,19 +165,30 @@ def main() -> int:
                     if v > TOL[k]:
                         failed.append((name, backend, k, v))
             bwd = f"{1e3 * t_bwd:.2f}" if t_bwd is not None else "-"
-            print(f"| {backend} | {1e3 * t_fwd:.2f} | {bwd} | {d['colors_robust']:.1e} | {d['alphas_robust']:.1e} | "
-                  f"{d['ed_rel_robust']:.1e} | {d['colors_knife']:.1e} | {d['alphas_knife']:.1e} | {gtxt} |")
+            print(
+                f"| {backend} | {1e3 * t_fwd:.2f} | {bwd} | {d['colors_robust']:.1e} | "
+                f"{d['alphas_robust']:.1e} | "
+                f"{d['ed_rel_robust']:.1e} | {d['colors_knife']:.1e} | {d['alphas_knife']:.1e} | {gtxt} |"
+            )
     if args.bench_scale > 0:
         from render import make_scene
 
         sc = make_scene(args.bench_scale)
-        print(f"\n## benchmark scene, scale {args.bench_scale}: {sc['means'].shape[0]:,} Gaussians, "
-              f"{int(sc['height'])}x{int(sc['width'])}")
+        print(
+            f"\n## benchmark scene, scale {args.bench_scale}: {sc['means'].shape[0]:,} Gaussians, "
+            f"{int(sc['height'])}x{int(sc['width'])}"
+        )
         g = torch.Generator().manual_seed(0)
         H, W = int(sc["height"]), int(sc["width"])
-        weights = (torch.randn(1, H, W, 3, generator=g), torch.randn(1, H, W, 1, generator=g),
-                   torch.randn(1, H, W, 1, generator=g))
-        print(f"| backend | fwd ms | fwd+bwd ms | colors max vs {args.reference} | alphas max vs {args.reference} |")
+        weights = (
+            torch.randn(1, H, W, 3, generator=g),
+            torch.randn(1, H, W, 1, generator=g),
+            torch.randn(1, H, W, 1, generator=g),
+        )
+        print(
+            f"| backend | fwd ms | fwd+bwd ms | colors max vs {args.reference} "
+            f"| alphas max vs {args.reference} |"
+        )
         print("| --- | --- | --- | --- | --- |")
         base = None
         for backend, device in runs:

@@ -2,7 +2,8 @@
 
 The scene is the feed-forward layout of the ``pixel_aligned`` fixture, scaled up: 2 source views, 7 Gaussians
 per pixel of a 294×518 (H×W) depth map each, 2,132,088 Gaussians in all, rendered at 294×518 from source
-camera 0. Every measurement runs in a fresh subprocess (``--child``) so that ``ru_maxrss`` is that measurement's
+camera 0. Every measurement runs in a fresh subprocess (``--child``) so that ``ru_maxrss`` is that
+measurement's
 peak resident memory (torch allocations included), with the thread count pinned for torch and numba.
 
 Usage::
@@ -51,11 +52,16 @@ def make_scene(scale: float = 1.0, seed: int = 0):
     H, W = max(16, round(H_FULL * scale)), max(16, round(W_FULL * scale))
     f = 80.0 * W / 98.0
     K = torch.tensor([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]], dtype=torch.float32)
-    vs, us = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32),
-                            indexing="ij")
+    vs, us = torch.meshgrid(
+        torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij"
+    )
     parts = []
     for view in range(VIEWS):
-        d = 3.0 + 1.2 * vs / H + 0.25 * torch.sin(4 * math.pi * us / W + view) * torch.cos(2 * math.pi * vs / H)
+        d = (
+            3.0
+            + 1.2 * vs / H
+            + 0.25 * torch.sin(4 * math.pi * us / W + view) * torch.cos(2 * math.pi * vs / H)
+        )
         box = (us >= 0.3 * W) & (us < 0.57 * W) & (vs >= 0.25 * H) & (vs < 0.64 * H)
         d = torch.where(box, 2.0 + 0.1 * (us - 0.3 * W) / (0.27 * W), d)
         u = us[..., None] + torch.rand(H, W, PER_PIXEL, generator=g) - 0.5
@@ -64,7 +70,9 @@ def make_scene(scale: float = 1.0, seed: int = 0):
         cam = torch.stack([(u - W / 2) / f * z, (v - H / 2) / f * z, z], dim=-1).reshape(-1, 3)
         if view == 1:  # source view 1 sits 0.3 to the right, turned inward; cam-to-world = (R, t)
             ang = -0.08
-            R = torch.tensor([[math.cos(ang), 0, math.sin(ang)], [0, 1, 0], [-math.sin(ang), 0, math.cos(ang)]])
+            R = torch.tensor(
+                [[math.cos(ang), 0, math.sin(ang)], [0, 1, 0], [-math.sin(ang), 0, math.cos(ang)]]
+            )
             cam = cam @ R.T + torch.tensor([0.3, 0.0, 0.0])
         n = cam.shape[0]
         zz = cam[:, 2:3].clamp_min(0.5)
@@ -77,8 +85,17 @@ def make_scene(scale: float = 1.0, seed: int = 0):
         colors = colors + 0.02 * torch.randn(n, 3, generator=g)
         parts.append((cam, quats, scales, opac, colors))
     means, quats, scales, opac, colors = (torch.cat(x).contiguous() for x in zip(*parts, strict=True))
-    return {"means": means, "quats": quats, "scales": scales, "opacities": opac, "colors": colors,
-            "viewmats": torch.eye(4)[None], "Ks": K[None], "width": W, "height": H}
+    return {
+        "means": means,
+        "quats": quats,
+        "scales": scales,
+        "opacities": opac,
+        "colors": colors,
+        "viewmats": torch.eye(4)[None],
+        "Ks": K[None],
+        "width": W,
+        "height": H,
+    }
 
 
 def child(backend: str, what: str, scale: float, repeat: int, threads: int) -> dict:
@@ -94,37 +111,56 @@ def child(backend: str, what: str, scale: float, repeat: int, threads: int) -> d
     n = sc["means"].shape[0]
     grads = what == "fwdbwd"
     times, info = [], {}
-    warm = 0 if backend == "torch" else 1  # numba loads its cached kernels on the first call; torch has no JIT
+    warm = (
+        0 if backend == "torch" else 1
+    )  # numba loads its cached kernels on the first call; torch has no JIT
     cpu_times = []
     for it in range(repeat + warm):
-        leaves = [sc[k].clone().requires_grad_(grads) for k in ("means", "quats", "scales", "opacities", "colors")]
+        leaves = [
+            sc[k].clone().requires_grad_(grads) for k in ("means", "quats", "scales", "opacities", "colors")
+        ]
         t0, c0 = time.perf_counter(), time.process_time()
         with torch.set_grad_enabled(grads):
-            r, a, meta = rasterize(*leaves, sc["viewmats"], sc["Ks"], sc["width"], sc["height"], mode="RGB+ED",
-                                   backend=backend)
+            r, a, meta = rasterize(
+                *leaves, sc["viewmats"], sc["Ks"], sc["width"], sc["height"], mode="RGB+ED", backend=backend
+            )
             if grads:
                 (r.sum() + a.sum()).backward()
         dt, dc = time.perf_counter() - t0, time.process_time() - c0
         if it >= warm:
             times.append(dt)
             cpu_times.append(dc)
-        info = {"n_isects": meta.n_isects, "alpha_mean": float(a.mean()),
-                "mean_contrib": float(meta.n_contrib.float().mean()) if meta.n_contrib is not None else None}
+        info = {
+            "n_isects": meta.n_isects,
+            "alpha_mean": float(a.mean()),
+            "mean_contrib": float(meta.n_contrib.float().mean()) if meta.n_contrib is not None else None,
+        }
         del r, a, meta, leaves
     times.sort()
     cpu_times.sort()
     with open("/proc/loadavg") as fh:
         load = float(fh.read().split()[0])
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB -> MiB on Linux
-    return {"backend": backend, "what": what, "N": n, "width": sc["width"], "height": sc["height"],
-            "threads": threads, "seconds": times[len(times) // 2], "all_seconds": times, "peak_rss_mib": peak,
-            "cpu_seconds": cpu_times[len(cpu_times) // 2], "loadavg": load,
-            **info}
+    return {
+        "backend": backend,
+        "what": what,
+        "N": n,
+        "width": sc["width"],
+        "height": sc["height"],
+        "threads": threads,
+        "seconds": times[len(times) // 2],
+        "all_seconds": times,
+        "peak_rss_mib": peak,
+        "cpu_seconds": cpu_times[len(cpu_times) // 2],
+        "loadavg": load,
+        **info,
+    }
 
 
 def run_child(backend: str, what: str, scale: float, repeat: int, threads: int) -> dict:
-    env = dict(os.environ, NUMBA_NUM_THREADS=str(threads), OMP_NUM_THREADS=str(threads),
-               MKL_NUM_THREADS=str(threads))
+    env = dict(
+        os.environ, NUMBA_NUM_THREADS=str(threads), OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads)
+    )
     cmd = [sys.executable, __file__, "--child", backend, what, str(scale), str(repeat), str(threads)]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -150,17 +186,27 @@ def main() -> None:
             rep = args.torch_repeat if backend == "torch" else args.repeat
             res = run_child(backend, what, args.scale, rep, args.threads)
             rows.append(res)
-            print(f"# {backend} {what}: {res['seconds']:.3f} s, peak {res['peak_rss_mib']:.0f} MiB", file=sys.stderr)
+            print(
+                f"# {backend} {what}: {res['seconds']:.3f} s, peak {res['peak_rss_mib']:.0f} MiB",
+                file=sys.stderr,
+            )
     r0 = rows[0]
-    print(f"Scene: {r0['N']:,} Gaussians, {r0['height']}x{r0['width']} (HxW), {r0['threads']} threads, "
-          f"{r0['n_isects']:,} (Gaussian, tile) pairs, mean alpha {r0['alpha_mean']:.3f}")
+    print(
+        f"Scene: {r0['N']:,} Gaussians, {r0['height']}x{r0['width']} (HxW), {r0['threads']} threads, "
+        f"{r0['n_isects']:,} (Gaussian, tile) pairs, mean alpha {r0['alpha_mean']:.3f}"
+    )
     print()
-    print("| backend | pass | wall s / frame (median) | runs (s) | CPU s (both threads) | peak RSS (MiB) | load avg |")
+    print(
+        "| backend | pass | wall s / frame (median) | runs (s) | CPU s (both threads) | peak RSS (MiB) "
+        "| load avg |"
+    )
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         runs = ", ".join(f"{x:.3f}" for x in r["all_seconds"])
-        print(f"| {r['backend']} | {r['what']} | {r['seconds']:.3f} | {runs} | {r['cpu_seconds']:.3f} | "
-              f"{r['peak_rss_mib']:.0f} | {r['loadavg']:.1f} |")
+        print(
+            f"| {r['backend']} | {r['what']} | {r['seconds']:.3f} | {runs} | {r['cpu_seconds']:.3f} | "
+            f"{r['peak_rss_mib']:.0f} | {r['loadavg']:.1f} |"
+        )
     by = {(r["backend"], r["what"]): r["seconds"] for r in rows}
     for what in args.what.split(","):
         if ("cpu", what) in by and ("torch", what) in by:

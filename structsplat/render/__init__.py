@@ -41,7 +41,9 @@ def resolve_backend(backend: str, device: torch.device | None = None) -> str:
 def _check_shapes(means, quats, scales, opacities, colors, viewmats, Ks) -> None:
     n = means.shape[0]
     expect = {
-        "means": (means, (n, 3)), "quats": (quats, (n, 4)), "scales": (scales, (n, 3)),
+        "means": (means, (n, 3)),
+        "quats": (quats, (n, 4)),
+        "scales": (scales, (n, 3)),
         "opacities": (opacities, (n,)),
     }
     for name, (t, shape) in expect.items():
@@ -51,7 +53,9 @@ def _check_shapes(means, quats, scales, opacities, colors, viewmats, Ks) -> None
         raise ValueError(f"colors has shape {tuple(colors.shape)}, expected [{n}, D]")
     c = viewmats.shape[0]
     if tuple(viewmats.shape) != (c, 4, 4) or tuple(Ks.shape) != (c, 3, 3):
-        raise ValueError(f"viewmats {tuple(viewmats.shape)} / Ks {tuple(Ks.shape)}, expected [C, 4, 4] / [C, 3, 3]")
+        raise ValueError(
+            f"viewmats {tuple(viewmats.shape)} / Ks {tuple(Ks.shape)}, expected [C, 4, 4] / [C, 3, 3]"
+        )
 
 
 def rasterize(

@@ -73,7 +73,9 @@ def _forward_arrays(means, quats, scales, opac, colors, viewmats, Ks, width, hei
     wd = means.dtype
     pack = np.empty((C, N, 8), dtype=wd)
     depths = np.empty((C, N), dtype=wd)
-    ck.project_forward(means, quats, scales, opac, viewmats, Ks, width, height, near, far, EPS2D, pack, depths)
+    ck.project_forward(
+        means, quats, scales, opac, viewmats, Ks, width, height, near, far, EPS2D, pack, depths
+    )
     packf = pack.reshape(C * N, 8)
     tw = (width + TILE_SIZE - 1) // TILE_SIZE
     th = (height + TILE_SIZE - 1) // TILE_SIZE
@@ -98,11 +100,37 @@ def _forward_arrays(means, quats, scales, opac, colors, viewmats, Ks, width, hei
     out_t = np.empty((C, height, width), dtype=wd)
     out_last = np.empty((C, height, width), dtype=np.int32)
     out_count = np.empty((C, height, width), dtype=np.int32)
-    ck.composite_forward(packf, colors, depths.reshape(-1), int(use_depth), sorted_fid, tile_offsets, width,
-                         height, TILE_SIZE, tw, th, out_feat, out_alpha[..., 0], out_t, out_last, out_count)
+    ck.composite_forward(
+        packf,
+        colors,
+        depths.reshape(-1),
+        int(use_depth),
+        sorted_fid,
+        tile_offsets,
+        width,
+        height,
+        TILE_SIZE,
+        tw,
+        th,
+        out_feat,
+        out_alpha[..., 0],
+        out_t,
+        out_last,
+        out_count,
+    )
     return _Saved(
-        pack=pack, depths=depths, goff=goff, perm=perm, sorted_fid=sorted_fid, sorted_keys=sorted_keys,
-        tile_offsets=tile_offsets, tw=tw, th=th, out_feat=out_feat, out_alpha=out_alpha, out_t=out_t,
+        pack=pack,
+        depths=depths,
+        goff=goff,
+        perm=perm,
+        sorted_fid=sorted_fid,
+        sorted_keys=sorted_keys,
+        tile_offsets=tile_offsets,
+        tw=tw,
+        th=th,
+        out_feat=out_feat,
+        out_alpha=out_alpha,
+        out_t=out_t,
         out_last=out_last,
         out_count=out_count,
     )
@@ -110,7 +138,9 @@ def _forward_arrays(means, quats, scales, opac, colors, viewmats, Ks, width, hei
 
 class _CpuRasterize(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, means, quats, scales, opacities, colors, viewmats, Ks, width, height, near, far, use_depth):
+    def forward(
+        ctx, means, quats, scales, opacities, colors, viewmats, Ks, width, height, near, far, use_depth
+    ):
         _set_threads()
         wd = _work_dtype(means)
         ins = [_np(t, wd) for t in (means, quats, scales, opacities, colors, viewmats, Ks)]
@@ -127,10 +157,15 @@ class _CpuRasterize(torch.autograd.Function):
         C, N = st.depths.shape
         pack = torch.from_numpy(st.pack)
         extras = (
-            pack[..., 6:8].to(device=dev, dtype=torch.int32), pack[..., 0:2].to(device=dev, dtype=dt),
-            out(st.depths), pack[..., 2:5].to(device=dev, dtype=dt), out(st.out_count, torch.int32),
-            out(np.diff(st.goff).reshape(C, N), torch.int32), out(st.sorted_keys, torch.int64),
-            out(st.sorted_fid, torch.int64), out(st.tile_offsets[:-1].reshape(C, st.th, st.tw), torch.int64),
+            pack[..., 6:8].to(device=dev, dtype=torch.int32),
+            pack[..., 0:2].to(device=dev, dtype=dt),
+            out(st.depths),
+            pack[..., 2:5].to(device=dev, dtype=dt),
+            out(st.out_count, torch.int32),
+            out(np.diff(st.goff).reshape(C, N), torch.int32),
+            out(st.sorted_keys, torch.int64),
+            out(st.sorted_fid, torch.int64),
+            out(st.tile_offsets[:-1].reshape(C, st.th, st.tw), torch.int64),
         )
         ctx.mark_non_differentiable(*extras)
         return (out(st.out_feat), out(st.out_alpha), *extras)
@@ -147,13 +182,32 @@ class _CpuRasterize(torch.autograd.Function):
         D = colors.shape[1]
         DO = D + int(use_depth)
         vf = _np(v_feat, wd) if v_feat is not None else np.zeros((C, height, width, DO), dtype=wd)
-        va = np.ascontiguousarray(_np(v_alpha, wd)[..., 0]) if v_alpha is not None else np.zeros(
-            (C, height, width), dtype=wd)
+        va = (
+            np.ascontiguousarray(_np(v_alpha, wd)[..., 0])
+            if v_alpha is not None
+            else np.zeros((C, height, width), dtype=wd)
+        )
         M = st.sorted_fid.shape[0]
         g_pair = _WS.get("g_pair", (M, 6 + DO), wd)
-        ck.composite_backward(st.pack.reshape(C * N, 8), colors, st.depths.reshape(-1), int(use_depth),
-                              st.sorted_fid, st.perm, st.tile_offsets, width, height, TILE_SIZE, st.tw, st.th,
-                              st.out_t, st.out_last, vf, va, g_pair)
+        ck.composite_backward(
+            st.pack.reshape(C * N, 8),
+            colors,
+            st.depths.reshape(-1),
+            int(use_depth),
+            st.sorted_fid,
+            st.perm,
+            st.tile_offsets,
+            width,
+            height,
+            TILE_SIZE,
+            st.tw,
+            st.th,
+            st.out_t,
+            st.out_last,
+            vf,
+            va,
+            g_pair,
+        )
         v_sum = _WS.get("v_sum", (C * N, 6 + DO), wd)
         ck.reduce_pairs(st.goff, g_pair, v_sum)
         v_sum = v_sum.reshape(C, N, 6 + DO)
@@ -161,23 +215,58 @@ class _CpuRasterize(torch.autograd.Function):
         v_means = np.empty((N, 3), dtype=wd)
         v_quats = np.empty((N, 4), dtype=wd)
         v_scales = np.empty((N, 3), dtype=wd)
-        ck.project_backward(means, quats, scales, viewmats, Ks, width, height, EPS2D, st.pack,
-                            np.ascontiguousarray(v_sum[..., 0:2]), v_depths, np.ascontiguousarray(v_sum[..., 2:5]),
-                            v_means, v_quats, v_scales)
+        ck.project_backward(
+            means,
+            quats,
+            scales,
+            viewmats,
+            Ks,
+            width,
+            height,
+            EPS2D,
+            st.pack,
+            np.ascontiguousarray(v_sum[..., 0:2]),
+            v_depths,
+            np.ascontiguousarray(v_sum[..., 2:5]),
+            v_means,
+            v_quats,
+            v_scales,
+        )
         v_opac = v_sum[..., 5].sum(0)
-        v_colors = v_sum[..., 6:6 + D].sum(0)
+        v_colors = v_sum[..., 6 : 6 + D].sum(0)
 
         def out(a: np.ndarray) -> torch.Tensor:
             return torch.from_numpy(np.ascontiguousarray(a)).to(device=dev, dtype=dt)
 
-        return (out(v_means), out(v_quats), out(v_scales), out(v_opac), out(v_colors),
-                None, None, None, None, None, None, None)
+        return (
+            out(v_means),
+            out(v_quats),
+            out(v_scales),
+            out(v_opac),
+            out(v_colors),
+            None,
+            None,
+            None,
+            None,
+            None,
+            None,
+            None,
+        )
 
 
 def rasterize_cpu(
-    means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
-    colors: torch.Tensor, viewmats: torch.Tensor, Ks: torch.Tensor, width: int, height: int,
-    near: float, far: float, use_depth: bool,
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    opacities: torch.Tensor,
+    colors: torch.Tensor,
+    viewmats: torch.Tensor,
+    Ks: torch.Tensor,
+    width: int,
+    height: int,
+    near: float,
+    far: float,
+    use_depth: bool,
 ) -> tuple[torch.Tensor, torch.Tensor, RasterMeta]:
     """Accumulated features and alpha with the numba kernels.
 
@@ -203,12 +292,33 @@ def rasterize_cpu(
             "the cpu backend does not differentiate viewmats or Ks; use backend='torch' to optimise cameras"
         )
     feats, alphas, radii, means2d, depths, conics, n_contrib, tpg, keys, fids, offs = _CpuRasterize.apply(
-        means, quats, scales, opacities, colors, viewmats, Ks, int(width), int(height), float(near),
-        float(far), bool(use_depth),
+        means,
+        quats,
+        scales,
+        opacities,
+        colors,
+        viewmats,
+        Ks,
+        int(width),
+        int(height),
+        float(near),
+        float(far),
+        bool(use_depth),
     )
     meta = RasterMeta(
-        backend="cpu", width=int(width), height=int(height), tile_size=TILE_SIZE, radii=radii,
-        means2d=means2d, depths=depths, conics=conics, n_isects=int(fids.numel()), tiles_per_gauss=tpg,
-        isect_ids=keys, flatten_ids=fids, isect_offsets=offs, n_contrib=n_contrib,
+        backend="cpu",
+        width=int(width),
+        height=int(height),
+        tile_size=TILE_SIZE,
+        radii=radii,
+        means2d=means2d,
+        depths=depths,
+        conics=conics,
+        n_isects=int(fids.numel()),
+        tiles_per_gauss=tpg,
+        isect_ids=keys,
+        flatten_ids=fids,
+        isect_offsets=offs,
+        n_contrib=n_contrib,
     )
     return feats, alphas, meta

@@ -33,9 +33,18 @@ def _import_gsplat():
 
 
 def rasterize_gsplat(
-    means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
-    colors: torch.Tensor, viewmats: torch.Tensor, Ks: torch.Tensor, width: int, height: int,
-    near: float, far: float, use_depth: bool,
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    opacities: torch.Tensor,
+    colors: torch.Tensor,
+    viewmats: torch.Tensor,
+    Ks: torch.Tensor,
+    width: int,
+    height: int,
+    near: float,
+    far: float,
+    use_depth: bool,
 ) -> tuple[torch.Tensor, torch.Tensor, RasterMeta]:
     """Accumulated features and alpha with gsplat's CUDA kernels.
 
@@ -67,19 +76,44 @@ def rasterize_gsplat(
     else:
         feats_in, mode = colors, ("RGB+D" if use_depth else "RGB")
     renders, alphas, info = gsplat.rasterization(
-        means, quats, scales, opacities, feats_in, viewmats, Ks, width, height,
-        near_plane=near, far_plane=far, radius_clip=0.0, eps2d=EPS2D, sh_degree=None, packed=False,
-        tile_size=TILE_SIZE, backgrounds=None, render_mode=mode, rasterize_mode="classic",
+        means,
+        quats,
+        scales,
+        opacities,
+        feats_in,
+        viewmats,
+        Ks,
+        width,
+        height,
+        near_plane=near,
+        far_plane=far,
+        radius_clip=0.0,
+        eps2d=EPS2D,
+        sh_degree=None,
+        packed=False,
+        tile_size=TILE_SIZE,
+        backgrounds=None,
+        render_mode=mode,
+        rasterize_mode="classic",
     )
     radii = info["radii"]
     if radii.ndim == 2:  # gsplat < 1.5 reports one radius per Gaussian
         radii = torch.stack([radii, radii], dim=-1)
     flatten_ids = info.get("flatten_ids")
     meta = RasterMeta(
-        backend="gsplat", width=width, height=height, tile_size=TILE_SIZE, radii=radii.to(torch.int32),
-        means2d=info["means2d"], depths=info["depths"], conics=info["conics"],
+        backend="gsplat",
+        width=width,
+        height=height,
+        tile_size=TILE_SIZE,
+        radii=radii.to(torch.int32),
+        means2d=info["means2d"],
+        depths=info["depths"],
+        conics=info["conics"],
         n_isects=None if flatten_ids is None else int(flatten_ids.numel()),
-        tiles_per_gauss=info.get("tiles_per_gauss"), isect_ids=info.get("isect_ids"), flatten_ids=flatten_ids,
-        isect_offsets=info.get("isect_offsets"), n_contrib=None,
+        tiles_per_gauss=info.get("tiles_per_gauss"),
+        isect_ids=info.get("isect_ids"),
+        flatten_ids=flatten_ids,
+        isect_offsets=info.get("isect_offsets"),
+        n_contrib=None,
     )
     return renders, alphas, meta

@@ -62,7 +62,9 @@ def probe_cpu() -> BackendStatus:
     if ver is None:
         return BackendStatus("cpu", False, "numba is not installed (pip install numba)")
     limit = os.environ.get("NUMBA_NUM_THREADS")
-    threads = min(torch.get_num_threads(), int(limit)) if limit and limit.isdigit() else torch.get_num_threads()
+    threads = (
+        min(torch.get_num_threads(), int(limit)) if limit and limit.isdigit() else torch.get_num_threads()
+    )
     return BackendStatus("cpu", True, f"numba {ver} kernels, {threads} threads, compiled once and cached")
 
 

@@ -28,9 +28,15 @@ def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
     q = quats / quats.norm(dim=-1, keepdim=True)
     w, x, y, z = q.unbind(-1)
     rows = [
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        1 - 2 * (y * y + z * z),
+        2 * (x * y - w * z),
+        2 * (x * z + w * y),
+        2 * (x * y + w * z),
+        1 - 2 * (x * x + z * z),
+        2 * (y * z - w * x),
+        2 * (x * z - w * y),
+        2 * (y * z + w * x),
+        1 - 2 * (x * x + y * y),
     ]
     return torch.stack(rows, dim=-1).reshape(*quats.shape[:-1], 3, 3)
 
@@ -68,9 +74,7 @@ class Projection:
     radii: torch.Tensor
 
 
-def cuda_rule_radii(
-    sigma_xx: torch.Tensor, sigma_yy: torch.Tensor, opacities: torch.Tensor
-) -> torch.Tensor:
+def cuda_rule_radii(sigma_xx: torch.Tensor, sigma_yy: torch.Tensor, opacities: torch.Tensor) -> torch.Tensor:
     """gsplat's opacity-aware radius rule, before culling.
 
     Args:

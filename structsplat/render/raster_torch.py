@@ -1,12 +1,14 @@
 """Tile binning and front-to-back compositing in plain differentiable PyTorch (the reference backend).
 
 The steps follow README sections 6-7 of ``tests/fixtures/raster``: every visible Gaussian is paired with the
-16×16 tiles its box touches, the pairs are sorted by (camera, tile, float32 depth) with a stable sort, and each
+16×16 tiles its box touches, the pairs are sorted by (camera, tile, float32 depth) with a stable sort, and
+each
 pixel walks its tile's run front to back with gsplat's alpha cap (0.999), skip (alpha < 1/255) and stop
 (T·(1 − alpha) ≤ 1e-4, exclusive) rules.
 
 Memory stays bounded on big scenes: tiles are processed in groups, and a long tile run in segments, so that no
-[tiles, 256, run] tensor exceeds ``chunk_elems`` elements; the transmittance is carried from one segment to the
+[tiles, 256, run] tensor exceeds ``chunk_elems`` elements; the transmittance is carried from one segment to
+the
 next. When gradients are needed every (group, segment) is wrapped in activation checkpointing, so backward
 keeps only the gathered inputs of each piece and recomputes the rest.
 """
@@ -59,7 +61,11 @@ def float32_bits(x: torch.Tensor) -> torch.Tensor:
 
 
 def intersect_tiles(
-    means2d: torch.Tensor, radii: torch.Tensor, depths: torch.Tensor, width: int, height: int,
+    means2d: torch.Tensor,
+    radii: torch.Tensor,
+    depths: torch.Tensor,
+    width: int,
+    height: int,
     tile_size: int = TILE_SIZE,
 ) -> TileBins:
     """Pair visible Gaussians with the tiles their boxes touch and sort the pairs (gsplat's keys).
@@ -115,8 +121,14 @@ def intersect_tiles(
 
 
 def _composite_piece(
-    px: torch.Tensor, py: torch.Tensor, valid: torch.Tensor, mean2d: torch.Tensor, conic: torch.Tensor,
-    opac: torch.Tensor, feat: torch.Tensor, t_in: torch.Tensor,
+    px: torch.Tensor,
+    py: torch.Tensor,
+    valid: torch.Tensor,
+    mean2d: torch.Tensor,
+    conic: torch.Tensor,
+    opac: torch.Tensor,
+    feat: torch.Tensor,
+    t_in: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Composite one segment of the depth-sorted runs of a group of tiles.
 
@@ -150,13 +162,23 @@ def _composite_piece(
 
 
 def composite_tiles(
-    means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tensor, features: torch.Tensor,
-    bins: TileBins, width: int, height: int, tile_size: int = TILE_SIZE, chunk_elems: int = 1 << 22,
-    radii: torch.Tensor | None = None, block: int = 8, prune_min_run: int = 128,
+    means2d: torch.Tensor,
+    conics: torch.Tensor,
+    opacities: torch.Tensor,
+    features: torch.Tensor,
+    bins: TileBins,
+    width: int,
+    height: int,
+    tile_size: int = TILE_SIZE,
+    chunk_elems: int = 1 << 22,
+    radii: torch.Tensor | None = None,
+    block: int = 8,
+    prune_min_run: int = 128,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Front-to-back compositing of every tile's sorted run.
 
-    With ``radii``, each tile is split into blocks of ``block``×``block`` pixels and every block walks only the
+    With ``radii``, each tile is split into blocks of ``block``×``block`` pixels and every block walks only
+    the
     pairs whose radius box contains one of its pixel centres (in order). The pairs left out can only be
     skipped there (alpha < 1/255 outside the box), so the same pairs are composited with the same weights;
     only the summation order of the weighted sums changes (float rounding).
@@ -217,7 +239,9 @@ def composite_tiles(
         group = [t]
         longest = lengths[t]
         t += 1
-        while t < n_tiles and lengths[t] > 0 and (len(group) + 1) * P * max(longest, lengths[t]) <= chunk_elems:
+        while (
+            t < n_tiles and lengths[t] > 0 and (len(group) + 1) * P * max(longest, lengths[t]) <= chunk_elems
+        ):
             longest = max(longest, lengths[t])
             group.append(t)
             t += 1
@@ -241,8 +265,12 @@ def composite_tiles(
                 m, r = m2[fid].detach(), rr[fid]
                 lo_x, hi_x = px.amin(-1, keepdim=True), px.amax(-1, keepdim=True)
                 lo_y, hi_y = py.amin(-1, keepdim=True), py.amax(-1, keepdim=True)
-                hit = ((m[:, None, :, 0] + r[:, None, :, 0] >= lo_x) & (m[:, None, :, 0] - r[:, None, :, 0] <= hi_x)
-                       & (m[:, None, :, 1] + r[:, None, :, 1] >= lo_y) & (m[:, None, :, 1] - r[:, None, :, 1] <= hi_y))
+                hit = (
+                    (m[:, None, :, 0] + r[:, None, :, 0] >= lo_x)
+                    & (m[:, None, :, 0] - r[:, None, :, 0] <= hi_x)
+                    & (m[:, None, :, 1] + r[:, None, :, 1] >= lo_y)
+                    & (m[:, None, :, 1] - r[:, None, :, 1] <= hi_y)
+                )
                 keep = valid & hit
                 n_keep = keep.sum(-1)
                 longest_b = max(1, int(n_keep.max()))

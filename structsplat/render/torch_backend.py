@@ -10,9 +10,19 @@ from structsplat.render.raster_torch import composite_tiles, intersect_tiles
 
 
 def rasterize_torch(
-    means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
-    colors: torch.Tensor, viewmats: torch.Tensor, Ks: torch.Tensor, width: int, height: int,
-    near: float, far: float, use_depth: bool, chunk_elems: int = 1 << 22,
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    opacities: torch.Tensor,
+    colors: torch.Tensor,
+    viewmats: torch.Tensor,
+    Ks: torch.Tensor,
+    width: int,
+    height: int,
+    near: float,
+    far: float,
+    use_depth: bool,
+    chunk_elems: int = 1 << 22,
 ) -> tuple[torch.Tensor, torch.Tensor, RasterMeta]:
     """Accumulated features and alpha, reference implementation.
 
@@ -41,12 +51,31 @@ def rasterize_torch(
         feats = torch.cat([feats, proj.depths[..., None]], dim=-1)
     bins = intersect_tiles(proj.means2d, proj.radii, proj.depths, width, height, TILE_SIZE)
     img, alpha, n_contrib = composite_tiles(
-        proj.means2d, proj.conics, opacities, feats, bins, width, height, TILE_SIZE, chunk_elems, radii=proj.radii
+        proj.means2d,
+        proj.conics,
+        opacities,
+        feats,
+        bins,
+        width,
+        height,
+        TILE_SIZE,
+        chunk_elems,
+        radii=proj.radii,
     )
     meta = RasterMeta(
-        backend="torch", width=width, height=height, tile_size=TILE_SIZE, radii=proj.radii,
-        means2d=proj.means2d, depths=proj.depths, conics=proj.conics, n_isects=bins.n_isects,
-        tiles_per_gauss=bins.tiles_per_gauss, isect_ids=bins.isect_ids, flatten_ids=bins.flatten_ids,
-        isect_offsets=bins.isect_offsets, n_contrib=n_contrib,
+        backend="torch",
+        width=width,
+        height=height,
+        tile_size=TILE_SIZE,
+        radii=proj.radii,
+        means2d=proj.means2d,
+        depths=proj.depths,
+        conics=proj.conics,
+        n_isects=bins.n_isects,
+        tiles_per_gauss=bins.tiles_per_gauss,
+        isect_ids=bins.isect_ids,
+        flatten_ids=bins.flatten_ids,
+        isect_offsets=bins.isect_offsets,
+        n_contrib=n_contrib,
     )
     return img, alpha, meta

@@ -44,7 +44,10 @@ def fixture_loss(s: dict[str, torch.Tensor], renders: torch.Tensor, alphas: torc
 
 
 def image_diffs(
-    s: dict[str, torch.Tensor], renders: torch.Tensor, alphas: torch.Tensor, n_contrib: torch.Tensor | None,
+    s: dict[str, torch.Tensor],
+    renders: torch.Tensor,
+    alphas: torch.Tensor,
+    n_contrib: torch.Tensor | None,
     suffix: str = "",
 ) -> dict[str, float]:
     """Max differences against the stored images, split by ``robust_mask``; asserts the README tolerances."""
@@ -83,8 +86,10 @@ def image_diffs(
     return out
 
 
-def projection_diffs(s: dict[str, torch.Tensor], meta, covars2d: torch.Tensor | None = None) -> dict[str, float]:
-    """Max differences of the projection against the stored tensors, on visible entries; asserts tolerances."""
+def projection_diffs(
+    s: dict[str, torch.Tensor], meta, covars2d: torch.Tensor | None = None
+) -> dict[str, float]:
+    """Max differences of the projection from the stored tensors, on visible entries; asserts tolerances."""
     vis = (s["radii"] > 0).all(-1) & (meta.radii > 0).all(-1)
     m_ref = s["means2d"].double()[vis]
     dm = (meta.means2d.detach().double()[vis] - m_ref).abs()
@@ -109,18 +114,35 @@ def projection_diffs(s: dict[str, torch.Tensor], meta, covars2d: torch.Tensor | 
     assert out["radii_max_diff"] <= 1 and n_off <= max(1, int(0.001 * n_vis)), out
     if covars2d is not None:
         v_ref = s["covars2d"].double()[vis]
-        dv = (covars2d.detach().double()[vis] - v_ref).abs().flatten(1) / v_ref.abs().flatten(1).amax(-1, keepdim=True)
+        dv = (covars2d.detach().double()[vis] - v_ref).abs().flatten(1) / v_ref.abs().flatten(1).amax(
+            -1, keepdim=True
+        )
         out["covars2d_rel"] = float(dv.max())
         assert out["covars2d_rel"] <= 2e-4, out
     return out
 
 
-KINDS = ("bulk", "behind", "before_near", "huge", "camera_inside", "flat", "needle", "point", "transparent",
-         "faint", "near_one", "cap_at_centre", "offscreen", "beyond_clamp")
+KINDS = (
+    "bulk",
+    "behind",
+    "before_near",
+    "huge",
+    "camera_inside",
+    "flat",
+    "needle",
+    "point",
+    "transparent",
+    "faint",
+    "near_one",
+    "cap_at_centre",
+    "offscreen",
+    "beyond_clamp",
+)
 
 
-def random_scene(seed: int, kinds: list[str], width: int, height: int, n_cams: int = 2,
-                 dtype=torch.float64) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
+def random_scene(
+    seed: int, kinds: list[str], width: int, height: int, n_cams: int = 2, dtype=torch.float64
+) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
     """A random scene with Gaussians of the given kinds (one group of a few per entry of ``kinds``).
 
     Camera 0 sits at the origin looking down +z; the others are shifted and turned a little. Depths are
@@ -178,14 +200,22 @@ def random_scene(seed: int, kinds: list[str], width: int, height: int, n_cams: i
         elif kind == "offscreen":
             z = u(n, lo=1.5, hi=6.0)
             side = torch.randint(0, 4, (n,), generator=g)
-            px = torch.where(side == 0, u(n, lo=-25, hi=-1), torch.where(side == 1, u(n, lo=width + 1, hi=width + 25),
-                                                                           u(n, lo=0, hi=width)))
-            py = torch.where(side == 2, u(n, lo=-25, hi=-1), torch.where(side == 3, u(n, lo=height + 1, hi=height + 25),
-                                                                           u(n, lo=0, hi=height)))
+            px = torch.where(
+                side == 0,
+                u(n, lo=-25, hi=-1),
+                torch.where(side == 1, u(n, lo=width + 1, hi=width + 25), u(n, lo=0, hi=width)),
+            )
+            py = torch.where(
+                side == 2,
+                u(n, lo=-25, hi=-1),
+                torch.where(side == 3, u(n, lo=height + 1, hi=height + 25), u(n, lo=0, hi=height)),
+            )
             means = torch.stack([(px - width / 2) / f * z, (py - height / 2) / f * z, z], dim=1)
         elif kind == "beyond_clamp":
             z = u(n, lo=1.0, hi=3.0)
-            px = torch.where(u(n) < 0.5, u(n, lo=-0.6 * width, hi=-0.2 * width), u(n, lo=1.2 * width, hi=1.6 * width))
+            px = torch.where(
+                u(n) < 0.5, u(n, lo=-0.6 * width, hi=-0.2 * width), u(n, lo=1.2 * width, hi=1.6 * width)
+            )
             means = torch.stack([(px - width / 2) / f * z, u(n, lo=-0.3, hi=0.3) * z, z], dim=1)
             scales = u(n, 3, lo=0.3, hi=1.0)
         else:
@@ -209,7 +239,15 @@ def random_scene(seed: int, kinds: list[str], width: int, height: int, n_cams: i
             vm[:3, 3] = u(3, lo=-0.3, hi=0.3)
             vms.append(vm)
         fx = f * u(1, lo=0.9, hi=1.1).item()
-        Ks.append(torch.tensor([[fx, 0, width / 2 + u(1, lo=-2, hi=2).item()],
-                                [0, fx, height / 2 + u(1, lo=-2, hi=2).item()], [0, 0, 1]], dtype=torch.float64))
+        Ks.append(
+            torch.tensor(
+                [
+                    [fx, 0, width / 2 + u(1, lo=-2, hi=2).item()],
+                    [0, fx, height / 2 + u(1, lo=-2, hi=2).item()],
+                    [0, 0, 1],
+                ],
+                dtype=torch.float64,
+            )
+        )
     ins = [t.to(dtype) for t in (means, quats, scales, opac, colors)]
     return ins, torch.stack(vms).to(dtype), torch.stack(Ks).to(dtype)

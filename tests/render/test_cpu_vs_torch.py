@@ -21,7 +21,10 @@ def _render_both(seed, kinds, width, height, mode="RGB+ED", grads=True):
         leaves = [t.clone().requires_grad_(grads) for t in ins]
         r, a, meta = rasterize(*leaves, vm, K, width, height, mode=mode, backend=backend)
         if weights is None:
-            weights = (torch.randn(r.shape, generator=g, dtype=r.dtype), torch.randn(a.shape, generator=g, dtype=r.dtype))
+            weights = (
+                torch.randn(r.shape, generator=g, dtype=r.dtype),
+                torch.randn(a.shape, generator=g, dtype=r.dtype),
+            )
         if grads:
             ((r * weights[0]).sum() + (a * weights[1]).sum()).backward()
         out[backend] = (r.detach(), a.detach(), meta, [t.grad for t in leaves])
@@ -76,7 +79,7 @@ def test_cpu_float32_matches_torch_float32():
 
 
 def test_equal_depths_keep_flatten_order():
-    """Exact duplicates (bitwise-equal depths) keep flatten-id order in both backends, as gsplat's stable sort."""
+    """Exact duplicates (bitwise-equal depths) keep flatten-id order in both backends, as gsplat does."""
     ins, vm, K = random_scene(21, ["bulk"] * 3, 30, 22)
     dup = [torch.cat([t, t.flip(0), t]) for t in ins]
     dup[4] = torch.rand(dup[4].shape, generator=torch.Generator().manual_seed(0), dtype=dup[4].dtype)

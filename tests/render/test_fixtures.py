@@ -20,8 +20,14 @@ def test_projection_matches_fixture(scene_loader, name):
     dcov = (cov - s["covars"]).abs().flatten(1).amax(-1) / s["covars"].abs().flatten(1).amax(-1)
     assert float(dcov.max()) < 1e-5
     proj = project_gaussians(
-        s["means"], s["quats"], s["scales"], s["opacities"], s["viewmats"], s["Ks"],
-        int(s["width"]), int(s["height"]),
+        s["means"],
+        s["quats"],
+        s["scales"],
+        s["opacities"],
+        s["viewmats"],
+        s["Ks"],
+        int(s["width"]),
+        int(s["height"]),
     )
     projection_diffs(s, proj, proj.covars2d)
 
@@ -110,13 +116,15 @@ def test_gradients_match_fixture(scene_loader, name, dtype, backend):
 
 
 def test_block_pruning_is_identical(scene_loader):
-    """Walking only the pairs whose box reaches an 8×8 block composites exactly the same pairs as the full walk."""
+    """Walking only the pairs whose box reaches an 8×8 block composites the same pairs as the full walk."""
     from structsplat.render.projection_torch import project_gaussians
     from structsplat.render.raster_torch import composite_tiles
 
     s = scene_loader("medium")
     W, H = int(s["width"]), int(s["height"])
-    proj = project_gaussians(s["means"], s["quats"], s["scales"], s["opacities"], s["viewmats"], s["Ks"], W, H)
+    proj = project_gaussians(
+        s["means"], s["quats"], s["scales"], s["opacities"], s["viewmats"], s["Ks"], W, H
+    )
     bins = intersect_tiles(proj.means2d, proj.radii, proj.depths, W, H)
     feats = torch.cat([s["colors"][None].expand(2, -1, -1), proj.depths[..., None]], dim=-1)
     args = (proj.means2d, proj.conics, s["opacities"], feats, bins, W, H)
