@@ -53,17 +53,17 @@ def _atomic_save(obj: Any, path: Path) -> None:
 
 
 def save_training_checkpoint(run_dir: str | os.PathLike[str], step: int, model: StructSplat,
-                             optimizer: torch.optim.Optimizer, schedule_state: dict[str, Any],
+                             optimizer_state: dict[str, Any], schedule_state: dict[str, Any],
                              config: dict[str, Any], *, rank: int = 0, world_size: int = 1,
                              device: torch.device | None = None, preset: str | None = None,
-                             barrier=None) -> Path:
+                             barrier=None, save_extra=None) -> Path:
     """Write the checkpoint of ``step`` (every rank calls this; rank 0 writes the shared files).
 
     Args:
         run_dir: the run folder
         step: optimizer steps done
         model: the network (unwrapped)
-        optimizer: the optimizer
+        optimizer_state: the optimizer's state dict (rank 0's is written)
         schedule_state: the schedule's state (plain numbers)
         config: the run's configuration as a dict
         rank: this process's rank
@@ -71,6 +71,7 @@ def save_training_checkpoint(run_dir: str | os.PathLike[str], step: int, model: 
         device: the training device (for the CUDA RNG)
         preset: preset name recorded in ``structsplat.json``
         barrier: callable that waits for every rank (None on one process)
+        save_extra: callable(folder) every rank runs to save engine state (DeepSpeed), or None
 
     Returns:
         The checkpoint folder.
@@ -81,9 +82,11 @@ def save_training_checkpoint(run_dir: str | os.PathLike[str], step: int, model: 
     if barrier is not None:
         barrier()
     _atomic_save(_rng_state(device or torch.device("cpu")), folder / f"rng_rank{rank}.pt")
+    if save_extra is not None:
+        save_extra(folder)
     if rank == 0:
         save_checkpoint(model, folder, preset=preset, extra={"training_step": step})
-        _atomic_save({"step": step, "world_size": world_size, "optimizer": optimizer.state_dict(),
+        _atomic_save({"step": step, "world_size": world_size, "optimizer": optimizer_state,
                       "schedule": dict(schedule_state), "config": config}, folder / STATE_FILE)
     if barrier is not None:
         barrier()

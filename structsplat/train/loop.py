@@ -20,7 +20,6 @@ import os
 import platform
 import time
 from collections.abc import Callable
-from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,6 +39,7 @@ from structsplat.train.checkpoint import (
 )
 from structsplat.train.config import ConfigError, TrainConfig, dump_config
 from structsplat.train.data import TrainingData, example_index
+from structsplat.train.engines import make_engine, require_strategy
 from structsplat.train.losses import StructSplatLoss, wsd_factor
 from structsplat.train.runtime import (
     DistInfo,
@@ -148,13 +148,7 @@ def _mean_over_ranks(values: dict[str, float], info: DistInfo, device: torch.dev
 
 
 def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> TrainResult:
-    if config.strategy == "deepspeed":
-        try:
-            import deepspeed  # noqa: F401
-        except ImportError:
-            raise ConfigError("strategy 'deepspeed' needs the deepspeed package, which is not installed "
-                              "(pip install deepspeed); use strategy: ddp") from None
-        raise ConfigError("strategy 'deepspeed' is not wired into this training loop yet; use strategy: ddp")
+    require_strategy(config)
     run_dir = Path(config.output_dir)
     device = pick_device(config.device, info.local_rank)
     torch.manual_seed(config.seed)
@@ -170,18 +164,13 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
     amp = autocast_dtype(config.precision, device)
     module = TrainStep(model, loss, config.model.render_backend, amp).to(device)
     module.train()
-    wrapped: torch.nn.Module = module
-    if info.distributed:
-        from torch.nn.parallel import DistributedDataParallel
-
-        wrapped = DistributedDataParallel(module, device_ids=[device.index] if device.type == "cuda" else None)
     params = [p for _, p in trainable_parameters(model)]
-    opt = torch.optim.AdamW(params, lr=config.optim.lr, betas=tuple(config.optim.betas),
-                            weight_decay=config.optim.weight_decay, eps=config.optim.eps)
+    engine = make_engine(module, params, config, info, device)
     start = 0
     notes = [loss.note]
     if state is not None:
-        opt.load_state_dict(state.optimizer)
+        engine.load_state_dict(state.optimizer)
+        engine.load_extra(state.folder)
         start = int(state.schedule.get("step", state.step))
         restore_rng(state.rng, device)
         if state.world_size != info.world_size:
@@ -214,29 +203,16 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
     try:
         for step in range(start, end):
             lr = cfg.optim.lr * wsd_factor(step, cfg.steps, cfg.schedule)
-            for group in opt.param_groups:
-                group["lr"] = lr
-            opt.zero_grad(set_to_none=True)
+            engine.set_lr(lr)
+            engine.zero_grad()
             sums: dict[str, float] = {}
             for micro in range(cfg.grad_accum):
                 first = example_index(step, micro, info.rank, 0, grad_accum=cfg.grad_accum,
                                       world_size=info.world_size, batch_size=cfg.batch_size)
-                batch = data.batch(first, cfg.batch_size).to(device)
-                sync = wrapped.no_sync() if info.distributed and micro < cfg.grad_accum - 1 else nullcontext()
-                with sync:
-                    terms = wrapped(batch.sources, batch.targets, batch.frame_order)
-                    if not torch.isfinite(terms.total):
-                        raise FloatingPointError(f"training loss is not finite at step {step + 1} "
-                                                 f"({terms.as_floats()}); lower optim.lr or check the data")
-                    (terms.total / cfg.grad_accum).backward()
+                terms = engine.micro_step(data.batch(first, cfg.batch_size).to(device), micro)
                 for k, v in terms.as_floats().items():
                     sums[k] = sums.get(k, 0.0) + v / cfg.grad_accum
-            if cfg.optim.grad_clip > 0:
-                grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip))
-            else:
-                grad_norm = float(torch.linalg.vector_norm(torch.stack(
-                    [torch.linalg.vector_norm(p.grad) for p in params if p.grad is not None])))
-            opt.step()
+            grad_norm = engine.finish()
             done = step + 1
             steps_since += 1
             if done % cfg.log_every == 0 or done == end:
@@ -254,10 +230,10 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
                 bar.update(done)
             if done % cfg.ckpt_every == 0 or done == end:
                 checkpoint = save_training_checkpoint(
-                    run_dir, done, model, opt, {"kind": "wsd", "step": done, "base_lr": cfg.optim.lr},
+                    run_dir, done, model, engine.state_dict(), {"kind": "wsd", "step": done, "base_lr": cfg.optim.lr},
                     config.to_dict(), rank=info.rank, world_size=info.world_size, device=device,
                     preset=cfg.model.preset if cfg.model.preset in PRESETS else None,
-                    barrier=info.barrier if info.distributed else None)
+                    barrier=info.barrier if info.distributed else None, save_extra=engine.save_extra)
                 if info.main:
                     prune_checkpoints(run_dir, cfg.keep_checkpoints)
     finally:

@@ -77,7 +77,7 @@ def test_checkpoint_round_trip_weights_only(tmp_path):
     for p in params:
         p.grad = torch.ones_like(p)
     opt.step()
-    folder = save_training_checkpoint(tmp_path, 7, model, opt, {"kind": "wsd", "step": 7}, {"steps": 9})
+    folder = save_training_checkpoint(tmp_path, 7, model, opt.state_dict(), {"kind": "wsd", "step": 7}, {"steps": 9})
     state = load_training_state(tmp_path)  # the run folder resolves to its latest checkpoint
     assert state.folder == folder and state.step == 7 and state.schedule["step"] == 7 and state.rng is not None
     fresh = torch.optim.AdamW(params, lr=1e-3)
