@@ -164,8 +164,8 @@ class _CpuRasterize(torch.autograd.Function):
             out(st.out_count, torch.int32),
             out(np.diff(st.goff).reshape(C, N), torch.int32),
             out(st.sorted_keys, torch.int64),
-            out(st.sorted_fid, torch.int64),
-            out(st.tile_offsets[:-1].reshape(C, st.th, st.tw), torch.int64),
+            out(st.sorted_fid, torch.int32),
+            out(st.tile_offsets[:-1].reshape(C, st.th, st.tw), torch.int32),
         )
         ctx.mark_non_differentiable(*extras)
         return (out(st.out_feat), out(st.out_alpha), *extras)

@@ -65,10 +65,10 @@ class RasterMeta:
         depths: camera-space z [C, N]
         conics: inverse blurred 2D covariance (xx, xy, yy) [C, N, 3]
         n_isects: number of (Gaussian, tile) pairs, or None
-        tiles_per_gauss: tiles touched by each Gaussian [C, N] or None
-        isect_ids: sorted 64-bit keys camera | tile | float32 depth bits [M] or None
-        flatten_ids: ``camera * N + gaussian`` for each sorted key [M] or None
-        isect_offsets: start of each tile's run in the sorted keys [C, th, tw] or None
+        tiles_per_gauss: tiles touched by each Gaussian [C, N] int32 or None
+        isect_ids: sorted 64-bit keys camera | tile | float32 depth bits [M] int64 or None
+        flatten_ids: ``camera * N + gaussian`` for each sorted key [M] int32 or None
+        isect_offsets: start of each tile's run in the sorted keys [C, th, tw] int32 or None
         n_contrib: Gaussians composited per pixel [C, H, W] or None
     """
 

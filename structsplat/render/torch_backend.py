@@ -74,8 +74,8 @@ def rasterize_torch(
         n_isects=bins.n_isects,
         tiles_per_gauss=bins.tiles_per_gauss,
         isect_ids=bins.isect_ids,
-        flatten_ids=bins.flatten_ids,
-        isect_offsets=bins.isect_offsets,
+        flatten_ids=bins.flatten_ids.to(torch.int32),
+        isect_offsets=bins.isect_offsets.to(torch.int32),
         n_contrib=n_contrib,
     )
     return img, alpha, meta
