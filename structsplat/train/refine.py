@@ -19,9 +19,9 @@ from dataclasses import dataclass
 
 import torch
 
-from structsplat.geometry.quaternions import matrix_to_quat, quat_multiply
 from structsplat.metrics import LPIPS
 from structsplat.render import rasterize
+from structsplat.train.step import gaussians_in_camera
 
 __all__ = ["RefineConfig", "RefineResult", "refine_target_poses", "rotation_6d_to_matrix"]
 
@@ -71,8 +71,7 @@ def rotation_6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
 
 
 def _render_in_camera(means, quats, scales, opacities, colors, rot, trans, k, height, width, backend):
-    cam_means = means @ rot.T + trans
-    cam_quats = quat_multiply(matrix_to_quat(rot)[None].expand_as(quats), quats)
+    cam_means, cam_quats = gaussians_in_camera(means, quats, torch.cat([rot, trans[:, None]], dim=1))
     eye = torch.eye(4, dtype=means.dtype, device=means.device)[None]
     out, _, _ = rasterize(cam_means, cam_quats, scales, opacities, colors, eye, k[None], width, height,
                           mode="RGB", backend=backend)

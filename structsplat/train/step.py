@@ -27,7 +27,8 @@ from structsplat.models.structsplat import StructSplat
 from structsplat.render import rasterize, resolve_backend
 from structsplat.train.losses import LossTerms, StructSplatLoss
 
-__all__ = ["FROZEN_BY_DEFAULT", "Batch", "TrainStep", "freeze", "render_views", "trainable_parameters"]
+__all__ = ["FROZEN_BY_DEFAULT", "Batch", "TrainStep", "freeze", "gaussians_in_camera", "render_views",
+           "trainable_parameters"]
 
 FROZEN_BY_DEFAULT = ("aggregator", "camera_head", "sem_encoder")
 
@@ -78,8 +79,20 @@ def _viewmats(extrinsics: torch.Tensor) -> torch.Tensor:
     return torch.cat([extrinsics, bottom], dim=1)
 
 
-def _in_camera(means: torch.Tensor, quats: torch.Tensor, extrinsic: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Gaussians moved into a camera's frame (``x_c = R·x + t``, ``q_c = q(R) ⊗ q``), differentiable in R, t."""
+def gaussians_in_camera(means: torch.Tensor, quats: torch.Tensor, extrinsic: torch.Tensor,
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gaussians moved into a camera's frame, ``x_c = R·x + t`` and ``q_c = q(R) ⊗ q``, differentiably.
+
+    Rendering them with an identity view matrix gives the image of the camera ``[R | t]``.
+
+    Args:
+        means: world positions [N, 3]
+        quats: rotations w,x,y,z [N, 4]
+        extrinsic: one world-to-camera [R | t] [3, 4]
+
+    Returns:
+        (camera-frame means [N, 3], camera-frame rotations [N, 4])
+    """
     rot, trans = extrinsic[:, :3], extrinsic[:, 3]
     cam_quats = quat_multiply(matrix_to_quat(rot)[None].expand_as(quats), quats)
     return means @ rot.T + trans, cam_quats
@@ -122,7 +135,7 @@ def render_views(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor,
             eye = torch.eye(4, dtype=ext.dtype, device=ext.device)[None]
             views = []
             for c in range(ext.shape[0]):
-                cam_means, cam_quats = _in_camera(g[0], g[1], ext[c])
+                cam_means, cam_quats = gaussians_in_camera(g[0], g[1], ext[c])
                 views.append(rasterize(cam_means, cam_quats, *g[2:], eye, k[c:c + 1].detach(), width, height,
                                        mode="RGB+ED", backend=name)[0])
             out = torch.cat(views)

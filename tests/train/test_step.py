@@ -107,3 +107,27 @@ def test_deepspeed_and_resume_errors_are_clear(tmp_path):
     cfg.strategy = "ddp"
     with pytest.raises(ConfigError, match="no checkpoint to resume from"):
         train(cfg, resume=True, quiet=True)
+
+
+@pytest.mark.slow
+def test_grad_accumulation_equals_the_bigger_batch():
+    from structsplat.train.engines import TorchEngine
+    from structsplat.train.runtime import DistInfo
+
+    data = TrainingData.from_config(DataConfig(roots=[str(ROOT / "examples/fox")], gap=4, num_targets=1), (56, 98))
+    grads = []
+    for accum, bs in ((2, 1), (1, 2)):
+        model = create_model("structsplat-small", weights=WEIGHTS).model
+        freeze(model)
+        cfg = load_config(None, {"grad_accum": accum, "batch_size": bs, "optim.grad_clip": 0.0})
+        params = [p for _, p in trainable_parameters(model)]
+        step = TrainStep(model, StructSplatLoss(LossConfig(), announce=False), "cpu").train()
+        engine = TorchEngine(step, params, cfg, DistInfo(), torch.device("cpu"))
+        engine.zero_grad()
+        for micro in range(accum):
+            first = example_index(0, micro, 0, 0, grad_accum=accum, world_size=1, batch_size=bs)
+            engine.micro_step(data.batch(first, bs), micro)
+        grads.append(torch.cat([p.grad.flatten() for p in params]))
+        assert engine.finish() == pytest.approx(float(grads[-1].norm()), rel=1e-5)
+    # equal up to float reassociation (batched vs. separate convolutions); a wrong 1/grad_accum is off by 2x
+    assert float((grads[0] - grads[1]).norm() / grads[1].norm()) < 1e-3

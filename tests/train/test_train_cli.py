@@ -118,3 +118,24 @@ def test_eval_alignments_and_refinement(tmp_path):
     assert res.exit_code == 2 and "needs --weights" in res.output
     res = CliRunner().invoke(app, ["eval", "structsplat-small", str(DTU), "--weights", str(WEIGHTS), "--align", "x"])
     assert res.exit_code == 2 and "--align must be one of" in res.output
+
+
+def test_cli_config_errors_exit_2(tmp_path):
+    cfg = _config(tmp_path)
+    res = CliRunner().invoke(app, ["train", str(cfg), "--data.gapp=3", "--quiet"])
+    assert res.exit_code == 2 and "unknown config key 'data.gapp'" in res.output
+    res = CliRunner().invoke(app, ["train", str(cfg), f"--output_dir={tmp_path / 'none'}", "--resume", "--quiet"])
+    assert res.exit_code == 2 and "no checkpoint to resume from" in res.output
+    res = CliRunner().invoke(app, ["train", str(tmp_path / "missing.yaml")])
+    assert res.exit_code == 2
+
+
+def test_eval_cases_from_annotations(tmp_path):
+    from structsplat.data.scenes import EvalEntry, write_eval_annotations
+
+    ann = tmp_path / "eval.json"
+    write_eval_annotations(ann, [EvalEntry("dtu_scan24", ("022.png", "028.png"), ("024.png", "026.png"))])
+    (case,) = cases_from_data([DTU.parent], annotations=ann)
+    assert case.name == "dtu_scan24" and case.views.sources == (0, 6) and case.views.targets == (2, 4)
+    (default,) = cases_from_data([DTU], gap=20, num_targets=2)  # the gap is clamped to the scene
+    assert default.views.sources == (0, 11) and default.views.targets == (4, 7)
