@@ -64,8 +64,16 @@ class TextureEncoder(nn.Module):
         Returns:
             The texture-enhanced maps [N, features * groups, H, W].
         """
-        texture = self.img_res_conv_block(image)
-        return self.output_res_conv_block(texture.add_(decoded))
+        conv, unit = self.img_res_conv_block
+        if image.device.type == "cpu" and decoded.is_contiguous() and conv.padding_mode == "zeros":
+            # oneDNN's 3-channel convolution is several times faster channels-last (same result); the
+            # decoder maps stay in their layout.
+            texture = F.conv2d(image.contiguous(memory_format=torch.channels_last),
+                               conv.weight.contiguous(memory_format=torch.channels_last), None, 1, 1)
+            texture = texture.contiguous()
+        else:
+            texture = conv(image)
+        return self.output_res_conv_block(unit(texture).add_(decoded))
 
 
 def conv_features_for(features: int) -> int:
