@@ -5,8 +5,10 @@ Gaussians come from the sources alone; the target cameras come from one of three
 the targets are rendered at the model size, and renders and ground truth are resized and
 centre-cropped to 256×256 (:func:`structsplat.data.eval_crop.target_metrics`) for PSNR, SSIM and
 LPIPS-VGG (when its files are given; otherwise reported as unavailable). Only targets count.
-When the scene has ground-truth cameras, the ATE of the target cameras used for rendering is
-reported too (:func:`structsplat.geometry.alignment.ate`, Sim(3)-aligned, degrees and GT units).
+The ATE of the target cameras used for rendering against the ground truth is reported too
+(:func:`structsplat.geometry.alignment.ate`, Sim(3)-aligned, degrees and GT units) when a case
+has at least 3 targets (a Sim(3) fits 2 centres exactly, so the number would be meaningless);
+otherwise it is None.
 
 Alignments (``align``):
 
@@ -49,6 +51,8 @@ from structsplat.train.step import render_views
 __all__ = ["ALIGNMENTS", "CaseResult", "EvalCase", "EvalReport", "cases_from_data", "evaluate", "write_report"]
 
 ALIGNMENTS = ("ours", "anysplat", "umeyama")
+#: a Sim(3) fit to fewer camera centres is exact (7 degrees of freedom), so ATE needs 3 targets
+MIN_ATE_TARGETS = 3
 
 
 @dataclass
@@ -77,8 +81,8 @@ class CaseResult:
         psnr: mean PSNR in dB
         ssim: mean SSIM
         lpips: mean LPIPS, or None when unavailable
-        ate_rot_deg: ATE rotation of the target cameras in degrees, or None without ground truth
-        ate_pos: ATE position in ground-truth units, or None
+        ate_rot_deg: ATE rotation of the target cameras in degrees, or None with < 3 targets
+        ate_pos: ATE position in ground-truth units, or None with < 3 targets
         refine_loss: refinement loss before and after, or None without refinement [2]
     """
 
@@ -224,17 +228,20 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
             rgb, _ = render_views(*g, ext, k, h, w, render_backend)
             m = target_metrics(rgb, tar[0], lpips)
         means = summary.add(case.name, m)
-        errors = ate(ext.double(), gt[n_src:].double())
+        rot_err = pos_err = None
+        if len(case.views.targets) >= MIN_ATE_TARGETS:
+            errors = ate(ext.double(), gt[n_src:].double())
+            rot_err, pos_err = float(errors.rotation_deg), float(errors.position)
         names = case.scene.names
         res = CaseResult(case.name, [names[i] for i in case.views.sources], [names[i] for i in case.views.targets],
-                         means["psnr"], means["ssim"], means["lpips"], float(errors.rotation_deg),
-                         float(errors.position), refine_loss)
+                         means["psnr"], means["ssim"], means["lpips"], rot_err, pos_err, refine_loss)
         results.append(res)
         if progress is not None:
             progress(ci, res)
     totals = summary.summary()
-    totals["ate_rot_deg"] = sum(r.ate_rot_deg for r in results) / len(results)
-    totals["ate_pos"] = sum(r.ate_pos for r in results) / len(results)
+    for key in ("ate_rot_deg", "ate_pos"):
+        values = [getattr(r, key) for r in results]
+        totals[key] = None if any(v is None for v in values) else sum(values) / len(values)
     settings = {"align": align, "refine": None if refine is None else asdict(refine),
                 "model_size": list(model.image_size), "eval_size": [256, 256],
                 "lpips": "vgg" if lpips is not None else "unavailable (no LPIPS weight files given)",

@@ -91,6 +91,7 @@ def test_train_resume_eval_from_cli(tmp_path):
     assert outs[0]["summary"] == outs[1]["summary"] and outs[0]["cases"] == outs[1]["cases"]
     case = outs[0]["cases"][0]
     assert case["sources"] == ["0004", "0030"] and case["targets"] == ["0012", "0022"] and case["lpips"] is None
+    assert case["ate_pos"] is None and outs[0]["summary"]["ate_pos"] is None  # 2 targets: no meaningful ATE
 
     model = create_model(ckpt).model
     api = evaluate(model, cases_from_data([FOX], gap=10, num_targets=2), render_backend="cpu")
