@@ -27,7 +27,11 @@ def train(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar or notes (files are still written)."),
     debug: bool = typer.Option(False, "--debug", help="Print tracebacks of errors."),
 ) -> None:
-    """Train the StructSplat decoder on scene folders (official loss, WSD schedule, checkpoints)."""
+    """Train the StructSplat decoder on scene folders (official loss, WSD schedule, checkpoints).
+
+    Extra KEY=VALUE or --KEY=VALUE arguments override config keys, e.g. --steps=200 --data.gap=5.
+    For several processes: torchrun --nproc_per_node N -m structsplat_cli.main train CONFIG.yaml
+    """
     from structsplat.train.config import ConfigError, load_config
     from structsplat.train.loop import train as run_training
 
