@@ -7,6 +7,7 @@ Extra arguments are dotted config overrides (``--data.gap=5``, ``steps=200``); s
 
 from __future__ import annotations
 
+import os
 import sys
 import traceback
 from pathlib import Path
@@ -51,7 +52,7 @@ def train(
             traceback.print_exc()
         raise fail(f"{type(exc).__name__}: {exc}" if code is None else str(exc).splitlines()[0],
                    code or EXIT_FAILURE) from None
-    if not quiet:
+    if not quiet and os.environ.get("RANK", "0") == "0":
         last = result.last
         summary = ", ".join(f"{k} {last[k]:.4g}" for k in ("loss", "psnr") if k in last)
         print(f"trained {result.step} steps{': ' + summary if summary else ''}; checkpoint {result.checkpoint}",
