@@ -56,7 +56,7 @@ __all__ = [
 # tile binning
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _tile_range(pack, f, tile_size, tile_w, tile_h):
     """Tiles (x0, x1, y0, y1), ends exclusive, touched by the box of row f; empty when culled.
 
@@ -75,7 +75,7 @@ def _tile_range(pack, f, tile_size, tile_w, tile_h):
     return x0, max(x0, x1), y0, max(y0, y1)
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=True, cache=True, fastmath=False, error_model="numpy")
 def tile_counts(pack, tile_size, tile_w, tile_h, gauss_offsets):
     """Tiles touched by every (camera, Gaussian), as an inclusive prefix sum: the pair offsets.
 
@@ -95,7 +95,7 @@ def tile_counts(pack, tile_size, tile_w, tile_h, gauss_offsets):
         gauss_offsets[f + 1] += gauss_offsets[f]
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=True, cache=True, fastmath=False, error_model="numpy")
 def fill_pairs(pack, gauss_offsets, N, tile_size, tile_w, tile_h, pair_tile):
     """Write every (Gaussian, tile) pair, grouped by flatten id (the "unsorted" order).
 
@@ -124,7 +124,7 @@ def fill_pairs(pack, gauss_offsets, N, tile_size, tile_w, tile_h, pair_tile):
 _NO_KEY = np.iinfo(np.int64).max
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=True, cache=True, fastmath=False, error_model="numpy")
 def depth_keys(depths_flat, gauss_offsets, keys):
     """Sort keys (float32 depth bits << 32 | flatten id) of the rows that touch tiles; others get _NO_KEY.
 
@@ -148,7 +148,7 @@ def depth_keys(depths_flat, gauss_offsets, keys):
                 keys[f] = _NO_KEY
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath=False, error_model="numpy")
 def bucket_by_tile(sorted_keys_rows, gauss_offsets, pair_tile, n_tiles, tile_offsets, perm, sorted_fid):
     """Scatter the pairs into per-tile runs, visiting rows in depth order: every run comes out depth-sorted.
 
@@ -180,7 +180,7 @@ def bucket_by_tile(sorted_keys_rows, gauss_offsets, pair_tile, n_tiles, tile_off
             sorted_fid[slot] = f
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=True, cache=True, fastmath=False, error_model="numpy")
 def isect_keys(tile_offsets, sorted_fid, depths_flat, tiles_per_cam, key_bits, sorted_keys):
     """gsplat's 64-bit keys of the sorted pairs: camera·2^(32+b) + tile·2^32 + bits32(depth).
 
@@ -207,7 +207,7 @@ def isect_keys(tile_offsets, sorted_fid, depths_flat, tiles_per_cam, key_bits, s
 # compositing
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _pixel_span(m, r, lo, hi):
     """Pixel indices [i0, i1) in [lo, hi) whose centre lies within m ± r."""
     i0 = max(lo, math.ceil(m - r - 0.5))
@@ -215,14 +215,14 @@ def _pixel_span(m, r, lo, hi):
     return i0, i1
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _log_reach(o):
     """σ bound ln(o / (1/255)), slightly widened: pixels with σ above it have alpha < 1/255 for sure."""
     tau = math.log(o / ALPHA_THRESHOLD)
     return tau + 1e-9 * max(1.0, abs(tau))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _row_span(mx, dy, cA, cB, cC, tau, lo, hi):
     """Columns [j0, j1) in [lo, hi) of the pixels in row offset dy with σ ≤ tau (the exact ellipse chord).
 
@@ -240,7 +240,7 @@ def _row_span(mx, dy, cA, cB, cC, tau, lo, hi):
     return j0, max(j0, j1)
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=True, cache=True, fastmath=False, error_model="numpy")
 def composite_forward(
     pack,
     colors,
@@ -353,7 +353,7 @@ def composite_forward(
                 out_count[c, i, j] = cnt[p]
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=True, cache=True, fastmath=False, error_model="numpy")
 def composite_backward(
     pack,
     colors,
@@ -495,7 +495,7 @@ def composite_backward(
                 g_pair[u, 6 + ch] = gf[ch]
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=True, cache=True, fastmath=False, error_model="numpy")
 def reduce_pairs(gauss_offsets, g_pair, v_sum):
     """Sum the per-pair gradients of each flatten id (its pairs are contiguous in the unsorted order).
 

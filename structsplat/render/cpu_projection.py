@@ -21,7 +21,7 @@ _BLOCK = 256
 # small dense helpers (scratch arrays, no allocation)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _mm(a, b, out):
     """out = a @ b for small matrices."""
     for i in range(a.shape[0]):
@@ -32,7 +32,7 @@ def _mm(a, b, out):
             out[i, j] = s
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _mm_nt(a, b, out):
     """out = a @ b.T for small matrices."""
     for i in range(a.shape[0]):
@@ -43,7 +43,7 @@ def _mm_nt(a, b, out):
             out[i, j] = s
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _mm_tn(a, b, out):
     """out = a.T @ b for small matrices."""
     for i in range(a.shape[1]):
@@ -54,7 +54,7 @@ def _mm_tn(a, b, out):
             out[i, j] = s
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _sandwich(viewmats, c, S, T1, out):
     """out = Rv·S·Rvᵀ with Rv the rotation of camera c (indexed in place: no array views in hot loops)."""
     for i in range(3):
@@ -67,7 +67,7 @@ def _sandwich(viewmats, c, S, T1, out):
             )
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _sandwich_t(viewmats, c, S, T1, out):
     """out = Rvᵀ·S·Rv with Rv the rotation of camera c."""
     for i in range(3):
@@ -80,7 +80,7 @@ def _sandwich_t(viewmats, c, S, T1, out):
             )
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _to_camera(viewmats, c, means, n):
     """Camera-space position of Gaussian n in camera c."""
     x, y, z = means[n, 0], means[n, 1], means[n, 2]
@@ -91,7 +91,7 @@ def _to_camera(viewmats, c, means, n):
     )
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _rotmat(w, x, y, z, R):
     """Rotation matrix of a unit quaternion (w, x, y, z) into R [3, 3]."""
     R[0, 0] = 1.0 - 2.0 * (y * y + z * z)
@@ -105,7 +105,7 @@ def _rotmat(w, x, y, z, R):
     R[2, 2] = 1.0 - 2.0 * (x * x + y * y)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _world_covar(quats, scales, n, R, M, S):
     """Fill R (rotation), M = R·diag(s) and S = M·Mᵀ for Gaussian n; returns |q| and the unit quaternion."""
     qw, qx, qy, qz = quats[n, 0], quats[n, 1], quats[n, 2], quats[n, 3]
@@ -119,7 +119,7 @@ def _world_covar(quats, scales, n, R, M, S):
     return qn, w, x, y, z
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _clamp_limits(K, c, width, height):
     """gsplat's Jacobian clamp limits (lim_x−, lim_x+, lim_y−, lim_y+) for camera c."""
     fx, fy, cx, cy = K[c, 0, 0], K[c, 1, 1], K[c, 0, 2], K[c, 1, 2]
@@ -137,7 +137,7 @@ def _clamp_limits(K, c, width, height):
 # projection
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=True, cache=True, fastmath=False, error_model="numpy")
 def project_forward(
     means, quats, scales, opacities, viewmats, Ks, width, height, near, far, eps2d, pack, depths
 ):
@@ -219,7 +219,7 @@ def project_forward(
                 pack[c, n, 7] = ry
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=True, cache=True, fastmath=False, error_model="numpy")
 def project_backward(
     means,
     quats,
