@@ -230,13 +230,14 @@ def run_model(net, images: torch.Tensor, device: torch.device, dtype: torch.dtyp
         net: the StructSplat network
         images: model inputs [S, 3, H, W]
         device: where to run
-        dtype: float32, or bfloat16 (autocast; the camera head stays in float32 as officially)
+        dtype: float32, or bfloat16 (``net.to_inference``: aggregator, semantic encoder and Gaussian
+            head in bfloat16, the camera head in float32 as officially; this casts ``net`` in place)
         views: number of views (for the message)
     """
     net.to(device)
+    net.to_inference(dtype)
     try:
-        with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16,
-                                                    enabled=dtype == torch.bfloat16):
+        with torch.inference_mode():
             pred = net(images[None].to(device))
         return _to_cpu(pred)
     except torch.OutOfMemoryError:

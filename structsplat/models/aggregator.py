@@ -190,9 +190,13 @@ class Aggregator(nn.Module):
             images: RGB in [0, 1] [B, S, 3, H, W]
 
         Returns:
-            ``(images - mean) / std`` in the dtype of the patch-embed weights [B, S, 3, H, W].
+            ``(images - mean) / std`` in the dtype of the patch-embed weights (computed in float32
+            for half-precision weights) [B, S, 3, H, W].
         """
         dtype = self.patch_embed.patch_embed.proj.weight.dtype
+        if dtype in (torch.bfloat16, torch.float16):
+            # half-precision weights: normalise in float32, then cast
+            return ((images.float() - self._resnet_mean.float()) / self._resnet_std.float()).to(dtype)
         mean = self._resnet_mean.to(dtype)
         std = self._resnet_std.to(dtype)
         return (images.to(dtype) - mean) / std

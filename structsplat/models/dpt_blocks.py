@@ -16,6 +16,8 @@ ReLUs, so its skip adds ``x`` itself. The golden fixture confirms the latter (se
 
 from __future__ import annotations
 
+import functools
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -23,13 +25,67 @@ from torch import nn
 # F.interpolate indexes with 32-bit integers on some backends; the official code splits larger outputs
 # along the batch dimension. Splitting along the batch is exact, so we do the same.
 _INTERPOLATE_MAX_ELEMENTS = 1_610_612_736
+# Output samples per band of the channels-last CPU resize.
+_RESIZE_BLOCK = 32
+
+
+@functools.lru_cache(maxsize=128)
+def _resize_bands(n_in: int, n_out: int) -> tuple[tuple[int, int, int, int, torch.Tensor], ...]:
+    """The 1-D antialiased ``align_corners=True`` bilinear resize ``n_in -> n_out`` as banded blocks.
+
+    The weights are those of ``F.interpolate(..., antialias=True)`` itself, obtained in float64 by
+    resizing the identity matrix. Outputs ``[o0, o1)`` only read inputs ``[i0, i1)``.
+
+    Returns:
+        ``(o0, o1, i0, i1, weights [o1 - o0, i1 - i0])`` for consecutive blocks of
+        ``_RESIZE_BLOCK`` outputs (float64 weights)
+    """
+    eye = torch.eye(n_in, dtype=torch.float64).view(1, n_in, 1, n_in)
+    m = F.interpolate(eye, size=(1, n_out), mode="bilinear", align_corners=True, antialias=True)[0, :, 0, :].T
+    nonzero = m != 0
+    first = nonzero.to(torch.int64).argmax(dim=1)
+    last = n_in - 1 - nonzero.flip(1).to(torch.int64).argmax(dim=1)
+    bands = []
+    for o0 in range(0, n_out, _RESIZE_BLOCK):
+        o1 = min(o0 + _RESIZE_BLOCK, n_out)
+        i0, i1 = int(first[o0:o1].min()), int(last[o0:o1].max()) + 1
+        bands.append((o0, o1, i0, i1, m[o0:o1, i0:i1].contiguous()))
+    return tuple(bands)
+
+
+def _resize_channels_last(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """The antialiased bilinear resize of a channels-last tensor, accumulated in float32 or float64.
+
+    Same linear map as ``F.interpolate(x, size, mode="bilinear", align_corners=True, antialias=True)``
+    (whose weights it uses), applied separably as products of the banded resize matrices with
+    blocks of the ``[N, h, w, C]`` storage (widths first, then heights): the generic antialias
+    kernel is slow on channels-last tensors and has no half-precision version. The result is
+    channels-last, in the dtype of ``x``.
+    """
+    acc = torch.float64 if x.dtype == torch.float64 else torch.float32
+    n, c, h, w = x.shape
+    src = x.permute(0, 2, 3, 1).reshape(n * h, w, c)  # a view of the [N, h, w, C] storage
+    rows = torch.empty(n * h, size[1], c, dtype=acc, device=x.device)
+    for o0, o1, i0, i1, m in _resize_bands(w, size[1]):
+        rows[:, o0:o1] = torch.matmul(m.to(acc), src[:, i0:i1].to(acc))
+    rows = rows.view(n, h, size[1] * c)
+    out = torch.empty(n, size[0], size[1], c, dtype=x.dtype, device=x.device)
+    flat = out.view(n, size[0], size[1] * c)
+    for o0, o1, i0, i1, m in _resize_bands(h, size[0]):
+        m = m.to(acc)
+        for i in range(n):
+            flat[i, o0:o1] = torch.mm(m, rows[i, i0:i1])
+    return out.permute(0, 3, 1, 2)
 
 
 def resize_bilinear(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     """Bilinear resize with ``align_corners=True`` and ``antialias=True``, as everywhere in StructSplat.
 
-    Large outputs are computed in batch chunks (exact: every sample is resized independently). Half
-    precision on the CPU is resized in float32 and cast back.
+    Float32/float64 maps go through ``F.interpolate`` (the official kernel); large outputs are
+    computed in batch chunks (exact: every sample is resized independently). Half precision on the
+    CPU, which that kernel does not support, is resized in float32: channels-last maps by
+    ``_resize_channels_last`` (the same weights; the layout is kept), others by ``F.interpolate``
+    on a float32 copy, and cast back.
 
     Args:
         x: feature maps [N, C, h, w]
@@ -42,8 +98,10 @@ def resize_bilinear(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     if tuple(x.shape[-2:]) == size:
         # align_corners=True maps every output pixel onto its input pixel: the resize is the identity.
         return x
-    if x.dtype in (torch.bfloat16, torch.float16) and x.device.type == "cpu":
+    if x.device.type == "cpu" and x.dtype in (torch.bfloat16, torch.float16):
         # The antialiased CPU kernel has no half-precision version: resize in float32.
+        if x.dim() == 4 and x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous():
+            return _resize_channels_last(x, size)
         return resize_bilinear(x.float(), size).to(x.dtype)
     elements = size[0] * size[1] * x.shape[0] * x.shape[1]
     if elements <= _INTERPOLATE_MAX_ELEMENTS:

@@ -185,7 +185,8 @@ class SemanticEncoder(nn.Module):
         """
         x = self.preprocess(images)
         b, s = x.shape[:2]
-        hidden = self.extractor(x.flatten(0, 1), output_hidden_states=True).hidden_states
+        dtype = next(self.extractor.parameters()).dtype  # preprocessed in float32, run in the weights' dtype
+        hidden = self.extractor(x.flatten(0, 1).to(dtype), output_hidden_states=True).hidden_states
         if len(hidden) != 5:
             raise RuntimeError(f"expected 5 hidden states (input + 4 stages), got {len(hidden)}")
         maps = tuple(h.view(b, s, *h.shape[1:]) for h in hidden[1:])

@@ -13,6 +13,7 @@ Module names follow the official checkpoints: ``aggregator.*`` and ``camera_head
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -195,6 +196,41 @@ class StructSplat(nn.Module):
     @property
     def image_size(self) -> tuple[int, int]:
         return self.config.image_size
+
+    def to_inference(self, dtype: torch.dtype = torch.float32) -> StructSplat:
+        """Prepare the network for inference in ``dtype``, in place: eval mode, no gradients.
+
+        ``torch.float32`` keeps the official numerics (the CPU fast paths of the float32 forward,
+        such as the pointwise convolutions as matrix products, are always on). ``torch.bfloat16``
+        casts the aggregator, the semantic encoder and the Gaussian head to bfloat16, the head
+        channels-last (oneDNN/AMX convolutions); the camera head stays float32, as in the official
+        code, and the resizes and the Gaussian activations run in float32. Casting to bfloat16
+        replaces the float32 weights (memory holds one copy); casting back does not restore
+        their precision.
+
+        Args:
+            dtype: ``torch.float32`` or ``torch.bfloat16``
+
+        Returns:
+            ``self``.
+        """
+        if dtype not in (torch.float32, torch.bfloat16):
+            raise ValueError(f"to_inference supports float32 and bfloat16, got {dtype}")
+        if dtype == torch.float32 and self.aggregator.camera_token.dtype == torch.bfloat16:
+            warnings.warn("casting a bfloat16 StructSplat back to float32 keeps the bfloat16-rounded weights; "
+                          "reload the model for the official float32 numerics", stacklevel=2)
+        self.eval().requires_grad_(False)
+        # the normalisation constants stay float32: the images are normalised in float32
+        constants = [(m, k, b) for m in (self.aggregator, self.sem_encoder) for k, b in m._buffers.items()
+                     if b is not None and b.dtype == torch.float32]
+        self.camera_head.float()
+        self.aggregator.to(dtype)
+        self.sem_encoder.to(dtype)
+        self.gaussian_predictor.to(dtype, memory_format=torch.channels_last if dtype == torch.bfloat16
+                                   else torch.contiguous_format)
+        for module, key, buf in constants:
+            module._buffers[key] = buf
+        return self
 
     def encode_geometry(self, images: torch.Tensor) -> tuple[AggregatorOutput, list[torch.Tensor]]:
         """Geometry tokens and camera pose encodings of every refinement iteration.
