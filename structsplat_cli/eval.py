@@ -67,8 +67,7 @@ def _run(model, data, weights, annotations, align, refine, refine_steps, refine_
          lpips_linear, backend, device, quiet):
     from structsplat.metrics import LPIPS_EVAL_NET, load_lpips, lpips_available, lpips_missing_message
     from structsplat.models.presets import PRESETS, create_model
-    from structsplat.train.evaluate import ALIGNMENTS, cases_from_data, evaluate
-    from structsplat.train.refine import RefineConfig
+    from structsplat.train.evaluate import ALIGNMENTS, RefineConfig, cases_from_data, evaluate
 
     if align not in ALIGNMENTS:
         raise fail(f"--align must be one of {', '.join(ALIGNMENTS)}, got {align!r}")

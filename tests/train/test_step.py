@@ -12,8 +12,7 @@ from structsplat.errors import CheckpointError
 from structsplat.models.presets import create_model
 from structsplat.train.checkpoint import load_training_state, save_training_checkpoint
 from structsplat.train.config import ConfigError, DataConfig, LossConfig, load_config
-from structsplat.train.data import TrainingData, example_index
-from structsplat.train.loop import train
+from structsplat.train.loop import TrainingData, example_index, train
 from structsplat.train.losses import StructSplatLoss
 from structsplat.train.step import TrainStep, freeze, trainable_parameters
 

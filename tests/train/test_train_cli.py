@@ -103,7 +103,7 @@ def test_eval_alignments_and_refinement(tmp_path):
     torch.set_num_threads(2)
     model = create_model("structsplat-small", weights=WEIGHTS).model
     cases = cases_from_data([DTU], gap=6, num_targets=3)  # 3 targets: ATE rotation determined
-    from structsplat.train.refine import RefineConfig
+    from structsplat.train.evaluate import RefineConfig
 
     ours = evaluate(model, cases, align="ours", render_backend="cpu")
     anysplat = evaluate(model, cases, align="anysplat", render_backend="cpu")
