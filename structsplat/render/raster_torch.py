@@ -308,6 +308,11 @@ def composite_tiles(
         full_f = full_f.index_copy(0, idx, torch.cat(out_tiles))
         full_a = full_a.index_copy(0, idx, torch.cat(alpha_tiles))
         full_n = full_n.index_copy(0, idx, torch.cat(count_tiles))
+    elif need_grad:
+        # nothing reaches the image: keep the (zero) outputs attached to the inputs, so backward works
+        anchor = sum(t.sum() for t in (means2d, conics, opacities, features) if t.requires_grad)
+        zero = torch.where(torch.zeros((), dtype=torch.bool, device=dev), anchor, torch.zeros((), dtype=dt))
+        full_f, full_a = full_f + zero, full_a + zero
 
     def to_image(x: torch.Tensor) -> torch.Tensor:
         x = x.reshape(C, th, tw, tile_size, tile_size, -1).permute(0, 1, 3, 2, 4, 5)

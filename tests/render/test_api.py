@@ -113,3 +113,29 @@ def test_backend_status_lists_all_three():
     assert names == ["gsplat", "cpu", "torch"]
     status = {b.name: b for b in backend_status()}
     assert status["torch"].usable and status["cpu"].usable
+
+
+@pytest.mark.parametrize("backend", ["torch", "cpu"])
+def test_empty_and_all_culled_scenes(backend):
+    vm = torch.eye(4)[None]
+    K = torch.tensor([[[20.0, 0, 10], [0, 20, 8], [0, 0, 1]]])
+    z = torch.zeros(0, 3)
+    r, a, meta = rasterize(
+        z, torch.zeros(0, 4), z, torch.zeros(0), z, vm, K, 20, 16, mode="RGB+ED", backend=backend
+    )
+    assert r.shape == (1, 16, 20, 4) and float(r.abs().sum()) == 0.0 and meta.n_isects == 0
+    behind = [torch.tensor([[0, 0, -1.0]]), torch.tensor([[1.0, 0, 0, 0]]), torch.full((1, 3), 0.1)]
+    leaves = [t.requires_grad_(True) for t in (*behind, torch.tensor([0.5]), torch.rand(1, 3))]
+    r, a, meta = rasterize(*leaves, vm, K, 20, 16, mode="RGB+ED", backend=backend)
+    (r.sum() + a.sum()).backward()
+    assert float(a.detach().sum()) == 0.0 and not meta.visible.any()
+    assert all(t.grad is not None and float(t.grad.abs().sum()) == 0.0 for t in leaves)
+
+
+@pytest.mark.parametrize("backend", ["torch", "cpu"])
+def test_background_gradient(backend):
+    ins, vm, K, W, H = _tiny()
+    bg = torch.tensor([0.1, 0.2, 0.3], requires_grad=True)
+    r, a, _ = rasterize(*ins, vm, K, W, H, mode="RGB", background=bg, backend=backend)
+    r.sum().backward()
+    assert torch.allclose(bg.grad, (1 - a.detach()).sum().expand(3), rtol=1e-5)

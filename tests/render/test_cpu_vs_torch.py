@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -39,6 +40,7 @@ scene = st.tuples(
 )
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(scene)
 def test_cpu_matches_torch_values_and_gradients(args):

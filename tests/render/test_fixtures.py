@@ -115,6 +115,7 @@ def test_gradients_match_fixture(scene_loader, name, dtype, backend):
         assert err <= tol, (k, err)
 
 
+@pytest.mark.slow
 def test_block_pruning_is_identical(scene_loader):
     """Walking only the pairs whose box reaches an 8×8 block composites the same pairs as the full walk."""
     from structsplat.render.projection_torch import project_gaussians
@@ -149,6 +150,7 @@ def test_chunked_compositing_is_identical(scene_loader):
     assert (f1 - f2).abs().max() < 2e-6 and (a1 - a2).abs().max() < 2e-6
 
 
+@pytest.mark.slow
 def test_gradcheck_float64_tiny():
     """Autograd of the reference agrees with finite differences on a tiny scene (all five inputs)."""
     g = torch.Generator().manual_seed(3)
