@@ -139,3 +139,19 @@ def test_background_gradient(backend):
     r, a, _ = rasterize(*ins, vm, K, W, H, mode="RGB", background=bg, backend=backend)
     r.sum().backward()
     assert torch.allclose(bg.grad, (1 - a.detach()).sum().expand(3), rtol=1e-5)
+
+
+def test_any_number_of_feature_channels():
+    ins, vm, K = random_scene(4, ["bulk"] * 6, 26, 19)
+    g = torch.Generator().manual_seed(1)
+    for d in (1, 5):
+        feats = torch.randn(ins[0].shape[0], d, generator=g, dtype=torch.float64)
+        out = {}
+        for backend in ("torch", "cpu"):
+            f = feats.clone().requires_grad_(True)
+            r, a, _ = rasterize(*ins[:4], f, vm, K, 26, 19, mode="RGB+D", backend=backend)
+            (r * torch.arange(d + 1, dtype=r.dtype)).sum().backward()
+            out[backend] = (r.detach(), f.grad)
+        assert out["cpu"][0].shape == (2, 19, 26, d + 1)
+        assert torch.allclose(out["cpu"][0], out["torch"][0], atol=1e-10)
+        assert torch.allclose(out["cpu"][1], out["torch"][1], atol=1e-9)
