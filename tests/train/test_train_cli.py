@@ -140,3 +140,28 @@ def test_eval_cases_from_annotations(tmp_path):
     assert case.name == "dtu_scan24" and case.views.sources == (0, 6) and case.views.targets == (2, 4)
     (default,) = cases_from_data([DTU], gap=20, num_targets=2)  # the gap is clamped to the scene
     assert default.views.sources == (0, 11) and default.views.targets == (4, 7)
+
+
+_VGG = {0: (64, 3), 2: (64, 64), 5: (128, 64), 7: (128, 128), 10: (256, 128), 12: (256, 256), 14: (256, 256),
+        17: (512, 256), 19: (512, 512), 21: (512, 512), 24: (512, 512), 26: (512, 512), 28: (512, 512)}
+
+
+@pytest.mark.slow
+def test_eval_reports_lpips_when_its_files_are_given(tmp_path):
+    g = torch.Generator().manual_seed(0)
+    backbone = {}
+    for i, (o, c) in _VGG.items():
+        backbone[f"features.{i}.weight"] = torch.randn(o, c, 3, 3, generator=g) * (2 / (9 * c)) ** 0.5
+        backbone[f"features.{i}.bias"] = torch.zeros(o)
+    linear = {f"lin{i}.model.1.weight": torch.rand(1, c, 1, 1, generator=g)
+              for i, c in enumerate((64, 128, 256, 512, 512))}
+    torch.save(backbone, tmp_path / "vgg16.pth")
+    torch.save(linear, tmp_path / "vgg.pth")
+    out = tmp_path / "eval"
+    res = _invoke(["eval", "structsplat-small", str(DTU), "--weights", str(WEIGHTS), "--gap", "4", "--targets", "1",
+                   "--backend", "cpu", "--lpips-backbone", str(tmp_path / "vgg16.pth"), "--lpips-linear",
+                   str(tmp_path / "vgg.pth"), "--out", str(out), "--quiet"])
+    assert res.output == ""
+    report = json.loads((out / "metrics.json").read_text())
+    assert report["settings"]["lpips"] == "vgg" and report["summary"]["lpips"] > 0
+    assert report["cases"][0]["lpips"] == report["summary"]["lpips"]
