@@ -84,7 +84,14 @@ def _run(model, data, weights, annotations, align, refine, refine_steps, refine_
     net = create_model(model, weights=weights, progress=not quiet).model
     cases = cases_from_data(data, annotations=annotations, gap=gap, num_targets=targets)
     cfg = RefineConfig(iterations=refine_steps, lr=refine_lr) if refine else None
-    return evaluate(net, cases, align=align, refine=cfg, lpips=lp, render_backend=backend, device=device)
+    from structsplat.progress import Reporter, RichReporter
+
+    with Reporter() if quiet else RichReporter() as reporter:
+        task = reporter.task(f"evaluating {len(cases)} cases", total=len(cases))
+        report = evaluate(net, cases, align=align, refine=cfg, lpips=lp, render_backend=backend, device=device,
+                          progress=lambda i, res: reporter.advance(task))
+        reporter.done(task)
+    return report
 
 
 def _print_table(report) -> None:
