@@ -23,7 +23,7 @@ def _fmt(value: float | None, digits: int = 4) -> str:
 
 
 def eval_command(
-    model: str = typer.Argument(..., help="Preset name (with --weights) or a structsplat checkpoint folder."),
+    model: str = typer.Argument(..., help="Preset name (with --weights), a checkpoint folder or a training run folder."),
     data: list[Path] = typer.Argument(..., help="Scene folders (or, with --annotations, the dataset root)."),
     weights: str | None = typer.Option(None, "--weights", help="Weight file for a preset."),
     annotations: Path | None = typer.Option(None, "--annotations", help="Official evaluation JSON [{path, src, tar}]."),
@@ -79,6 +79,11 @@ def _run(model, data, weights, annotations, align, refine, refine_steps, refine_
         print(lpips_missing_message(files, LPIPS_EVAL_NET) if any(files) else
               "LPIPS unavailable: no --lpips-backbone/--lpips-linear files given; LPIPS is reported as n/a",
               file=sys.stderr)
+    from structsplat.train.checkpoint import find_latest
+
+    latest = find_latest(model) if Path(model).is_dir() else None
+    if latest is not None:  # a training run folder: its latest checkpoint
+        model = str(latest)
     if model in PRESETS and weights is None:
         raise fail(f"preset {model!r} needs --weights (or give a checkpoint folder)")
     net = create_model(model, weights=weights, progress=not quiet).model

@@ -259,6 +259,23 @@ def train(config: TrainConfig, *, resume: bool | str | os.PathLike[str] = False,
         shutdown_distributed(info)
 
 
+#: keys that may differ between a run and its resumption without changing what is trained
+_RESUME_FREE = {"stop_after", "output_dir", "log_every", "ckpt_every", "keep_checkpoints", "tensorboard"}
+
+
+def _changed_keys(saved: dict[str, Any], current: dict[str, Any], prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two config dicts (ignoring bookkeeping keys)."""
+    out = []
+    for key in sorted(set(saved) | set(current)):
+        full = prefix + key
+        a, b = saved.get(key), current.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _changed_keys(a, b, full + ".")
+        elif a != b and full not in _RESUME_FREE:
+            out.append(full)
+    return out
+
+
 def _mean_over_ranks(values: dict[str, float], info: DistInfo, device: torch.device) -> dict[str, float]:
     if not info.distributed:
         return values
@@ -294,6 +311,9 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
         engine.load_extra(state.folder)
         start = int(state.schedule.get("step", state.step))
         restore_rng(state.rng, device)
+        changed = _changed_keys(state.config, config.to_dict())
+        if changed:
+            notes.append(f"resuming with changed config keys: {', '.join(changed)}")
         if state.world_size != info.world_size:
             notes.append(f"resumed a {state.world_size}-process run on {info.world_size} processes: "
                          "later examples differ from an uninterrupted run")

@@ -93,6 +93,13 @@ def test_train_resume_eval_from_cli(tmp_path):
     assert case["sources"] == ["0004", "0030"] and case["targets"] == ["0012", "0022"] and case["lpips"] is None
     assert case["ate_pos"] is None and outs[0]["summary"]["ate_pos"] is None  # 2 targets: no meaningful ATE
 
+    # a run folder evaluates its latest checkpoint; resuming with a changed key says so in run.json
+    res = _invoke(["eval", str(straight), str(FOX), "--gap", "10", "--targets", "2", "--backend", "cpu", "--quiet",
+                   "--out", str(tmp_path / "eval_run")])
+    assert json.loads((tmp_path / "eval_run/metrics.json").read_text())["summary"] == outs[0]["summary"]
+    notes = json.loads((split / "run.json").read_text())["notes"]
+    assert not any("changed config keys" in n for n in notes)
+
     model = create_model(ckpt).model
     api = evaluate(model, cases_from_data([FOX], gap=10, num_targets=2), render_backend="cpu")
     assert api.summary == outs[0]["summary"]
