@@ -24,6 +24,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from structsplat.models.dpt_blocks import DPTScratch, resize_bilinear
@@ -210,8 +211,17 @@ class GroupDPTDecoder(nn.Module):
         s = resize_bilinear(self.sem_projects[k](s), tuple(x.shape[-2:]))
         g, c = NUM_GROUPS, self.out_channels[k]
         h, w = x.shape[-2:]
+        proj = self.projects2[k]
+        if x.dtype in (torch.bfloat16, torch.float16) and x.is_contiguous(memory_format=torch.channels_last) \
+                and not x.is_contiguous():
+            # Half-precision channels-last maps (the bf16 path): the per-group concatenation would copy
+            # both maps through NCHW; apply each group's geometry and semantic halves of the 1x1 weights
+            # separately and add instead. (float32 keeps the official concatenation and its rounding.)
+            out = F.conv2d(x, proj.weight[:, :c], proj.bias, groups=g)
+            return out.add_(F.conv2d(s.contiguous(memory_format=torch.channels_last), proj.weight[:, c:], None,
+                                     groups=g))
         fused = torch.cat([x.reshape(n, g, c, h, w), s.reshape(n, g, c, h, w)], dim=2)
-        return self.projects2[k](fused.view(n, 2 * g * c, h, w))
+        return proj(fused.view(n, 2 * g * c, h, w))
 
     def forward(self, tokens: Sequence[torch.Tensor] | Mapping[int, torch.Tensor],
                 sem_features: Sequence[torch.Tensor], image_hw: tuple[int, int], patch_start_idx: int,
@@ -335,9 +345,15 @@ class GaussianHead(nn.Module):
         tokens = ({k: t.to(dtype) for k, t in tokens.items()} if isinstance(tokens, Mapping)
                   else [t.to(dtype) for t in tokens])
         sem_features = [f.to(dtype) for f in sem_features]
+        # the texture branch first: the decoder's full-resolution output then lives only until the fusion
+        texture = (self.tex_encoder.encode_image(images.reshape(b * s, 3, h, w).to(dtype))
+                   if self.cfg.with_tex_encoder else None)
         x = self.gaussian_decoder(tokens, sem_features, (h, w), patch_start_idx, trace)
-        if self.cfg.with_tex_encoder:
-            x = self.tex_encoder(x, images.reshape(b * s, 3, h, w).to(dtype))
+        if texture is not None:
+            texture.add_(x)
+            del x
+            x = self.tex_encoder.output_res_conv_block(texture)
+            del texture
             if trace is not None:
                 trace.tex_out = _views(x, b)
         x = self.proj(x)

@@ -205,8 +205,8 @@ class StructSplat(nn.Module):
         casts the aggregator, the semantic encoder and the Gaussian head to bfloat16, the head
         channels-last (oneDNN/AMX convolutions); the camera head stays float32, as in the official
         code, and the resizes and the Gaussian activations run in float32. Casting to bfloat16
-        replaces the float32 weights (memory holds one copy); casting back does not restore
-        their precision.
+        replaces the float32 weights (memory then holds the bfloat16 copy only, also for a model
+        loaded from a memory-mapped checkpoint); casting back does not restore their precision.
 
         Args:
             dtype: ``torch.float32`` or ``torch.bfloat16``
@@ -224,6 +224,11 @@ class StructSplat(nn.Module):
         constants = [(m, k, b) for m in (self.aggregator, self.sem_encoder) for k, b in m._buffers.items()
                      if b is not None and b.dtype == torch.float32]
         self.camera_head.float()
+        if dtype != torch.float32:
+            # Own copies of the float32 camera head: a model loaded from a memory-mapped checkpoint would
+            # otherwise keep the whole mapping, with every page the cast below reads, resident.
+            for param in self.camera_head.parameters():
+                param.data = param.data.clone()
         self.aggregator.to(dtype)
         self.sem_encoder.to(dtype)
         self.gaussian_predictor.to(dtype, memory_format=torch.channels_last if dtype == torch.bfloat16

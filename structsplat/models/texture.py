@@ -64,16 +64,39 @@ class TextureEncoder(nn.Module):
         Returns:
             The texture-enhanced maps [N, features * groups, H, W].
         """
+        return self.fuse(self.encode_image(image), decoded)
+
+    def encode_image(self, image: torch.Tensor) -> torch.Tensor:
+        """The image branch ``rcu_img(conv(image))``, which does not depend on the decoder.
+
+        Args:
+            image: RGB in [0, 1], not normalised [N, 3, H, W]
+
+        Returns:
+            The texture maps [N, features * groups, H, W] (the layout of the weights).
+        """
         conv, unit = self.img_res_conv_block
-        if image.device.type == "cpu" and decoded.is_contiguous() and conv.padding_mode == "zeros":
+        if image.device.type == "cpu" and conv.weight.is_contiguous() and conv.padding_mode == "zeros":
             # oneDNN's 3-channel convolution is several times faster channels-last (same result); the
-            # decoder maps stay in their layout.
+            # maps go back to the layout of the weights.
             texture = F.conv2d(image.contiguous(memory_format=torch.channels_last),
                                conv.weight.contiguous(memory_format=torch.channels_last), None, 1, 1)
             texture = texture.contiguous()
         else:
             texture = conv(image)
-        return self.output_res_conv_block(unit(texture).add_(decoded))
+        return unit(texture)
+
+    def fuse(self, texture: torch.Tensor, decoded: torch.Tensor) -> torch.Tensor:
+        """``rcu_out(texture + decoded)``; the sum is written into ``texture``.
+
+        Args:
+            texture: output of ``encode_image`` (overwritten) [N, features * groups, H, W]
+            decoded: decoder output at image resolution [N, features * groups, H, W]
+
+        Returns:
+            The texture-enhanced maps [N, features * groups, H, W].
+        """
+        return self.output_res_conv_block(texture.add_(decoded))
 
 
 def conv_features_for(features: int) -> int:

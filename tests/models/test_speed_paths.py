@@ -11,6 +11,7 @@ Tolerances, per tensor, against the stored official float32 outputs of ``structs
   value, quaternions 0.08 / 0.003.
 """
 
+import gc
 from pathlib import Path
 
 import pytest
@@ -19,7 +20,7 @@ import torch.nn.functional as F
 from safetensors.torch import load_file
 
 from structsplat.models.dpt_blocks import _resize_channels_last, resize_bilinear
-from structsplat.models.presets import create_model
+from structsplat.models.presets import create_model, save_checkpoint
 from structsplat.pipeline import run_model
 
 SMALL = Path(__file__).parents[1] / "fixtures" / "structsplat_small"
@@ -118,3 +119,15 @@ def test_run_model_bf16_casts_through_to_inference(io):
     assert pred.means.dtype == torch.float32
     ref = io["gs_means_world"]
     assert (pred.means - ref).abs().max() <= 3e-2 * ref.abs().max()
+
+
+@pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="needs /proc/self/maps")
+def test_bfloat16_cast_releases_the_memory_mapped_checkpoint(tmp_path):
+    """After the cast, no float32 tensor keeps the loaded checkpoint mapped (weights once in memory)."""
+    save_checkpoint(_model(), tmp_path / "ckpt")
+    weights = str((tmp_path / "ckpt" / "model.safetensors").resolve())
+    model = create_model(tmp_path / "ckpt").model
+    assert weights in Path("/proc/self/maps").read_text()
+    model.to_inference(torch.bfloat16)
+    gc.collect()
+    assert weights not in Path("/proc/self/maps").read_text()
