@@ -230,14 +230,20 @@ def run_model(net, images: torch.Tensor, device: torch.device, dtype: torch.dtyp
         net: the StructSplat network
         images: model inputs [S, 3, H, W]
         device: where to run
-        dtype: float32, or bfloat16 (``net.to_inference``: aggregator, semantic encoder and Gaussian
-            head in bfloat16, the camera head in float32 as officially; this casts ``net`` in place)
+        dtype: float32, or bfloat16: on the CPU ``net.to_inference(bfloat16)`` (aggregator, semantic
+            encoder and Gaussian head cast to bfloat16 in place, the camera head in float32 as
+            officially), elsewhere ``torch.autocast`` as in the official demo
         views: number of views (for the message)
     """
     net.to(device)
-    net.to_inference(dtype)
+    cast = device.type == "cpu"
+    if cast:
+        net.to_inference(dtype)
+    else:
+        net.eval()
     try:
-        with torch.inference_mode():
+        with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16,
+                                                    enabled=not cast and dtype == torch.bfloat16):
             pred = net(images[None].to(device))
         return _to_cpu(pred)
     except torch.OutOfMemoryError:
