@@ -31,6 +31,11 @@ def _child(args: argparse.Namespace) -> None:
 
     t0 = time.perf_counter()
     model = structsplat.create_model(args.model, random_init=args.random_init)
+    if args.random_init:  # random weights give degenerate cameras (FoV 0): bias the pose branch to sane ones
+        fc2 = model.model.camera_head.pose_branch.fc2
+        with torch.no_grad():
+            fc2.weight.mul_(0.01)
+            fc2.bias.copy_(torch.tensor([0.02, -0.03, 0.05, 0.0, 0.0, 0.0, 1.0, 0.9, 1.2]))
     load = time.perf_counter() - t0
     rec = structsplat.reconstruct(args.input, views=args.views, model=model, dtype=args.dtype)
     out = Path(tempfile.mkdtemp()) / "out"
