@@ -288,7 +288,7 @@ def rasterize_cpu(
         (Σwᵢfᵢ with the depth channel last when asked, Σwᵢ = 1 − T_final, meta) [C, H, W, D(+1)], [C, H, W, 1]
     """
     if viewmats.requires_grad or Ks.requires_grad:
-        raise NotImplementedError(
+        raise ValueError(
             "the cpu backend does not differentiate viewmats or Ks; use backend='torch' to optimise cameras"
         )
     feats, alphas, radii, means2d, depths, conics, n_contrib, tpg, keys, fids, offs = _CpuRasterize.apply(

@@ -84,7 +84,7 @@ def test_errors_are_clear():
         rasterize(*ins, vm, K, W, H, backend="vulkan")
     with pytest.raises(ValueError, match="quats"):
         rasterize(ins[0], ins[1][:, :3], *ins[2:], vm, K, W, H)
-    with pytest.raises(NotImplementedError, match="viewmats"):
+    with pytest.raises(ValueError, match="viewmats"):
         rasterize(*ins, vm.clone().requires_grad_(True), K, W, H, backend="cpu")
 
 
