@@ -7,24 +7,25 @@ from pathlib import Path
 
 import typer
 
+from structsplat_cli import options as opt
 from structsplat_cli.errors import EXIT_FAILURE, fail, run_guarded
 
 
 def batch(
     inputs: list[str] = typer.Argument(..., help="Folders, videos, globs, or manifest files listing inputs."),
     out: Path = typer.Option(..., "--out", "-o", help="Output root: one folder per input."),
-    views: int = typer.Option(2, "--views", help="Views per input."),
-    strategy: str = typer.Option("uniform", "--strategy", help="uniform, sharp or spread."),
-    model: str = typer.Option("structsplat-dl3dv", "--model", help="Preset, checkpoint folder/file or hf://."),
-    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
-    dtype: str = typer.Option("auto", "--dtype", help="auto, fp32 or bf16."),
+    views: int = opt.VIEWS,
+    strategy: str = opt.STRATEGY,
+    model: str = opt.MODEL,
+    device: str = opt.DEVICE,
+    dtype: str = opt.DTYPE,
     workers: int = typer.Option(1, "--workers", help="Background threads decoding the next inputs."),
     no_flythrough: bool = typer.Option(False, "--no-flythrough", help="No fly-through videos."),
-    frames: int = typer.Option(60, "--frames", help="Fly-through frames."),
-    backend: str = typer.Option("auto", "--backend", help="Render backend."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
-    json_out: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout."),
-    debug: bool = typer.Option(False, "--debug", help="Show tracebacks."),
+    frames: int = opt.FRAMES,
+    backend: str = opt.BACKEND,
+    quiet: bool = opt.QUIET,
+    json_out: bool = opt.JSON,
+    debug: bool = opt.DEBUG,
 ) -> None:
     """Reconstruct many inputs; finished ones are skipped, failures are recorded and the rest go on."""
     if workers < 0:

@@ -7,30 +7,21 @@ from pathlib import Path
 
 import typer
 
+from structsplat_cli import options as opt
 from structsplat_cli.errors import run_guarded
-
-
-def _size(value: str | None) -> tuple[int, int] | None:
-    if value is None:
-        return None
-    try:
-        w, h = (int(x) for x in value.lower().split("x"))
-    except ValueError:
-        raise typer.BadParameter(f"{value!r}: give WIDTHxHEIGHT, e.g. 960x540") from None
-    return w, h
 
 
 def reconstruct(
     input: str = typer.Argument(..., help="A folder of images, a glob, a text file listing paths, or a video."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder (must not exist unless --force)."),
-    views: int = typer.Option(2, "--views", help="Number of views fed to the model (the paper uses 2)."),
-    strategy: str = typer.Option("uniform", "--strategy", help="View sampling: uniform, sharp or spread."),
+    views: int = opt.VIEWS,
+    strategy: str = opt.STRATEGY,
     start: str = typer.Option(None, "--start", help="First frame: a frame number, or seconds such as 2.5s."),
     end: str = typer.Option(None, "--end", help="Last frame: a frame number, or seconds such as 10s."),
     every: int = typer.Option(1, "--every", help="Consider only every K-th frame."),
-    model: str = typer.Option("structsplat-dl3dv", "--model", help="Preset name, checkpoint folder or file, or hf://."),
-    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
-    dtype: str = typer.Option("auto", "--dtype", help="auto, fp32 or bf16."),
+    model: str = opt.MODEL,
+    device: str = opt.DEVICE,
+    dtype: str = opt.DTYPE,
     force: bool = typer.Option(False, "--force", help="Replace an existing output folder."),
     no_flythrough: bool = typer.Option(False, "--no-flythrough", help="Do not render the fly-through video."),
     no_depth: bool = typer.Option(False, "--no-depth", help="Do not write depth maps."),
@@ -39,20 +30,20 @@ def reconstruct(
     far_percentile: float = typer.Option(None, "--far-percentile", help="Drop Gaussians beyond this depth percentile."),
     border: int = typer.Option(0, "--border", help="Drop Gaussians from this many pixels at the image borders."),
     max_gaussians: int = typer.Option(None, "--max-gaussians", help="Keep at most this many (the most opaque)."),
-    trajectory: str = typer.Option("interpolate", "--trajectory", help="interpolate, orbit, spiral or wander."),
-    frames: int = typer.Option(60, "--frames", help="Fly-through frames."),
-    fps: float = typer.Option(30.0, "--fps", help="Fly-through frames per second."),
-    size: str = typer.Option(None, "--size", help="Fly-through size WIDTHxHEIGHT (default: the views' size)."),
-    depth_video: bool = typer.Option(False, "--depth-video", help="Put colourised depth beside the RGB."),
-    backend: str = typer.Option("auto", "--backend", help="Render backend: auto, cpu, torch or gsplat."),
+    trajectory: str = opt.TRAJECTORY,
+    frames: int = opt.FRAMES,
+    fps: float = opt.FPS,
+    size: str = opt.SIZE,
+    depth_video: bool = opt.DEPTH_VIDEO,
+    backend: str = opt.BACKEND,
     rerun: str = typer.Option(None, "--rerun", help="save (scene.rrd in --out), spawn, or connect[=ADDR]."),
     skip_bad: bool = typer.Option(False, "--skip-bad", help="Skip unreadable images instead of failing."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
-    json_out: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout."),
-    debug: bool = typer.Option(False, "--debug", help="Show tracebacks."),
+    quiet: bool = opt.QUIET,
+    json_out: bool = opt.JSON,
+    debug: bool = opt.DEBUG,
 ) -> None:
     """Reconstruct a Gaussian scene from uncalibrated images or a video."""
-    fly_size = _size(size)
+    fly_size = opt.parse_size(size)
     if rerun is not None and not (rerun in ("save", "spawn") or rerun.startswith("connect")):
         raise typer.BadParameter(f"--rerun {rerun!r}: use save, spawn or connect[=ADDR]")
 

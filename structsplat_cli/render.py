@@ -8,8 +8,8 @@ from pathlib import Path
 
 import typer
 
+from structsplat_cli import options as opt
 from structsplat_cli.errors import fail, run_guarded
-from structsplat_cli.reconstruct import _size
 
 
 def render(
@@ -19,16 +19,16 @@ def render(
     out: Path = typer.Option(None, "--out", "-o", help="Output folder (default SCENE/renders)."),
     views: bool = typer.Option(True, "--views/--no-views", help="Render every camera to NAME.png."),
     flythrough: bool = typer.Option(False, "--flythrough", help="Render a new fly-through video."),
-    trajectory: str = typer.Option("interpolate", "--trajectory", help="interpolate, orbit, spiral or wander."),
-    frames: int = typer.Option(60, "--frames", help="Fly-through frames."),
-    fps: float = typer.Option(30.0, "--fps", help="Fly-through frames per second."),
-    size: str = typer.Option(None, "--size", help="Fly-through size WIDTHxHEIGHT."),
-    depth_video: bool = typer.Option(False, "--depth-video", help="Colourised depth beside the RGB."),
-    backend: str = typer.Option("auto", "--backend", help="Render backend: auto, cpu, torch or gsplat."),
+    trajectory: str = opt.TRAJECTORY,
+    frames: int = opt.FRAMES,
+    fps: float = opt.FPS,
+    size: str = opt.SIZE,
+    depth_video: bool = opt.DEPTH_VIDEO,
+    backend: str = opt.BACKEND,
     force: bool = typer.Option(False, "--force", help="Replace existing renders."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
-    json_out: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout."),
-    debug: bool = typer.Option(False, "--debug", help="Show tracebacks."),
+    quiet: bool = opt.QUIET,
+    json_out: bool = opt.JSON,
+    debug: bool = opt.DEBUG,
 ) -> None:
     """Re-render a saved scene: its views, or a new fly-through."""
     if scene is None and (ply is None or cameras is None):
@@ -36,7 +36,7 @@ def render(
     target = out or (scene / "renders" if scene is not None else Path("renders"))
     if target.exists() and any(target.iterdir()) and not force:
         raise fail(f"{target}: output folder exists and is not empty; pass --force to replace its files")
-    fly_size = _size(size)
+    fly_size = opt.parse_size(size)
 
     def job(reporter):
         from structsplat.flythrough import FlythroughOptions

@@ -1,0 +1,33 @@
+"""Options shared by several commands, defined once so their names, defaults and help agree."""
+
+from __future__ import annotations
+
+import typer
+
+VIEWS = typer.Option(2, "--views", help="Number of views fed to the model (the paper uses 2).")
+STRATEGY = typer.Option("uniform", "--strategy", help="View sampling: uniform, sharp or spread.")
+MODEL = typer.Option("structsplat-dl3dv", "--model", help="Preset name, checkpoint folder or file, or hf://.")
+DEVICE = typer.Option("auto", "--device", help="auto, cpu or cuda.")
+DTYPE = typer.Option("auto", "--dtype", help="auto, fp32 or bf16.")
+
+TRAJECTORY = typer.Option("interpolate", "--trajectory", help="interpolate, orbit, spiral or wander.")
+FRAMES = typer.Option(60, "--frames", help="Fly-through frames.")
+FPS = typer.Option(30.0, "--fps", help="Fly-through frames per second.")
+SIZE = typer.Option(None, "--size", help="Fly-through size WIDTHxHEIGHT (default: the views' size).")
+DEPTH_VIDEO = typer.Option(False, "--depth-video", help="Put colourised depth beside the RGB.")
+BACKEND = typer.Option("auto", "--backend", help="Render backend: auto, cpu, torch or gsplat.")
+
+QUIET = typer.Option(False, "--quiet", "-q", help="No progress bars.")
+JSON = typer.Option(False, "--json", help="Print a JSON summary on stdout.")
+DEBUG = typer.Option(False, "--debug", help="Show tracebacks.")
+
+
+def parse_size(value: str | None) -> tuple[int, int] | None:
+    """``"WIDTHxHEIGHT"`` -> (width, height); None stays None."""
+    if value is None:
+        return None
+    try:
+        w, h = (int(x) for x in value.lower().split("x"))
+    except ValueError:
+        raise typer.BadParameter(f"{value!r}: give WIDTHxHEIGHT, e.g. 960x540") from None
+    return w, h
