@@ -12,6 +12,10 @@
 Then it compares the bf16 outputs with the fp32 ones (max/mean |diff| of means, colours, opacities)
 and runs the ``structsplat_small`` golden fixture through the bf16 path against its stored outputs.
 
+Children run under mimalloc, as the CLI's heavy commands do (``structsplat/allocator.py``);
+``--allocator system`` measures the system malloc instead. "first pass" is the first forward of the
+process (it also pays for faulting in the peak memory once); the other rows are the best of ``--repeat``.
+
 Options: ``--views N``, ``--modes fp32,bf16``, ``--repeat R`` (forward passes per subprocess, the
 best is reported), ``--checkpoint`` (also write a random-weights checkpoint to /tmp once and measure
 the RSS of loading it in a fresh process), ``--no-equivalence``, ``--src DIR`` (import structsplat
@@ -41,7 +45,22 @@ LABELS = {"aggregator": "aggregator", "camera_head": "camera head", "sem_encoder
           "gaussian_predictor.gaussian_decoder": "decoder",
           "gaussian_predictor.tex_encoder.img_res_conv_block.1": "texture img",
           "gaussian_predictor.tex_encoder.output_res_conv_block": "texture out",
-          "rest": "rest", "total": "total"}
+          "rest": "rest", "total": "total", "first_total": "first pass"}
+
+
+def child_environment(allocator: str) -> dict[str, str]:
+    """The children's environment: mimalloc preloaded as ``structsplat`` does for its heavy commands."""
+    sys.path.insert(0, str(ROOT))
+    from structsplat.allocator import preload_environment, preload_library
+
+    env = dict(os.environ)
+    if allocator == "system":
+        env["STRUCTSPLAT_ALLOCATOR"] = "system"
+        return env
+    lib, reason = preload_library(env)
+    if lib is None:
+        sys.exit(f"cannot preload mimalloc: {reason}")
+    return preload_environment(lib, env)
 
 
 def rss_mb() -> float:
@@ -85,6 +104,7 @@ def _timed_forward(model, images, repeat: int):
     import torch
 
     best: dict[str, float] = {}
+    first = None
     for _ in range(repeat):
         times: dict[str, float] = {}
         timers = [_ModuleTimer(model.get_submodule(n), n, times) for n in MODULES if _has(model, n)]
@@ -95,6 +115,8 @@ def _timed_forward(model, images, repeat: int):
         for t in timers:
             t.remove()
         times["rest"] = times["total"] - sum(times.get(n, 0.0) for n in MODULES)
+        first = times["total"] if first is None else first
+        times["first_total"] = first
         if not best or times["total"] < best["total"]:
             best = times
     return best, pred
@@ -146,7 +168,7 @@ def run_child(mode: str, args: argparse.Namespace, save: str | None = None, chec
         cmd += ["--save", save]
     if checkpoint:
         cmd += ["--from-checkpoint"]
-    env = dict(os.environ)
+    env = child_environment(args.allocator)
     if args.src:
         env["PYTHONPATH"] = os.pathsep.join([args.src, env.get("PYTHONPATH", "")])
     out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env)
@@ -196,19 +218,21 @@ def main() -> None:
     p.add_argument("--checkpoint", action="store_true")
     p.add_argument("--no-equivalence", action="store_true")
     p.add_argument("--src")
+    p.add_argument("--allocator", default="mimalloc", choices=["mimalloc", "system"],
+                   help="run the children under mimalloc (as the CLI does) or the system malloc")
     args = p.parse_args()
     if args.child:
         child(args.child, args.views, args.repeat, args.save, args.from_checkpoint)
         return
 
     with open("/proc/loadavg") as f:
-        print(f"load average before: {f.read().split()[:3]}; {os.cpu_count()} cores")
+        print(f"load average before: {f.read().split()[:3]}; {os.cpu_count()} cores; allocator {args.allocator}")
     results, saved = {}, {}
     for mode in args.modes.split(","):
         saved[mode] = str(Path(tempfile.gettempdir()) / f"structsplat_bench_{mode}.pt")
         results[mode] = run_child(mode, args, save=saved[mode])
         print(f"{mode}: {json.dumps(results[mode])}", flush=True)
-    names = [*MODULES, "rest", "total"]
+    names = [*MODULES, "rest", "total", "first_total"]
     print(f"\n{args.views} views at 294x518, random weights, seconds (best of {args.repeat})")
     print(f"{'module':<14}" + "".join(f"{m:>10}" for m in results))
     for n in names:

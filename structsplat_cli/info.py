@@ -46,6 +46,14 @@ def collect() -> dict:
             missing = [f"{role}/{f}" for role in preset.official_weights for f, p in cached[role].items() if p is None]
             weights = "present in the cache" if not missing else "missing: " + ", ".join(missing)
         presets[name] = {"description": preset.description, "weights": weights}
+    from structsplat.allocator import preload_environment, status
+
+    alloc = status()
+    allocator = {"this_process": alloc.active, "heavy_commands": str(alloc.preload) if alloc.preload else "system",
+                 "reason": alloc.reason}
+    if alloc.preload:
+        env = preload_environment(alloc.preload, {})
+        allocator["for_scripts"] = " ".join(f"{k}={v}" for k, v in env.items() if k != "STRUCTSPLAT_ALLOCATOR_PRELOADED")
     return {
         "structsplat": structsplat.__version__,
         "presets": presets,
@@ -54,6 +62,7 @@ def collect() -> dict:
         "packages": {name: _version(name) for name in KEY_PACKAGES},
         "devices": devices,
         "cpu_threads": torch.get_num_threads(),
+        "allocator": allocator,
         "render_backends": {b.name: {"usable": b.usable, "detail": b.detail} for b in backend_status()},
     }
 
@@ -79,6 +88,14 @@ def info(json_out: bool = typer.Option(False, "--json", help="Print a JSON objec
         table.add_row(name, p["description"], p["weights"])
     console.print(table)
     console.print("Devices: " + ", ".join(data["devices"]) + f"  (CPU threads: {data['cpu_threads']})")
+    alloc = data["allocator"]
+    heavy = alloc["heavy_commands"] if alloc["heavy_commands"] == "system" else f"mimalloc ({alloc['heavy_commands']})"
+    line = f"Memory allocator: reconstruct/render/batch/train/eval run with {heavy}"
+    if alloc["reason"]:
+        line += f" ({alloc['reason']})"
+    console.print(line, highlight=False, soft_wrap=True)
+    if "for_scripts" in alloc:
+        console.print(f"  for Python scripts: {alloc['for_scripts']}", highlight=False, soft_wrap=True)
     table = Table(title="Render backends (auto prefers top to bottom)")
     table.add_column("backend")
     table.add_column("usable")

@@ -1,0 +1,84 @@
+"""The caching allocator: which library the heavy commands preload, and that the CLI really re-runs under it."""
+
+import json
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from structsplat import allocator
+
+LINUX_WHEEL = sys.platform.startswith("linux") and platform.machine() in ("x86_64", "aarch64")
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_bundled_mimalloc_is_found_where_the_dependency_installs():
+    lib = allocator.bundled_mimalloc()
+    if LINUX_WHEEL:
+        assert lib is not None and lib.is_file() and lib.name.startswith("libmimalloc.so")
+        assert allocator.preload_library({}) == (lib, "")
+    else:
+        assert allocator.preload_library({})[0] is None
+
+
+def test_choice_system_and_bad_path_mean_no_preload(tmp_path):
+    lib, reason = allocator.preload_library({allocator.ENV_CHOICE: "system"})
+    assert lib is None and "system" in reason
+    if sys.platform.startswith("linux"):
+        lib, reason = allocator.preload_library({allocator.ENV_CHOICE: str(tmp_path / "libnope.so")})
+        assert lib is None and "libnope.so" in reason and "no such library" in reason
+        other = tmp_path / "libjemalloc.so.2"
+        other.write_bytes(b"")
+        assert allocator.preload_library({allocator.ENV_CHOICE: str(other)}) == (other, "")
+
+
+def test_preload_environment_prepends_and_keeps_user_settings(tmp_path):
+    lib = tmp_path / "libmimalloc.so.3"
+    env = allocator.preload_environment(lib, {"LD_PRELOAD": "/x/libfoo.so", "MIMALLOC_PURGE_DELAY": "10",
+                                              "PATH": "/bin"})
+    assert env["LD_PRELOAD"] == f"{lib} /x/libfoo.so"
+    assert env["MIMALLOC_PURGE_DELAY"] == "10"  # the user's choice wins
+    assert env["MIMALLOC_ARENA_RESERVE"] == allocator.MIMALLOC_SETTINGS["MIMALLOC_ARENA_RESERVE"]
+    assert env["PATH"] == "/bin" and env[allocator.ENV_MARKER] == "1"
+    again = allocator.preload_environment(lib, env)
+    assert again["LD_PRELOAD"] == env["LD_PRELOAD"]  # not added twice
+    assert "MIMALLOC_ARENA_RESERVE" not in allocator.preload_environment(tmp_path / "libjemalloc.so.2", {})
+
+
+def test_this_test_process_reports_what_it_runs_on():
+    st = allocator.status()
+    assert st.active == "system" or st.active.startswith("mimalloc ")
+
+
+@pytest.mark.skipif(not LINUX_WHEEL, reason="the mimalloc wheel exists for Linux x86_64/aarch64 only")
+def test_torch_runs_under_the_preloaded_allocator():
+    lib = allocator.bundled_mimalloc()
+    code = ("import torch, structsplat.allocator as a; x = torch.randn(64, 1024, 1024); y = (x @ x[0]).sum(); "
+            "del x; z = torch.ones(300, 1024, 1024); print(a.status().active, float(z.sum()))")
+    env = allocator.preload_environment(lib, os.environ)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    name, total = out.stdout.split()[:2], out.stdout.split()[2]
+    assert name[0] == "mimalloc" and name[1].count(".") == 2
+    assert float(total) == 300 * 1024 * 1024
+
+
+@pytest.mark.skipif(not LINUX_WHEEL, reason="the mimalloc wheel exists for Linux x86_64/aarch64 only")
+@pytest.mark.parametrize("choice", ["mimalloc", "system"])
+def test_reconstruct_reruns_under_mimalloc_unless_told_not_to(tmp_path, fox, small_checkpoint, choice):
+    env = {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD", allocator.ENV_MARKER)}
+    env[allocator.ENV_CHOICE] = choice
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "structsplat_cli", "reconstruct", str(fox), "--out", str(out),
+                           "--model", str(small_checkpoint), "--no-flythrough", "--json", "--quiet"],
+                          env=env, capture_output=True, text=True, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout)
+    report = json.loads((out / "report.json").read_text())
+    if choice == "mimalloc":
+        assert summary["allocator"].startswith("mimalloc ")
+    else:
+        assert summary["allocator"] == "system"
+    assert report["settings"]["allocator"] == summary["allocator"]
