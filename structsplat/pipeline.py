@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 import structsplat
+from structsplat.allocator import status as allocator_status
 from structsplat.errors import StructsplatError
 from structsplat.flythrough import FlythroughOptions, write_flythrough
 from structsplat.io.atomic import write_json_atomic
@@ -184,6 +185,7 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
     own_depth = _own_view_depths(pred, s, g_per_pixel, h, w)
     names = [f.name for f in chosen]
     cameras = Cameras(pred.extrinsics[0].float(), pred.intrinsics[0].float(), w, h, names, ["source"] * s)
+    _check_cameras(cameras, loaded.name)
     prune = prune or PruneOptions()
     if not prune.is_noop():
         keep = prune_mask(gaussians.opacities, own_depth, (s, g_per_pixel, h, w), prune)
@@ -196,10 +198,29 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
         views_t = views_t.transpose(2, 3).contiguous()
     settings = {"views": views, "strategy": strategy, "start": start, "end": end, "every": every,
                 "device": str(dev), "dtype": str(dt).removeprefix("torch."), "prune": prune.__dict__,
-                "preprocess": pre.as_dict(), "gaussians_predicted": int(pred.means.shape[1])}
+                "preprocess": pre.as_dict(), "gaussians_predicted": int(pred.means.shape[1]),
+                "allocator": allocator_status().active}
     return Reconstruction(gaussians=gaussians, cameras=cameras, depths=depths, views=views_t, frames=chosen,
                           model=loaded.name, weights=dict(loaded.weights), transposed=pre.transposed,
                           settings=settings, timings=timings)
+
+
+def _check_cameras(cameras: Cameras, model_name: str) -> None:
+    """Refuse predicted cameras that no reader (ours, nerfstudio, COLMAP) would accept.
+
+    A focal length that is not positive and finite means a field of view of 180° or more: weights that
+    do not belong to the model (or were never trained), not a scene.
+    """
+    k = cameras.intrinsics
+    for i in range(len(cameras)):
+        fx, fy = float(k[i, 0, 0]), float(k[i, 1, 1])
+        if not (np.isfinite(fx) and np.isfinite(fy) and fx > 0 and fy > 0):
+            raise StructsplatError(f"model {model_name}: predicted camera {cameras.names[i]!r} has focal lengths "
+                                   f"fx={fx:.4g}, fy={fy:.4g} (a field of view of 180 degrees or more); "
+                                   "are these the model's trained weights?")
+        if not bool(torch.isfinite(cameras.extrinsics[i]).all()):
+            raise StructsplatError(f"model {model_name}: predicted camera {cameras.names[i]!r} has a non-finite "
+                                   "pose; are these the model's trained weights?")
 
 
 def load_views(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "uniform",
@@ -408,7 +429,8 @@ def _log_rerun(rec: Reconstruction, tmp: Path, mode: str, fly_cams: Cameras | No
 def summary(rec: Reconstruction, paths: dict[str, str]) -> dict:
     """The machine-readable summary ``--json`` prints."""
     return {"model": rec.model, "views": [f.name for f in rec.frames], "gaussians": len(rec.gaussians),
-            "transposed": rec.transposed, "outputs": paths, "timings": rec.timings}
+            "transposed": rec.transposed, "outputs": paths, "timings": rec.timings,
+            "allocator": rec.settings.get("allocator", "system")}
 
 
 def dumps(obj: dict) -> str:

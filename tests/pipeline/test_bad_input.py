@@ -129,3 +129,19 @@ def test_offline_default_model_says_what_to_place(fox, out, monkeypatch, tmp_pat
     monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "cache"))
     _expect([fox, "--out", out, "-q"], 2, "facebook/VGGT-1B/model.safetensors", "config.json",
             "DazzlingSun/structsplat/pytorch_model.bin", "structsplat weights download", out=out)
+
+
+def test_cameras_no_reader_accepts_are_refused(fox, small_checkpoint):
+    """Weights that predict a field of view past 180 degrees fail with one line, before anything is written."""
+    import torch
+
+    import structsplat
+    from structsplat.errors import StructsplatError
+
+    model = structsplat.create_model(small_checkpoint)
+    fc2 = model.model.camera_head.pose_branch.fc2
+    with torch.no_grad():
+        fc2.weight.zero_()
+        fc2.bias.copy_(torch.tensor([0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 0.25, 1.0, 1.0]))  # 4 iterations: FoV 4 rad
+    with pytest.raises(StructsplatError, match=r"predicted camera '\w+' has focal lengths fx=-.*180 degrees"):
+        structsplat.reconstruct(fox, views=2, model=model)
