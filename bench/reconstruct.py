@@ -5,7 +5,10 @@ Usage:
                                 [--input examples/fox] [--dtype fp32]
 
 With ``--random-init`` the preset is built with random weights (where the official weights are not on
-this machine): the time and memory of every step are those of the real model. Each run happens in a
+this machine): the time and memory of every step are those of the real model. ``--checkpoint DIR``
+instead saves such a model once as a checkpoint and loads it from disk, as a user with weights does
+(memory-mapped safetensors), so "load_model" is a load rather than a random initialisation. Runs
+under mimalloc as the CLI does (``--allocator system`` for the system malloc). Each run happens in a
 fresh subprocess so the peak RSS is that run's alone. Prints one table row per run.
 """
 
@@ -13,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -23,6 +27,20 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _sane_cameras(model) -> None:
+    """Random weights give degenerate cameras (FoV 0 or past 180°): bias the pose branch to sane ones.
+
+    The camera head adds ``pose_branch``'s output over its 4 refinement iterations, so the bias is a
+    quarter of the wanted encoding: t = (0.02, -0.03, 0.05), identity rotation, FoV 0.9 x 1.2 rad.
+    """
+    import torch
+
+    fc2 = model.camera_head.pose_branch.fc2
+    with torch.no_grad():
+        fc2.weight.mul_(1e-3)
+        fc2.bias.copy_(torch.tensor([0.02, -0.03, 0.05, 0.0, 0.0, 0.0, 1.0, 0.9, 1.2]) / 4)
+
+
 def _child(args: argparse.Namespace) -> None:
     import torch
 
@@ -30,12 +48,17 @@ def _child(args: argparse.Namespace) -> None:
     from structsplat.flythrough import FlythroughOptions
 
     t0 = time.perf_counter()
+    if args.make_checkpoint:
+        from structsplat.models.presets import save_checkpoint
+
+        torch.manual_seed(0)
+        model = structsplat.create_model(args.model, random_init=True)
+        _sane_cameras(model.model)
+        save_checkpoint(model.model, args.make_checkpoint, preset=args.model)
+        return
     model = structsplat.create_model(args.model, random_init=args.random_init)
-    if args.random_init:  # random weights give degenerate cameras (FoV 0): bias the pose branch to sane ones
-        fc2 = model.model.camera_head.pose_branch.fc2
-        with torch.no_grad():
-            fc2.weight.mul_(0.01)
-            fc2.bias.copy_(torch.tensor([0.02, -0.03, 0.05, 0.0, 0.0, 0.0, 1.0, 0.9, 1.2]))
+    if args.random_init:
+        _sane_cameras(model.model)
     load = time.perf_counter() - t0
     rec = structsplat.reconstruct(args.input, views=args.views, model=model, dtype=args.dtype)
     out = Path(tempfile.mkdtemp()) / "out"
@@ -45,7 +68,8 @@ def _child(args: argparse.Namespace) -> None:
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB
     print(json.dumps({"model": args.model, "views": args.views, "dtype": args.dtype, "frames": args.frames,
                       "gaussians": len(rec.gaussians), **rec.timings, "load_model": load, "total": total,
-                      "peak_rss_gib": peak, "threads": torch.get_num_threads()}))
+                      "peak_rss_gib": peak, "threads": torch.get_num_threads(),
+                      "allocator": rec.settings.get("allocator")}))
 
 
 def main() -> None:
@@ -56,6 +80,12 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--input", default=str(ROOT / "examples" / "fox"))
     parser.add_argument("--dtype", default="fp32")
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="load the model from this checkpoint folder (made once from random weights with "
+                             "--model's preset when missing): the load path of real weights, memory-mapped")
+    parser.add_argument("--make-checkpoint", type=Path, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--allocator", default="mimalloc", choices=["mimalloc", "system"],
+                        help="run under mimalloc (as the CLI does) or the system malloc")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
@@ -63,12 +93,30 @@ def main() -> None:
         return
     cmd = [sys.executable, __file__, "--child", "--model", args.model, "--views", str(args.views), "--frames",
            str(args.frames), "--input", args.input, "--dtype", args.dtype] + (["--random-init"] if args.random_init else [])
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    sys.path.insert(0, str(ROOT))
+    from structsplat.allocator import preload_environment, preload_library
+
+    env = dict(os.environ)
+    if args.allocator == "system":
+        env["STRUCTSPLAT_ALLOCATOR"] = "system"
+    else:
+        lib, reason = preload_library(env)
+        if lib is None:
+            sys.exit(f"cannot preload mimalloc: {reason}")
+        env = preload_environment(lib, env)
+    if args.checkpoint is not None:
+        if not (args.checkpoint / "model.safetensors").is_file():
+            subprocess.run([sys.executable, __file__, "--child", "--model", args.model, "--make-checkpoint",
+                            str(args.checkpoint)], check=True, env=env)
+        i = cmd.index("--model")
+        cmd[i + 1] = str(args.checkpoint)
+        cmd = [c for c in cmd if c != "--random-init"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if proc.returncode != 0:
         sys.exit(proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "benchmark failed")
     row = json.loads(proc.stdout.strip().splitlines()[-1])
     keys = ["decode", "load_model", "inference", "write", "flythrough", "total"]
-    print(f"model {row['model']}  views {row['views']}  dtype {row['dtype']}  fly-through frames {row['frames']}  "
+    print(f"allocator {row['allocator']}  model {row['model']}  views {row['views']}  dtype {row['dtype']}  fly-through frames {row['frames']}  "
           f"Gaussians {row['gaussians']:,}  threads {row['threads']}")
     print("  ".join(f"{k} {row[k]:.2f} s" for k in keys if k in row) + f"  peak RSS {row['peak_rss_gib']:.2f} GiB")
 
