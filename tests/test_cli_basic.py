@@ -31,10 +31,17 @@ def test_info_json_reports_versions_devices_backends():
     backends = data["render_backends"]
     assert set(backends) == {"gsplat", "cpu", "torch"}
     assert backends["torch"]["usable"] is True
+    alloc = data["allocator"]
+    assert alloc["this_process"] == "system" or alloc["this_process"].startswith("mimalloc ")
+    if alloc["heavy_commands"] != "system":  # the preload line scripts can copy names that library
+        assert alloc["for_scripts"].startswith(f"LD_PRELOAD={alloc['heavy_commands']}")
+    else:
+        assert alloc["reason"]
 
 
 def test_info_table():
     result = runner.invoke(app, ["info"])
     assert result.exit_code == 0, result.output
     assert "Render backends" in result.stdout
+    assert "Memory allocator:" in result.stdout
     assert "torch" in result.stdout
