@@ -126,6 +126,7 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
                 start: int | float | str | None = None, end: int | float | str | None = None, every: int = 1,
                 model: str | os.PathLike | LoadedModel | None = None, weights=None, device: str = "auto",
                 dtype: str = "auto", prune: PruneOptions | None = None, skip_bad: bool = False,
+                low_memory: bool = False,
                 reporter: Reporter | None = None, prepared: tuple[list[Frame], list[np.ndarray]] | None = None,
                 prepared_seconds: float | None = None) -> Reconstruction:
     """Reconstruct a Gaussian scene from uncalibrated images or a video.
@@ -144,6 +145,8 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
         dtype: "auto", "fp32" or "bf16"
         prune: what to drop from the predicted Gaussians
         skip_bad: skip unreadable images instead of failing
+        low_memory: decode one view at a time in the Gaussian head (about 3 GB less at the official size;
+            outputs within about 1e-6 of the default, not bit-identical)
         reporter: progress reporter
         prepared: frames and decoded images from :func:`load_views` (decoded ahead, e.g. by ``batch``)
         prepared_seconds: how long that decoding took, for the report
@@ -174,7 +177,7 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
 
     t2 = time.perf_counter()
     task = reporter.task(f"inference ({len(chosen)} views, {dev.type}, {str(dt).removeprefix('torch.')})", total=1)
-    pred = run_model(net, pre.images, dev, dt, views)
+    pred = run_model(net, pre.images, dev, dt, views, low_memory=low_memory)
     reporter.done(task)
     timings["inference"] = time.perf_counter() - t2
 
@@ -199,7 +202,7 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
     settings = {"views": views, "strategy": strategy, "start": start, "end": end, "every": every,
                 "device": str(dev), "dtype": str(dt).removeprefix("torch."), "prune": prune.__dict__,
                 "preprocess": pre.as_dict(), "gaussians_predicted": int(pred.means.shape[1]),
-                "allocator": allocator_status().active}
+                "allocator": allocator_status().active, "low_memory": low_memory}
     return Reconstruction(gaussians=gaussians, cameras=cameras, depths=depths, views=views_t, frames=chosen,
                           model=loaded.name, weights=dict(loaded.weights), transposed=pre.transposed,
                           settings=settings, timings=timings)
@@ -244,7 +247,22 @@ def _own_view_depths(pred, s: int, g: int, h: int, w: int) -> torch.Tensor:
     return z.reshape(-1)
 
 
-def run_model(net, images: torch.Tensor, device: torch.device, dtype: torch.dtype, views: int):
+def _out_of_memory(views: int, device: torch.device, dtype: torch.dtype, low_memory: bool) -> OutOfMemory:
+    """The one-line error naming the options that lower the memory, those not in use already."""
+    options = [] if low_memory else ["--low-memory"]
+    if views > 2:
+        options.append(f"--views {max(2, views // 2)}")
+    if dtype != torch.bfloat16:
+        options.append("--dtype bf16")
+    if device.type != "cpu":
+        options.append("--device cpu")
+    hint = ("try " + ", ".join(options[:-1]) + (" or " if len(options) > 1 else "") + options[-1]) if options \
+        else "use a machine with more memory"
+    return OutOfMemory(f"out of memory running {views} views on {device}: {hint}")
+
+
+def run_model(net, images: torch.Tensor, device: torch.device, dtype: torch.dtype, views: int,
+              low_memory: bool = False):
     """One forward pass with the chosen device and precision, turning OOM into a clear error.
 
     Args:
@@ -255,6 +273,7 @@ def run_model(net, images: torch.Tensor, device: torch.device, dtype: torch.dtyp
             encoder and Gaussian head cast to bfloat16 in place, the camera head in float32 as
             officially), elsewhere ``torch.autocast`` as in the official demo
         views: number of views (for the message)
+        low_memory: one view at a time through the Gaussian head
     """
     net.to(device)
     cast = device.type == "cpu"
@@ -265,15 +284,13 @@ def run_model(net, images: torch.Tensor, device: torch.device, dtype: torch.dtyp
     try:
         with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16,
                                                     enabled=not cast and dtype == torch.bfloat16):
-            pred = net(images[None].to(device))
+            pred = net(images[None].to(device), head_views_per_chunk=1 if low_memory else 8)
         return _to_cpu(pred)
     except torch.OutOfMemoryError:
-        raise OutOfMemory(f"out of memory running {views} views on {device}: try --views {max(2, views // 2)}, "
-                          "--dtype bf16, or --device cpu") from None
+        raise _out_of_memory(views, device, dtype, low_memory) from None
     except RuntimeError as exc:
         if "out of memory" in str(exc).lower() or "can't allocate memory" in str(exc).lower():
-            raise OutOfMemory(f"out of memory running {views} views on {device}: try --views "
-                              f"{max(2, views // 2)} or --dtype bf16") from None
+            raise _out_of_memory(views, device, dtype, low_memory) from None
         raise
 
 

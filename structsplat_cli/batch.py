@@ -19,6 +19,7 @@ def batch(
     model: str = opt.MODEL,
     device: str = opt.DEVICE,
     dtype: str = opt.DTYPE,
+    low_memory: bool = opt.LOW_MEMORY,
     workers: int = typer.Option(1, "--workers", help="Background threads decoding the next inputs."),
     no_flythrough: bool = typer.Option(False, "--no-flythrough", help="No fly-through videos."),
     frames: int = opt.FRAMES,
@@ -41,7 +42,7 @@ def batch(
         fly = None if no_flythrough else FlythroughOptions(frames=frames, backend=backend)
         items = run_batch(inputs, out, model=loaded, workers=workers,
                           reconstruct_options={"views": views, "strategy": strategy, "device": device,
-                                               "dtype": dtype},
+                                               "dtype": dtype, "low_memory": low_memory},
                           save_options={"flythrough": fly}, reporter=reporter)
         failed.extend(i for i in items if i.status == "failed")
         if json_out:

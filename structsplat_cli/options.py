@@ -9,6 +9,8 @@ STRATEGY = typer.Option("uniform", "--strategy", help="View sampling: uniform, s
 MODEL = typer.Option("structsplat-dl3dv", "--model", help="Preset name, checkpoint folder or file, or hf://.")
 DEVICE = typer.Option("auto", "--device", help="auto, cpu or cuda.")
 DTYPE = typer.Option("auto", "--dtype", help="auto, fp32 or bf16.")
+LOW_MEMORY = typer.Option(False, "--low-memory", help="Decode one view at a time (about 3 GB less at the "
+                          "official size; outputs within about 1e-6 of the default).")
 
 TRAJECTORY = typer.Option("interpolate", "--trajectory", help="interpolate, orbit, spiral or wander.")
 FRAMES = typer.Option(60, "--frames", help="Fly-through frames.")

@@ -22,6 +22,7 @@ def reconstruct(
     model: str = opt.MODEL,
     device: str = opt.DEVICE,
     dtype: str = opt.DTYPE,
+    low_memory: bool = opt.LOW_MEMORY,
     force: bool = typer.Option(False, "--force", help="Replace an existing output folder."),
     no_flythrough: bool = typer.Option(False, "--no-flythrough", help="Do not render the fly-through video."),
     no_depth: bool = typer.Option(False, "--no-depth", help="Do not write depth maps."),
@@ -55,7 +56,7 @@ def reconstruct(
 
         prepare_output(out, force).rmdir()  # fail early on an existing or unwritable folder
         rec = run(input, views=views, strategy=strategy, start=start, end=end, every=every, model=model,
-                  device=device, dtype=dtype, skip_bad=skip_bad, reporter=reporter,
+                  device=device, dtype=dtype, skip_bad=skip_bad, reporter=reporter, low_memory=low_memory,
                   prune=PruneOptions(min_opacity, border, far_percentile, max_gaussians))
         _print_frames(rec, quiet or json_out)
         fly = None if no_flythrough else FlythroughOptions(trajectory, frames, fps, fly_size, depth_video, backend)

@@ -247,13 +247,17 @@ class StructSplat(nn.Module):
         return tokens, self.camera_head(tokens.last).pose_enc_list
 
     def forward(self, images: torch.Tensor, *, return_maps: bool = False,
-                trace: ForwardTrace | None = None) -> Prediction:
+                trace: ForwardTrace | None = None, head_views_per_chunk: int | None = 8) -> Prediction:
         """One feed-forward pass on source views.
 
         Args:
             images: RGB in [0, 1], H and W multiples of 14 [B, S, 3, H, W]
             return_maps: keep the camera-space Gaussian maps (and raw maps) in the result
             trace: filled with intermediates when given
+            head_views_per_chunk: views the Gaussian head decodes at once (8, as the official code). 1
+                lowers the peak memory (fp32, 2 views at 294x518: 12.6 -> 9.8 GB) but changes oneDNN's
+                rounding: outputs then differ from the official ones by about 1e-6, inside the fixture
+                tolerance, no longer bit for bit
 
         Returns:
             World-space Gaussians and the per-view cameras.
@@ -266,7 +270,8 @@ class StructSplat(nn.Module):
         extrinsics, intrinsics = pose_encoding_to_cameras(pose_enc, h, w)
         sem = self.sem_encoder(images)
         maps = self.gaussian_predictor(tokens.tokens, images, tokens.patch_start_idx, sem, return_raw=return_maps,
-                                       trace=None if trace is None else trace.decoder)
+                                       trace=None if trace is None else trace.decoder,
+                                       frames_chunk_size=head_views_per_chunk)
         if trace is not None:
             trace.tokens, trace.sem_features = tokens, tuple(sem)
             trace.sem_input = self.sem_encoder.preprocess(images)

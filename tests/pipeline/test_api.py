@@ -44,3 +44,33 @@ def test_batch_example_script_runs(tmp_path, fox, small_checkpoint):
     assert (tmp_path / "outs" / "fox" / "flythrough.mp4").is_file()
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert "done already, skipped" in again.stdout
+
+
+def test_low_memory_decodes_view_by_view_within_fixture_tolerance(tmp_path, fox, small_checkpoint, monkeypatch):
+    from structsplat.models.gaussian_head import GaussianHead
+
+    model = structsplat.create_model(small_checkpoint)
+    chunks = []
+    original = GaussianHead._raw_chunk
+
+    def spy(self, tokens, images, *args, **kwargs):
+        chunks.append(images.shape[1])
+        return original(self, tokens, images, *args, **kwargs)
+
+    monkeypatch.setattr(GaussianHead, "_raw_chunk", spy)
+    full = structsplat.reconstruct(fox, views=3, model=model, dtype="fp32")
+    assert chunks == [3]
+    chunks.clear()
+    low = structsplat.reconstruct(fox, views=3, model=model, dtype="fp32", low_memory=True)
+    assert chunks == [1, 1, 1]
+    assert low.settings["low_memory"] is True and full.settings["low_memory"] is False
+    for name in ("means", "colors", "opacities", "scales", "quats"):
+        a, b = getattr(full.gaussians, name), getattr(low.gaussians, name)
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-4 + 1e-4 * float(a.abs().max())), name
+    assert torch.allclose(full.cameras.intrinsics, low.cameras.intrinsics)
+    result = CliRunner().invoke(app, ["reconstruct", str(fox), "--out", str(tmp_path / "cli"), "--model",
+                                      str(small_checkpoint), "--no-flythrough", "--quiet", "--low-memory",
+                                      "--views", "3", "--dtype", "fp32"])
+    assert result.exit_code == 0, result.output
+    report = json.loads((tmp_path / "cli" / "report.json").read_text())
+    assert report["settings"]["low_memory"] is True

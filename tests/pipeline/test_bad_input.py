@@ -111,7 +111,9 @@ def test_out_of_memory_names_the_option_that_fits(fox, out, small_checkpoint, mo
 
     monkeypatch.setattr(StructSplat, "forward", boom)
     _expect([fox, "--out", out, "--model", small_checkpoint, "--views", 4, "-q"], 1, "out of memory",
-            "--views 2", out=out)
+            "try --low-memory, --views 2 or --dtype bf16", out=out)
+    _expect([fox, "--out", out, "--model", small_checkpoint, "--views", 4, "-q", "--low-memory", "--dtype", "bf16"],
+            1, "running 4 views on cpu: try --views 2", out=out)
 
 
 def test_failure_while_writing_leaves_nothing(fox, out, small_checkpoint, monkeypatch):
