@@ -60,7 +60,8 @@ def _child(args: argparse.Namespace) -> None:
     if args.random_init:
         _sane_cameras(model.model)
     load = time.perf_counter() - t0
-    rec = structsplat.reconstruct(args.input, views=args.views, model=model, dtype=args.dtype)
+    rec = structsplat.reconstruct(args.input, views=args.views, model=model, dtype=args.dtype,
+                                  low_memory=args.low_memory)
     out = Path(tempfile.mkdtemp()) / "out"
     fly = FlythroughOptions(frames=args.frames) if args.frames > 0 else None
     rec.save(out, flythrough=fly)
@@ -80,6 +81,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--input", default=str(ROOT / "examples" / "fox"))
     parser.add_argument("--dtype", default="fp32")
+    parser.add_argument("--low-memory", action="store_true", help="one view at a time through the head")
     parser.add_argument("--checkpoint", type=Path, default=None,
                         help="load the model from this checkpoint folder (made once from random weights with "
                              "--model's preset when missing): the load path of real weights, memory-mapped")
@@ -92,7 +94,8 @@ def main() -> None:
         _child(args)
         return
     cmd = [sys.executable, __file__, "--child", "--model", args.model, "--views", str(args.views), "--frames",
-           str(args.frames), "--input", args.input, "--dtype", args.dtype] + (["--random-init"] if args.random_init else [])
+           str(args.frames), "--input", args.input, "--dtype", args.dtype] + (["--random-init"] if args.random_init else []) \
+        + (["--low-memory"] if args.low_memory else [])
     sys.path.insert(0, str(ROOT))
     from structsplat.allocator import preload_environment, preload_library
 
@@ -116,7 +119,7 @@ def main() -> None:
         sys.exit(proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "benchmark failed")
     row = json.loads(proc.stdout.strip().splitlines()[-1])
     keys = ["decode", "load_model", "inference", "write", "flythrough", "total"]
-    print(f"allocator {row['allocator']}  model {row['model']}  views {row['views']}  dtype {row['dtype']}  fly-through frames {row['frames']}  "
+    print(f"allocator {row['allocator']}  low memory {args.low_memory}  model {row['model']}  views {row['views']}  dtype {row['dtype']}  fly-through frames {row['frames']}  "
           f"Gaussians {row['gaussians']:,}  threads {row['threads']}")
     print("  ".join(f"{k} {row[k]:.2f} s" for k in keys if k in row) + f"  peak RSS {row['peak_rss_gib']:.2f} GiB")
 
