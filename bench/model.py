@@ -51,16 +51,12 @@ LABELS = {"aggregator": "aggregator", "camera_head": "camera head", "sem_encoder
 def child_environment(allocator: str) -> dict[str, str]:
     """The children's environment: mimalloc preloaded as ``structsplat`` does for its heavy commands."""
     sys.path.insert(0, str(ROOT))
-    from structsplat.allocator import preload_environment, preload_library
+    from structsplat.allocator import child_environment as environment
 
-    env = dict(os.environ)
-    if allocator == "system":
-        env["STRUCTSPLAT_ALLOCATOR"] = "system"
-        return env
-    lib, reason = preload_library(env)
-    if lib is None:
-        sys.exit(f"cannot preload mimalloc: {reason}")
-    return preload_environment(lib, env)
+    try:
+        return environment(allocator)
+    except RuntimeError as exc:
+        sys.exit(str(exc))
 
 
 def rss_mb() -> float:

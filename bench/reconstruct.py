@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import resource
 import subprocess
 import sys
@@ -97,16 +96,12 @@ def main() -> None:
            str(args.frames), "--input", args.input, "--dtype", args.dtype] + (["--random-init"] if args.random_init else []) \
         + (["--low-memory"] if args.low_memory else [])
     sys.path.insert(0, str(ROOT))
-    from structsplat.allocator import preload_environment, preload_library
+    from structsplat.allocator import child_environment
 
-    env = dict(os.environ)
-    if args.allocator == "system":
-        env["STRUCTSPLAT_ALLOCATOR"] = "system"
-    else:
-        lib, reason = preload_library(env)
-        if lib is None:
-            sys.exit(f"cannot preload mimalloc: {reason}")
-        env = preload_environment(lib, env)
+    try:
+        env = child_environment(args.allocator)
+    except RuntimeError as exc:
+        sys.exit(str(exc))
     if args.checkpoint is not None:
         if not (args.checkpoint / "model.safetensors").is_file():
             subprocess.run([sys.executable, __file__, "--child", "--model", args.model, "--make-checkpoint",

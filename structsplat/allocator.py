@@ -29,6 +29,8 @@ from pathlib import Path
 
 #: Environment variable choosing the allocator: "mimalloc" (default), "system", or a library path.
 ENV_CHOICE = "STRUCTSPLAT_ALLOCATOR"
+#: The ``structsplat`` commands that allocate large tensors and so re-run under the preloaded allocator.
+HEAVY_COMMANDS: tuple[str, ...] = ("reconstruct", "render", "batch", "train", "eval")
 #: Set in the re-run process, so that a failed preload is not retried in a loop.
 ENV_MARKER = "STRUCTSPLAT_ALLOCATOR_PRELOADED"
 #: mimalloc settings: arenas that hold a 1.56 GB map (the default reserve is 1 GiB, and larger blocks
@@ -129,11 +131,47 @@ def preload_environment(library: Path, env: Mapping[str, str] | None = None) -> 
     return out
 
 
+def active() -> str:
+    """The allocator serving this process: "mimalloc <version>" or "system" (cheap: one symbol lookup)."""
+    version = _mimalloc_version()
+    return f"mimalloc {version}" if version else "system"
+
+
 def status() -> AllocatorStatus:
     """What this process uses and what the heavy commands would preload (for ``structsplat info``)."""
-    version = _mimalloc_version()
     lib, reason = preload_library()
-    return AllocatorStatus(active=f"mimalloc {version}" if version else "system", preload=lib, reason=reason)
+    return AllocatorStatus(active=active(), preload=lib, reason=reason)
+
+
+def child_environment(choice: str, env: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The environment of a child process that should run with ``choice`` ("mimalloc" or "system").
+
+    Used by the benchmarks so that their children measure what the CLI's heavy commands run with.
+
+    Args:
+        choice: "mimalloc" (preload it) or "system" (no preload, and none for the child's own re-runs)
+        env: the base environment (default: ``os.environ``)
+
+    Returns:
+        The new environment.
+
+    Raises:
+        RuntimeError: mimalloc was asked for and cannot be preloaded here (the reason is in the message).
+    """
+    out = dict(os.environ if env is None else env)
+    if choice == "system":
+        out[ENV_CHOICE] = "system"
+        return out
+    lib, reason = preload_library(out)
+    if lib is None:
+        raise RuntimeError(f"cannot preload {choice}: {reason}")
+    return preload_environment(lib, out)
+
+
+def script_preload_line(library: Path) -> str:
+    """The ``VAR=value ...`` prefix that runs a Python script with ``library`` preloaded and set up."""
+    env = preload_environment(library, {})
+    return " ".join(f"{k}={v}" for k, v in env.items() if k != ENV_MARKER)
 
 
 def rerun_under_preload(argv: Sequence[str]) -> None:

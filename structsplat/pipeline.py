@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 import structsplat
-from structsplat.allocator import status as allocator_status
+from structsplat.allocator import active as active_allocator
 from structsplat.errors import StructsplatError
 from structsplat.flythrough import FlythroughOptions, write_flythrough
 from structsplat.io.atomic import write_json_atomic
@@ -202,7 +202,7 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
     settings = {"views": views, "strategy": strategy, "start": start, "end": end, "every": every,
                 "device": str(dev), "dtype": str(dt).removeprefix("torch."), "prune": prune.__dict__,
                 "preprocess": pre.as_dict(), "gaussians_predicted": int(pred.means.shape[1]),
-                "allocator": allocator_status().active, "low_memory": low_memory}
+                "allocator": active_allocator(), "low_memory": low_memory}
     return Reconstruction(gaussians=gaussians, cameras=cameras, depths=depths, views=views_t, frames=chosen,
                           model=loaded.name, weights=dict(loaded.weights), transposed=pre.transposed,
                           settings=settings, timings=timings)

@@ -46,14 +46,13 @@ def collect() -> dict:
             missing = [f"{role}/{f}" for role in preset.official_weights for f, p in cached[role].items() if p is None]
             weights = "present in the cache" if not missing else "missing: " + ", ".join(missing)
         presets[name] = {"description": preset.description, "weights": weights}
-    from structsplat.allocator import preload_environment, status
+    from structsplat.allocator import HEAVY_COMMANDS, script_preload_line, status
 
     alloc = status()
     allocator = {"this_process": alloc.active, "heavy_commands": str(alloc.preload) if alloc.preload else "system",
-                 "reason": alloc.reason}
+                 "reason": alloc.reason, "commands": list(HEAVY_COMMANDS)}
     if alloc.preload:
-        env = preload_environment(alloc.preload, {})
-        allocator["for_scripts"] = " ".join(f"{k}={v}" for k, v in env.items() if k != "STRUCTSPLAT_ALLOCATOR_PRELOADED")
+        allocator["for_scripts"] = script_preload_line(alloc.preload)
     return {
         "structsplat": structsplat.__version__,
         "presets": presets,
@@ -89,8 +88,8 @@ def info(json_out: bool = typer.Option(False, "--json", help="Print a JSON objec
     console.print(table)
     console.print("Devices: " + ", ".join(data["devices"]) + f"  (CPU threads: {data['cpu_threads']})")
     alloc = data["allocator"]
-    heavy = alloc["heavy_commands"] if alloc["heavy_commands"] == "system" else f"mimalloc ({alloc['heavy_commands']})"
-    line = f"Memory allocator: reconstruct/render/batch/train/eval run with {heavy}"
+    heavy = "the system malloc" if alloc["heavy_commands"] == "system" else f"{alloc['heavy_commands']} preloaded"
+    line = f"Memory allocator: {'/'.join(alloc['commands'])} run with {heavy}"
     if alloc["reason"]:
         line += f" ({alloc['reason']})"
     console.print(line, highlight=False, soft_wrap=True)

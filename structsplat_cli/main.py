@@ -45,14 +45,10 @@ app.command("eval")(eval_command)
 app.add_typer(weights_app, name="weights")
 
 
-#: Commands that allocate large tensors and so run under the caching allocator (``structsplat.allocator``).
-HEAVY_COMMANDS = frozenset({"reconstruct", "render", "batch", "train", "eval"})
-
-
 def main() -> None:
     import sys
 
-    from structsplat.allocator import rerun_under_preload
+    from structsplat.allocator import HEAVY_COMMANDS, rerun_under_preload
 
     args = sys.argv[1:]
     if args and args[0] in HEAVY_COMMANDS:

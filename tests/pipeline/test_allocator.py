@@ -82,3 +82,16 @@ def test_reconstruct_reruns_under_mimalloc_unless_told_not_to(tmp_path, fox, sma
     else:
         assert summary["allocator"] == "system"
     assert report["settings"]["allocator"] == summary["allocator"]
+
+
+def test_child_environment_for_the_benchmarks(tmp_path):
+    env = allocator.child_environment("system", {"PATH": "/bin"})
+    assert env == {"PATH": "/bin", allocator.ENV_CHOICE: "system"}
+    if LINUX_WHEEL:
+        env = allocator.child_environment("mimalloc", {"PATH": "/bin"})
+        assert env["LD_PRELOAD"] == str(allocator.bundled_mimalloc()) and env[allocator.ENV_MARKER] == "1"
+        line = allocator.script_preload_line(allocator.bundled_mimalloc())
+        assert line.startswith(f"LD_PRELOAD={allocator.bundled_mimalloc()} ") and allocator.ENV_MARKER not in line
+    else:
+        with pytest.raises(RuntimeError, match="cannot preload mimalloc"):
+            allocator.child_environment("mimalloc", {})
