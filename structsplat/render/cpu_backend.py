@@ -109,7 +109,6 @@ def _forward_arrays(means, quats, scales, opac, colors, viewmats, Ks, width, hei
         tile_offsets,
         width,
         height,
-        TILE_SIZE,
         tw,
         th,
         out_feat,

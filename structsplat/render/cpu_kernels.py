@@ -8,21 +8,23 @@ with no extension build to ship per platform. A C++ extension would need a compi
 wheels for every platform and torch ABI) for a speed-up we do not need: the kernels are scalar loops that
 numba compiles to the same machine code. ``fastmath`` stays off so that the skip/stop decisions are IEEE.
 
-Scalar arithmetic is float64; arrays are float32 for float32 inputs and float64 for float64 inputs (each is
-its own compiled specialisation). The thresholds are gsplat's float32 constants. Conventions and the math
-follow README sections 1-8 of ``tests/fixtures/raster``:
+Projection and gradient arithmetic is float64; compositing (σ, alpha, transmittance, the accumulated
+channels) is in the working dtype, as gsplat's kernel: float32 for float32 inputs, float64 for float64
+inputs (each is its own compiled specialisation). The thresholds are gsplat's float32 constants.
+Conventions and the math follow README sections 1-8 of ``tests/fixtures/raster``:
 
 - projection: one Gaussian per iteration (blocks of 256 for per-thread scratch), every camera;
 - binning: per-Gaussian tile boxes; one sort of the visible rows by (float32 depth, flatten id), then a
   counting sort of the pairs by global tile id (camera-major) that visits rows in that order, so every
   tile's run comes out depth-sorted and equal depths keep flatten-id order, as gsplat's stable CUB radix
   sort of (camera | tile | depth) keys does;
-- compositing: one tile per parallel iteration; Gaussians are walked in depth order and each one visits only
-  the pixels of its tile where alpha ≥ 1/255 is possible (per row, the chord of the ellipse σ ≤ ln(o·255),
-  slightly widened; the usual alpha test still decides each pixel). That is equivalent to gsplat's per-pixel
-  walk, because every pixel still sees the same Gaussians in the same order; a tile ends when all its
-  pixels stopped;
-- backward: the same walk back to front, per pixel from its last composited Gaussian, recovering the
+- compositing: one tile per parallel iteration; Gaussians are walked in depth order and each one visits the
+  rows of its box that still have live pixels, each row as 16 masked lanes that LLVM vectorises (the float32
+  exponential of ``cpu_math`` keeps the loop free of calls). That is equivalent to gsplat's per-pixel walk,
+  because every pixel still sees the same Gaussians in the same order with the same tests; a tile ends when
+  all its pixels stopped;
+- backward: the same walk back to front (per row, only the chord of the ellipse σ ≤ ln(o·255), slightly
+  widened, where alpha ≥ 1/255 is possible), per pixel from its last composited Gaussian, recovering the
   transmittance from the final one (T ← T / (1 − α)); gradients are written per (Gaussian, tile) pair, so
   threads never write the same slot, and then summed per Gaussian, deterministically.
 """
@@ -34,8 +36,9 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from structsplat.render.cpu_math import exp_neg
 from structsplat.render.cpu_projection import project_backward, project_forward
-from structsplat.render.meta import ALPHA_CAP, ALPHA_THRESHOLD, T_STOP
+from structsplat.render.meta import ALPHA_CAP, ALPHA_THRESHOLD, T_STOP, TILE_SIZE
 
 _BLOCK = 256
 __all__ = [
@@ -240,6 +243,70 @@ def _row_span(mx, dy, cA, cB, cC, tau, lo, hi):
     return j0, max(j0, j1)
 
 
+# Per-tile compositing state of the forward, one block of _NQ·16 working-dtype values per tile row (the
+# 16 lanes of each quantity contiguous, so LLVM vectorises the lane loop with constant offsets) and one
+# block of 2·16 int32 per row. Offsets are uint64 so numba emits no negative-index wraparound, which
+# would make the accesses non-affine and stop the vectoriser.
+_LANES = TILE_SIZE  # one lane per pixel of a tile row
+# T, Σw, live flag, this Gaussian's w, accumulated channels 0-3
+_Q_T, _Q_ASUM, _Q_LIVE, _Q_W, _Q_ACC = 0, _LANES, 2 * _LANES, 3 * _LANES, 4 * _LANES
+_NQ = 8 * _LANES
+_QI_LAST, _QI_CNT = 0, _LANES
+_NQI = 2 * _LANES
+_RECOUNT = 32  # pairs between recounts of the live pixels of a tile (stops are rare: at most 256 a tile)
+
+
+@njit(cache=True, fastmath=False, error_model="numpy", inline="always")
+def _composite_row(st, si, b, bi, xl, mx, dy, cdy, cA, cB, o, f0, f1, f2, f3, kk, cst):
+    """Composite one Gaussian into the 16 pixels of one tile row, branch-free (masks), in lane order.
+
+    Per pixel this is gsplat's rule: σ = ½(A·dx² + C·dy²) + B·dx·dy in the working dtype, alpha =
+    min(0.999, o·exp(−σ)); skipped when σ < 0, alpha < 1/255 or the pixel already stopped; the pixel stops
+    (and this Gaussian is not composited) when T·(1 − alpha) ≤ 1e-4.
+
+    Args:
+        st: working-dtype tile state, this row's block at offset b (uint64) [16 · _NQ]
+        si: int32 tile state (last, count), this row's block at offset bi (uint64) [16 · _NQI]
+        xl: x of the centre of the tile's first column, working dtype
+        mx: mean x, working dtype
+        dy: my − row centre y, working dtype
+        cdy: C·dy², working dtype
+        cA: conic A
+        cB: conic B
+        o: opacity
+        f0: feature channel 0 (f1, f2, f3: channels 1-3; 0 where the features have fewer)
+        kk: exclusive end slot to record for composited pixels, int32
+        cst: working-dtype constants (½, alpha cap, alpha threshold, 0, 1, T stop) [6]
+    """
+    half = cst[0]
+    cap = cst[1]
+    thr = cst[2]
+    zero = cst[3]
+    one = cst[4]
+    tstop = cst[5]
+    for lane in range(np.uint64(_LANES)):
+        dx = mx - (np.float32(lane) + xl)
+        sigma = half * (cA * dx * dx + cdy) + cB * dx * dy
+        alpha = min(cap, o * exp_neg(max(sigma, zero)))
+        live = st[b + np.uint64(_Q_LIVE) + lane]
+        ok = (sigma >= zero) & (alpha >= thr) & (live != zero)
+        t_cur = st[b + np.uint64(_Q_T) + lane]
+        t_next = t_cur * (one - alpha)
+        stop = ok & (t_next <= tstop)
+        comp = ok & (t_next > tstop)
+        w = alpha * t_cur if comp else zero
+        st[b + np.uint64(_Q_T) + lane] = t_next if comp else t_cur
+        st[b + np.uint64(_Q_ASUM) + lane] += w
+        st[b + np.uint64(_Q_LIVE) + lane] = zero if stop else live
+        st[b + np.uint64(_Q_W) + lane] = w
+        st[b + np.uint64(_Q_ACC) + lane] += w * f0
+        st[b + np.uint64(_Q_ACC + _LANES) + lane] += w * f1
+        st[b + np.uint64(_Q_ACC + 2 * _LANES) + lane] += w * f2
+        st[b + np.uint64(_Q_ACC + 3 * _LANES) + lane] += w * f3
+        si[bi + np.uint64(_QI_LAST) + lane] = kk if comp else si[bi + np.uint64(_QI_LAST) + lane]
+        si[bi + np.uint64(_QI_CNT) + lane] += np.int32(1) if comp else np.int32(0)
+
+
 @njit(parallel=True, cache=True, fastmath=False, error_model="numpy")
 def composite_forward(
     pack,
@@ -250,7 +317,6 @@ def composite_forward(
     tile_offsets,
     width,
     height,
-    tile_size,
     tile_w,
     tile_h,
     out_feat,
@@ -259,7 +325,12 @@ def composite_forward(
     out_last,
     out_count,
 ):
-    """Front-to-back compositing of every tile (gsplat's alpha cap, skip and stop rules).
+    """Front-to-back compositing of every tile (gsplat's alpha cap, skip and stop rules), 16-pixel tiles.
+
+    One tile per parallel iteration; its Gaussians in depth order, each over the rows of its box that still
+    have live pixels, each row as 16 masked lanes (``_composite_row``). Arithmetic is in the working dtype
+    (float32 for float32 inputs, as gsplat's kernel; float64 for float64 inputs); a tile ends once all its
+    pixels stopped (checked every ``_RECOUNT`` pairs; later pairs cannot change a stopped pixel).
 
     Args:
         pack: (mx, my, A, B, C, opacity, rx, ry) from ``project_forward`` [C*N, 8]
@@ -270,7 +341,6 @@ def composite_forward(
         tile_offsets: first sorted slot of each tile [C*th*tw + 1]
         width: image width
         height: image height
-        tile_size: tile edge
         tile_w: tiles per row
         tile_h: tiles per column
         out_feat: output Σwᵢfᵢ [C, H, W, D + use_depth]
@@ -283,74 +353,96 @@ def composite_forward(
     N = colors.shape[0]
     D = colors.shape[1]
     DO = D + use_depth
+    NX = max(DO - 4, 0)  # channels past the four of the lane loop
     per_cam = tile_w * tile_h
+    cst = np.empty(6, dtype=pack.dtype)
+    cst[0] = 0.5
+    cst[1] = ALPHA_CAP
+    cst[2] = ALPHA_THRESHOLD
+    cst[3] = 0.0
+    cst[4] = 1.0
+    cst[5] = T_STOP
     for t in prange(n_tiles):
+        half = cst[0]
+        thr = cst[2]
         c = t // per_cam
         ty = (t - c * per_cam) // tile_w
         tx = t - c * per_cam - ty * tile_w
-        x_lo = tx * tile_size
-        y_lo = ty * tile_size
-        x_hi = min(x_lo + tile_size, width)
-        y_hi = min(y_lo + tile_size, height)
-        pw = x_hi - x_lo
-        npix = pw * (y_hi - y_lo)
+        x_lo = tx * _LANES
+        y_lo = ty * _LANES
+        pw = min(x_lo + _LANES, width) - x_lo
+        ph = min(y_lo + _LANES, height) - y_lo
         s, e = tile_offsets[t], tile_offsets[t + 1]
-        T = np.ones(npix)
-        acc = np.zeros((npix, DO))
-        asum = np.zeros(npix)
-        last = np.full(npix, s, dtype=np.int32)
-        cnt = np.zeros(npix, dtype=np.int32)
-        done = np.zeros(npix, dtype=np.bool_)
-        remaining = npix
+        st = np.zeros(_LANES * _NQ, dtype=pack.dtype)
+        si = np.zeros(_LANES * _NQI, dtype=np.int32)
+        accx = np.zeros(_LANES * max(NX, 1) * _LANES, dtype=pack.dtype)
+        alive = np.zeros(_LANES, dtype=np.int64)
+        for r in range(ph):
+            for lane in range(_LANES):
+                st[r * _NQ + _Q_T + lane] = 1.0
+                st[r * _NQ + _Q_LIVE + lane] = 1.0 if lane < pw else 0.0
+                si[r * _NQI + _QI_LAST + lane] = s
+            alive[r] = pw
+        feat = np.zeros(max(DO, 4), dtype=pack.dtype)
+        xl = half + np.float32(x_lo)
+        r_lo = 0
+        r_hi = ph
         for k in range(s, e):
-            if remaining == 0:
-                break
+            if (k - s) % _RECOUNT == _RECOUNT - 1:
+                for r in range(r_lo, r_hi):
+                    n_live = 0
+                    for lane in range(pw):
+                        n_live += st[r * _NQ + _Q_LIVE + lane] != 0.0
+                    alive[r] = n_live
+                while r_lo < r_hi and alive[r_lo] == 0:
+                    r_lo += 1
+                while r_hi > r_lo and alive[r_hi - 1] == 0:
+                    r_hi -= 1
+                if r_lo >= r_hi:
+                    break
             f = sorted_fid[k]
-            g = f % N
-            mx, my = pack[f, 0], pack[f, 1]
-            cA, cB, cC = pack[f, 2], pack[f, 3], pack[f, 4]
             o = pack[f, 5]
-            if o < ALPHA_THRESHOLD:
+            if o < thr:
                 continue
-            tau = _log_reach(o)
-            i0, i1 = _pixel_span(my, pack[f, 7], y_lo, y_hi)
-            for i in range(i0, i1):
-                dy = my - (i + 0.5)
-                j0, j1 = _row_span(mx, dy, cA, cB, cC, tau, x_lo, x_hi)
-                for j in range(j0, j1):
-                    p = (i - y_lo) * pw + (j - x_lo)
-                    if done[p]:
-                        continue
-                    dx = mx - (j + 0.5)
-                    sigma = 0.5 * (cA * dx * dx + cC * dy * dy) + cB * dx * dy
-                    if sigma < 0.0:
-                        continue
-                    alpha = min(ALPHA_CAP, o * math.exp(-sigma))
-                    if alpha < ALPHA_THRESHOLD:
-                        continue
-                    t_next = T[p] * (1.0 - alpha)
-                    if t_next <= T_STOP:
-                        done[p] = True
-                        remaining -= 1
-                        continue
-                    wgt = alpha * T[p]
-                    for ch in range(D):
-                        acc[p, ch] += wgt * colors[g, ch]
-                    if use_depth:
-                        acc[p, D] += wgt * depths[f]
-                    asum[p] += wgt
-                    T[p] = t_next
-                    last[p] = k + 1
-                    cnt[p] += 1
-        for i in range(y_lo, y_hi):
-            for j in range(x_lo, x_hi):
-                p = (i - y_lo) * pw + (j - x_lo)
-                for ch in range(DO):
-                    out_feat[c, i, j, ch] = acc[p, ch]
-                out_alpha[c, i, j] = asum[p]
-                out_t[c, i, j] = T[p]
-                out_last[c, i, j] = last[p]
-                out_count[c, i, j] = cnt[p]
+            my = pack[f, 1]
+            ry = pack[f, 7]
+            i0 = max(r_lo, math.ceil(my - ry - 0.5) - y_lo)
+            i1 = min(r_hi, math.floor(my + ry - 0.5) + 1 - y_lo)
+            if i0 >= i1:
+                continue
+            mx = pack[f, 0]
+            cA, cB, cC = pack[f, 2], pack[f, 3], pack[f, 4]
+            g = f % N
+            for ch in range(D):
+                feat[ch] = colors[g, ch]
+            if use_depth:
+                feat[D] = depths[f]
+            kk = np.int32(k + 1)
+            for r in range(i0, i1):
+                if alive[r] == 0:
+                    continue
+                dy = my - (half + np.float32(y_lo + r))
+                b = np.uint64(r * _NQ)
+                _composite_row(st, si, b, np.uint64(r * _NQI), xl, mx, dy, cC * dy * dy, cA, cB, o,
+                               feat[0], feat[1], feat[2], feat[3], kk, cst)
+                for x in range(NX):
+                    fx = feat[4 + x]
+                    bx = (r * NX + x) * _LANES
+                    for lane in range(_LANES):
+                        accx[bx + lane] += st[r * _NQ + _Q_W + lane] * fx
+        for r in range(ph):
+            b = r * _NQ
+            for lane in range(pw):
+                i = y_lo + r
+                j = x_lo + lane
+                for ch in range(min(DO, 4)):
+                    out_feat[c, i, j, ch] = st[b + _Q_ACC + ch * _LANES + lane]
+                for x in range(NX):
+                    out_feat[c, i, j, 4 + x] = accx[(r * NX + x) * _LANES + lane]
+                out_alpha[c, i, j] = st[b + _Q_ASUM + lane]
+                out_t[c, i, j] = st[b + _Q_T + lane]
+                out_last[c, i, j] = si[r * _NQI + _QI_LAST + lane]
+                out_count[c, i, j] = si[r * _NQI + _QI_CNT + lane]
 
 
 @njit(parallel=True, cache=True, fastmath=False, error_model="numpy")
@@ -399,7 +491,16 @@ def composite_backward(
     D = colors.shape[1]
     DO = D + use_depth
     per_cam = tile_w * tile_h
+    cst = np.empty(4, dtype=pack.dtype)
+    cst[0] = 0.5
+    cst[1] = ALPHA_CAP
+    cst[2] = ALPHA_THRESHOLD
+    cst[3] = 0.0
     for t in prange(n_tiles):
+        half = cst[0]
+        cap = cst[1]
+        thr = cst[2]
+        zero = cst[3]
         s, e = tile_offsets[t], tile_offsets[t + 1]
         if e == s:
             continue
@@ -453,20 +554,21 @@ def composite_backward(
             go = 0.0
             gf[:] = 0.0
             for i in range(i0, i1):
-                dy = my - (i + 0.5)
-                j0, j1 = _row_span(mx, dy, cA, cB, cC, tau, x_lo, x_hi)
+                dy = my - (half + np.float32(i))
+                cdy = cC * dy * dy
+                j0, j1 = _row_span(mx, my - (i + 0.5), cA, cB, cC, tau, x_lo, x_hi)  # float64 chord
                 for j in range(j0, j1):
                     p = (i - y_lo) * pw + (j - x_lo)
                     if k >= last[p]:
                         continue
-                    dx = mx - (j + 0.5)
-                    sigma = 0.5 * (cA * dx * dx + cC * dy * dy) + cB * dx * dy
-                    if sigma < 0.0:
+                    dx = mx - (half + np.float32(j))
+                    sigma = half * (cA * dx * dx + cdy) + cB * dx * dy  # as the forward computes it
+                    if sigma < zero:
                         continue
-                    ex = math.exp(-sigma)
+                    ex = exp_neg(sigma)
                     vis = o * ex
-                    alpha = min(ALPHA_CAP, vis)
-                    if alpha < ALPHA_THRESHOLD:
+                    alpha = min(cap, vis)
+                    if alpha < thr:
                         continue
                     ra = 1.0 / (1.0 - alpha)
                     T[p] *= ra
@@ -476,7 +578,7 @@ def composite_backward(
                         gf[ch] += fac * vf[p, ch]
                         v_a += (feat[ch] * T[p] - buf[p, ch] * ra) * vf[p, ch]
                         buf[p, ch] += feat[ch] * fac
-                    if vis <= ALPHA_CAP:
+                    if vis <= cap:
                         go += ex * v_a
                         v_sig = -vis * v_a
                         gmx += v_sig * (cA * dx + cB * dy)

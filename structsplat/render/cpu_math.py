@@ -1,0 +1,79 @@
+"""Scalar math of the ``cpu`` compositing kernels that LLVM can vectorise: exp(−σ) in the working dtype.
+
+Why not ``math.exp``: numba lowers it to a libm call, which stops LLVM's loop vectoriser, and numba
+ships no vector math library (SVML is an optional Intel runtime). The compositing lanes of a tile row
+need one exponential per pixel, so the float32 specialisation here is a branch-free polynomial that
+vectorises with the rest of the row (8 lanes in AVX2 registers), and the float64 specialisation stays
+the libm ``exp`` (the float64 path is for gradient checks, where speed does not matter).
+
+float32 accuracy: at most 1.21 ulp over σ ∈ [0, 80] (CUDA's ``__expf``, which gsplat uses, allows
+2 + ⌊1.16·|x|⌋ ulp); σ is clamped at 80 (exp(−80) ≈ 1.8e-35, alpha far below 1/255 for any opacity ≤ 1),
+so the result is always a normal float. Tested against float64 ``exp`` in
+``tests/render/test_cpu_math.py``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.extending import intrinsic, overload
+
+_F = np.float32
+_LOG2E = _F(1.4426950408889634)
+# Cody-Waite split of ln 2: the high part has 9 significant bits, so n·_LN2_HI is exact for n ≤ 2^15.
+_LN2_HI = _F(0.693359375)
+_LN2_LO = _F(-2.12194440e-4)
+_C2 = _F(1 / 2)
+_C3 = _F(1 / 6)
+_C4 = _F(1 / 24)
+_C5 = _F(1 / 120)
+_C6 = _F(1 / 720)
+_C7 = _F(1 / 5040)
+_ONE = _F(1.0)
+_HALF = _F(0.5)
+_SMAX = _F(80.0)
+
+
+@intrinsic
+def _f32_from_bits(typingctx, bits):
+    """The float32 whose IEEE bits are the low 32 bits of an integer (a bit cast, no conversion)."""
+    if not isinstance(bits, types.Integer):
+        return None
+
+    def codegen(context, builder, sig, args):
+        v = args[0]
+        if bits.bitwidth > 32:
+            v = builder.trunc(v, ir.IntType(32))
+        elif bits.bitwidth < 32:
+            v = builder.zext(v, ir.IntType(32))
+        return builder.bitcast(v, ir.FloatType())
+
+    return types.float32(bits), codegen
+
+
+def exp_neg(s):
+    """exp(−s) for s ≥ 0, in the dtype of s (float32: polynomial, vectorisable; float64: libm)."""
+    return math.exp(-s)
+
+
+@overload(exp_neg, inline="always")
+def _exp_neg_jit(s):
+    if s == types.float32:
+
+        def impl32(s):
+            s = min(s, _SMAX)
+            ni = np.int32(s * _LOG2E + _HALF)  # s ≥ 0, so truncation rounds to nearest: n = round(s / ln 2)
+            n = np.float32(ni)
+            r = (n * _LN2_HI - s) + n * _LN2_LO  # −(s − n·ln 2), in [−ln2/2, ln2/2]
+            p = _ONE + r * (_ONE + r * (_C2 + r * (_C3 + r * (_C4 + r * (_C5 + r * (_C6 + r * _C7))))))
+            return p * _f32_from_bits((127 - ni) << 23)  # · 2^−n, n ≤ 116: a normal float
+
+        return impl32
+
+    def impl64(s):
+        return math.exp(-s)
+
+    return impl64
