@@ -80,20 +80,21 @@ def _forward_arrays(means, quats, scales, opac, colors, viewmats, Ks, width, hei
     tw = (width + TILE_SIZE - 1) // TILE_SIZE
     th = (height + TILE_SIZE - 1) // TILE_SIZE
     n_tiles = C * tw * th
+    if max(tw, th) >= 1 << ck._BOX_BITS:
+        raise ValueError(f"the cpu backend renders at most {TILE_SIZE * ((1 << ck._BOX_BITS) - 1)} pixels a side")
     goff = np.empty(C * N + 1, dtype=np.int64)
-    ck.tile_counts(packf, TILE_SIZE, tw, th, goff)
-    M = int(goff[-1])
-    pair_tile = _WS.get("pair_tile", (M,), np.int32)
-    ck.fill_pairs(packf, goff, N, TILE_SIZE, tw, th, pair_tile)
+    row_info = _WS.get("row_info", (C * N, 2), np.int64)
     row_keys = _WS.get("row_keys", (C * N,), np.int64)
-    ck.depth_keys(depths.reshape(-1), goff, row_keys)
+    ck.tile_counts(packf, depths.reshape(-1), TILE_SIZE, tw, th, goff, row_info, row_keys)
+    M = int(goff[-1])
     row_keys.sort()
+    n_rows = int(np.searchsorted(row_keys, ck._NO_KEY))
     tile_offsets = np.empty(n_tiles + 1, dtype=np.int64)
     perm = np.empty(M, dtype=np.int32)
     sorted_fid = np.empty(M, dtype=np.int32)
-    ck.bucket_by_tile(row_keys, goff, pair_tile, n_tiles, tile_offsets, perm, sorted_fid)
     sorted_keys = np.empty(M, dtype=np.int64)
-    ck.isect_keys(tile_offsets, sorted_fid, depths.reshape(-1), tw * th, (tw * th).bit_length(), sorted_keys)
+    ck.bin_pairs(row_keys, n_rows, row_info, N, tw, th, (tw * th).bit_length(), numba.get_num_threads(),
+                 tile_offsets, perm, sorted_fid, sorted_keys)
     DO = colors.shape[1] + int(use_depth)
     out_feat = np.empty((C, height, width, DO), dtype=wd)
     out_alpha = np.empty((C, height, width, 1), dtype=wd)

@@ -14,10 +14,10 @@ inputs (each is its own compiled specialisation). The thresholds are gsplat's fl
 Conventions and the math follow README sections 1-8 of ``tests/fixtures/raster``:
 
 - projection: one Gaussian per iteration (blocks of 256 for per-thread scratch), every camera;
-- binning: per-Gaussian tile boxes; one sort of the visible rows by (float32 depth, flatten id), then a
-  counting sort of the pairs by global tile id (camera-major) that visits rows in that order, so every
-  tile's run comes out depth-sorted and equal depths keep flatten-id order, as gsplat's stable CUB radix
-  sort of (camera | tile | depth) keys does;
+- binning: per-Gaussian tile boxes and the depth keys of the rows with pairs in one pass; one sort of those
+  keys (float32 depth, flatten id); then a stable parallel counting sort of the pairs by global tile id
+  (camera-major) that takes the rows in that order, so every tile's run comes out depth-sorted and equal
+  depths keep flatten-id order, as gsplat's stable CUB radix sort of (camera | tile | depth) keys does;
 - compositing: one tile per parallel iteration; Gaussians are walked in depth order and each one visits the
   rows of its box that still have live pixels, each row as 16 masked lanes that LLVM vectorises (the float32
   exponential of ``cpu_math`` keeps the loop free of calls). That is equivalent to gsplat's per-pixel walk,
@@ -42,12 +42,9 @@ from structsplat.render.meta import ALPHA_CAP, ALPHA_THRESHOLD, T_STOP, TILE_SIZ
 
 _BLOCK = 256
 __all__ = [
-    "bucket_by_tile",
+    "bin_pairs",
     "composite_backward",
     "composite_forward",
-    "depth_keys",
-    "fill_pairs",
-    "isect_keys",
     "project_backward",
     "project_forward",
     "reduce_pairs",
@@ -78,132 +75,118 @@ def _tile_range(pack, f, tile_size, tile_w, tile_h):
     return x0, max(x0, x1), y0, max(y0, y1)
 
 
+_NO_KEY = np.iinfo(np.int64).max
+_BOX_BITS = 16  # a row's tile box packed as x0 | x1 << 16 | y0 << 32 | y1 << 48 (tile counts < 2^16 a side)
+_BOX_MASK = (1 << _BOX_BITS) - 1
+
+
 @njit(parallel=True, cache=True, fastmath=False, error_model="numpy")
-def tile_counts(pack, tile_size, tile_w, tile_h, gauss_offsets):
-    """Tiles touched by every (camera, Gaussian), as an inclusive prefix sum: the pair offsets.
+def tile_counts(pack, depths_flat, tile_size, tile_w, tile_h, gauss_offsets, row_info, row_keys):
+    """Tile box of every (camera, Gaussian), the pair offsets, and the depth sort keys of the rows with pairs.
 
     Args:
         pack: per-row (mx, my, A, B, C, o, rx, ry) [C*N, 8]
+        depths_flat: camera z of each flatten id [C*N]
         tile_size: tile edge in pixels
         tile_w: tiles per row
         tile_h: tiles per column
         gauss_offsets: output first pair of each row; entry 0 is 0, entry f+1 ends row f [C*N + 1] int64
+        row_info: output (packed tile box, first pair) of each row, read in depth order by ``bin_pairs``
+            [C*N, 2] int64
+        row_keys: output sort keys, float32 depth bits << 32 | flatten id for rows with pairs and _NO_KEY
+            for the others: sorted, they order the rows by float32 depth, equal depths by flatten id, which is
+            gsplat's order [C*N] int64
     """
     CN = pack.shape[0]
     gauss_offsets[0] = 0
-    for f in prange(CN):
-        x0, x1, y0, y1 = _tile_range(pack, f, tile_size, tile_w, tile_h)
-        gauss_offsets[f + 1] = (x1 - x0) * (y1 - y0)
-    for f in range(CN):
-        gauss_offsets[f + 1] += gauss_offsets[f]
-
-
-@njit(parallel=True, cache=True, fastmath=False, error_model="numpy")
-def fill_pairs(pack, gauss_offsets, N, tile_size, tile_w, tile_h, pair_tile):
-    """Write every (Gaussian, tile) pair, grouped by flatten id (the "unsorted" order).
-
-    Args:
-        pack: per-row (mx, my, A, B, C, o, rx, ry) [C*N, 8]
-        gauss_offsets: first pair of each flatten id [C*N + 1]
-        N: Gaussians per camera
-        tile_size: tile edge in pixels
-        tile_w: tiles per row
-        tile_h: tiles per column
-        pair_tile: output global tile id (camera-major) of each pair [M] int32
-    """
-    CN = pack.shape[0]
-    for f in prange(CN):
-        k = gauss_offsets[f]
-        if gauss_offsets[f + 1] == k:
-            continue
-        x0, x1, y0, y1 = _tile_range(pack, f, tile_size, tile_w, tile_h)
-        base = (f // N) * tile_w * tile_h
-        for ty in range(y0, y1):
-            for tx in range(x0, x1):
-                pair_tile[k] = base + ty * tile_w + tx
-                k += 1
-
-
-_NO_KEY = np.iinfo(np.int64).max
-
-
-@njit(parallel=True, cache=True, fastmath=False, error_model="numpy")
-def depth_keys(depths_flat, gauss_offsets, keys):
-    """Sort keys (float32 depth bits << 32 | flatten id) of the rows that touch tiles; others get _NO_KEY.
-
-    Sorting them orders the visible rows by float32 depth, equal depths by flatten id: gsplat's order.
-
-    Args:
-        depths_flat: camera z of each flatten id [C*N]
-        gauss_offsets: pair offsets, row f has pairs when entry f+1 > entry f [C*N + 1]
-        keys: output [C*N] int64
-    """
-    CN = depths_flat.shape[0]
     nblk = (CN + _BLOCK * 16 - 1) // (_BLOCK * 16)
     for blk in prange(nblk):
         one = np.empty(1, dtype=np.float32)
         bits = one.view(np.uint32)
         for f in range(blk * _BLOCK * 16, min(CN, (blk + 1) * _BLOCK * 16)):
-            if gauss_offsets[f + 1] > gauss_offsets[f]:
+            x0, x1, y0, y1 = _tile_range(pack, f, tile_size, tile_w, tile_h)
+            n = (x1 - x0) * (y1 - y0)
+            gauss_offsets[f + 1] = n
+            row_info[f, 0] = x0 | (x1 << _BOX_BITS) | (y0 << 2 * _BOX_BITS) | (y1 << 3 * _BOX_BITS)
+            if n > 0:
                 one[0] = np.float32(depths_flat[f])
-                keys[f] = (np.int64(bits[0]) << 32) | f
+                row_keys[f] = (np.int64(bits[0]) << 32) | f
             else:
-                keys[f] = _NO_KEY
-
-
-@njit(cache=True, fastmath=False, error_model="numpy")
-def bucket_by_tile(sorted_keys_rows, gauss_offsets, pair_tile, n_tiles, tile_offsets, perm, sorted_fid):
-    """Scatter the pairs into per-tile runs, visiting rows in depth order: every run comes out depth-sorted.
-
-    Args:
-        sorted_keys_rows: ``depth_keys`` output, sorted ascending [C*N]
-        gauss_offsets: first unsorted pair of each flatten id [C*N + 1]
-        pair_tile: global tile id of each unsorted pair [M]
-        n_tiles: C·th·tw
-        tile_offsets: output first sorted slot of each tile [n_tiles + 1] int64
-        perm: output unsorted index of each sorted slot [M] int32
-        sorted_fid: output flatten id of each sorted slot [M] int32
-    """
-    tile_offsets[:] = 0
-    for k in range(pair_tile.shape[0]):
-        tile_offsets[pair_tile[k] + 1] += 1
-    for t in range(n_tiles):
-        tile_offsets[t + 1] += tile_offsets[t]
-    cursor = tile_offsets[:-1].copy()
-    for r in range(sorted_keys_rows.shape[0]):
-        key = sorted_keys_rows[r]
-        if key == _NO_KEY:
-            break
-        f = key & 0xFFFFFFFF
-        for k in range(gauss_offsets[f], gauss_offsets[f + 1]):
-            t = pair_tile[k]
-            slot = cursor[t]
-            cursor[t] = slot + 1
-            perm[slot] = k
-            sorted_fid[slot] = f
+                row_keys[f] = _NO_KEY
+    for f in range(CN):
+        row_info[f, 1] = gauss_offsets[f]
+        gauss_offsets[f + 1] += gauss_offsets[f]
 
 
 @njit(parallel=True, cache=True, fastmath=False, error_model="numpy")
-def isect_keys(tile_offsets, sorted_fid, depths_flat, tiles_per_cam, key_bits, sorted_keys):
-    """gsplat's 64-bit keys of the sorted pairs: camera·2^(32+b) + tile·2^32 + bits32(depth).
+def bin_pairs(sorted_keys_rows, n_rows, row_info, N, tile_w, tile_h, key_bits, n_chunks, tile_offsets, perm,
+              sorted_fid, sorted_keys):
+    """Every (Gaussian, tile) pair in gsplat's sorted order: by camera, tile, float32 depth, flatten id.
+
+    A stable parallel counting sort by global tile id (camera-major) of the pairs of the rows taken in depth
+    order: the rows' records are gathered once in that order (the only random reads), each of ``n_chunks``
+    consecutive runs of rows counts its pairs per tile, and then writes them from its own cursor per tile,
+    so every tile's run comes out depth-sorted and equal depths keep flatten-id order, as gsplat's stable
+    CUB radix sort of (camera | tile | depth) keys does. The result does not depend on ``n_chunks``.
 
     Args:
-        tile_offsets: first sorted slot of each tile [n_tiles + 1]
-        sorted_fid: flatten id of each sorted slot [M]
-        depths_flat: camera z of each flatten id [C*N]
-        tiles_per_cam: th·tw
-        key_bits: b = bit_length(th·tw)
-        sorted_keys: output [M] int64
+        sorted_keys_rows: ``tile_counts`` row keys, sorted ascending [C*N]
+        n_rows: number of rows with pairs (the keys before the first _NO_KEY)
+        row_info: (packed tile box, first unsorted pair) of each flatten id, from ``tile_counts`` [C*N, 2]
+        N: Gaussians per camera
+        tile_w: tiles per row
+        tile_h: tiles per column
+        key_bits: b = bit_length(th·tw); keys are camera·2^(32+b) + tile·2^32 + bits32(depth)
+        n_chunks: runs of rows sorted in parallel (≥ 1)
+        tile_offsets: output first sorted slot of each tile [C*th*tw + 1] int64
+        perm: output unsorted pair index (flatten-id order, ``gauss_offsets``) of each sorted slot [M] int32
+        sorted_fid: output flatten id of each sorted slot [M] int32
+        sorted_keys: output gsplat's 64-bit key of each sorted slot [M] int64
     """
     n_tiles = tile_offsets.shape[0] - 1
-    for t in prange(n_tiles):
-        one = np.empty(1, dtype=np.float32)
-        bits = one.view(np.uint32)
-        cam = t // tiles_per_cam
-        head = (np.int64(cam) << (32 + key_bits)) | (np.int64(t - cam * tiles_per_cam) << 32)
-        for i in range(tile_offsets[t], tile_offsets[t + 1]):
-            one[0] = np.float32(depths_flat[sorted_fid[i]])
-            sorted_keys[i] = head | np.int64(bits[0])
+    per_cam = tile_w * tile_h
+    rec = np.empty((n_rows, 2), dtype=np.int64)
+    nblk = (n_rows + _BLOCK * 16 - 1) // (_BLOCK * 16)
+    for blk in prange(nblk):
+        for r in range(blk * _BLOCK * 16, min(n_rows, (blk + 1) * _BLOCK * 16)):
+            f = sorted_keys_rows[r] & 0xFFFFFFFF
+            rec[r, 0] = row_info[f, 0]
+            rec[r, 1] = row_info[f, 1]
+    cursor = np.zeros((n_chunks, n_tiles), dtype=np.int64)
+    step = (n_rows + n_chunks - 1) // n_chunks
+    for q in prange(n_chunks):
+        for r in range(q * step, min(n_rows, (q + 1) * step)):
+            box = rec[r, 0]
+            base = ((sorted_keys_rows[r] & 0xFFFFFFFF) // N) * per_cam
+            for ty in range((box >> 2 * _BOX_BITS) & _BOX_MASK, (box >> 3 * _BOX_BITS) & _BOX_MASK):
+                for tx in range(box & _BOX_MASK, (box >> _BOX_BITS) & _BOX_MASK):
+                    cursor[q, base + ty * tile_w + tx] += 1
+    run = 0
+    tile_offsets[0] = 0
+    for t in range(n_tiles):
+        for q in range(n_chunks):
+            n = cursor[q, t]
+            cursor[q, t] = run
+            run += n
+        tile_offsets[t + 1] = run
+    for q in prange(n_chunks):
+        for r in range(q * step, min(n_rows, (q + 1) * step)):
+            key = sorted_keys_rows[r]
+            f = key & 0xFFFFFFFF
+            box = rec[r, 0]
+            u = rec[r, 1]
+            cam = f // N
+            base = cam * per_cam
+            head = (np.int64(cam) << (32 + key_bits)) | (key >> 32)
+            for ty in range((box >> 2 * _BOX_BITS) & _BOX_MASK, (box >> 3 * _BOX_BITS) & _BOX_MASK):
+                for tx in range(box & _BOX_MASK, (box >> _BOX_BITS) & _BOX_MASK):
+                    tl = ty * tile_w + tx
+                    slot = cursor[q, base + tl]
+                    cursor[q, base + tl] = slot + 1
+                    perm[slot] = u
+                    sorted_fid[slot] = f
+                    sorted_keys[slot] = head | (np.int64(tl) << 32)
+                    u += 1
 
 
 # ----------------------------------------------------------------------------------------------------
