@@ -133,6 +133,77 @@ def _clamp_limits(K, c, width, height):
     )
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _world_covar_sym(quats, scales, n):
+    """The six distinct entries (00, 01, 02, 11, 12, 22) of S = M·Mᵀ, M = R·diag(s), in scalar registers.
+
+    The same products and sums in the same order as ``_world_covar`` (S is exactly symmetric there too),
+    so the values are bit-identical; scalars let LLVM keep them in registers.
+    """
+    qw, qx, qy, qz = quats[n, 0], quats[n, 1], quats[n, 2], quats[n, 3]
+    qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    w, x, y, z = qw / qn, qx / qn, qy / qn, qz / qn
+    sx, sy, sz = scales[n, 0], scales[n, 1], scales[n, 2]
+    m00 = (1.0 - 2.0 * (y * y + z * z)) * sx
+    m01 = (2.0 * (x * y - w * z)) * sy
+    m02 = (2.0 * (x * z + w * y)) * sz
+    m10 = (2.0 * (x * y + w * z)) * sx
+    m11 = (1.0 - 2.0 * (x * x + z * z)) * sy
+    m12 = (2.0 * (y * z - w * x)) * sz
+    m20 = (2.0 * (x * z - w * y)) * sx
+    m21 = (2.0 * (y * z + w * x)) * sy
+    m22 = (1.0 - 2.0 * (x * x + y * y)) * sz
+    s00 = 0.0 + m00 * m00 + m01 * m01 + m02 * m02
+    s01 = 0.0 + m00 * m10 + m01 * m11 + m02 * m12
+    s02 = 0.0 + m00 * m20 + m01 * m21 + m02 * m22
+    s11 = 0.0 + m10 * m10 + m11 * m11 + m12 * m12
+    s12 = 0.0 + m10 * m20 + m11 * m21 + m12 * m22
+    s22 = 0.0 + m20 * m20 + m21 * m21 + m22 * m22
+    return s00, s01, s02, s11, s12, s22
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _cov2d(viewmats, c, s00, s01, s02, s11, s12, s22, j00, j02, j11, j12):
+    """J·(Rv·S·Rvᵀ)·Jᵀ with J = [[j00, 0, j02], [0, j11, j12]], as (c00, c01, c10, c11), in scalar registers.
+
+    The same products and sums in the same order as ``_sandwich`` then ``_mm``/``_mm_nt`` (zero entries
+    of J included), so the values are bit-identical to the matrix-helper path.
+    """
+    v00, v01, v02 = viewmats[c, 0, 0], viewmats[c, 0, 1], viewmats[c, 0, 2]
+    v10, v11, v12 = viewmats[c, 1, 0], viewmats[c, 1, 1], viewmats[c, 1, 2]
+    v20, v21, v22 = viewmats[c, 2, 0], viewmats[c, 2, 1], viewmats[c, 2, 2]
+    t00 = v00 * s00 + v01 * s01 + v02 * s02
+    t01 = v00 * s01 + v01 * s11 + v02 * s12
+    t02 = v00 * s02 + v01 * s12 + v02 * s22
+    t10 = v10 * s00 + v11 * s01 + v12 * s02
+    t11 = v10 * s01 + v11 * s11 + v12 * s12
+    t12 = v10 * s02 + v11 * s12 + v12 * s22
+    t20 = v20 * s00 + v21 * s01 + v22 * s02
+    t21 = v20 * s01 + v21 * s11 + v22 * s12
+    t22 = v20 * s02 + v21 * s12 + v22 * s22
+    c00 = t00 * v00 + t01 * v01 + t02 * v02
+    c01 = t00 * v10 + t01 * v11 + t02 * v12
+    c02 = t00 * v20 + t01 * v21 + t02 * v22
+    c10 = t10 * v00 + t11 * v01 + t12 * v02
+    c11 = t10 * v10 + t11 * v11 + t12 * v12
+    c12 = t10 * v20 + t11 * v21 + t12 * v22
+    c20 = t20 * v00 + t21 * v01 + t22 * v02
+    c21 = t20 * v10 + t21 * v11 + t22 * v12
+    c22 = t20 * v20 + t21 * v21 + t22 * v22
+    js00 = 0.0 + j00 * c00 + 0.0 * c10 + j02 * c20
+    js01 = 0.0 + j00 * c01 + 0.0 * c11 + j02 * c21
+    js02 = 0.0 + j00 * c02 + 0.0 * c12 + j02 * c22
+    js10 = 0.0 + 0.0 * c00 + j11 * c10 + j12 * c20
+    js11 = 0.0 + 0.0 * c01 + j11 * c11 + j12 * c21
+    js12 = 0.0 + 0.0 * c02 + j11 * c12 + j12 * c22
+    return (
+        0.0 + js00 * j00 + js01 * 0.0 + js02 * j02,
+        0.0 + js00 * 0.0 + js01 * j11 + js02 * j12,
+        0.0 + js10 * j00 + js11 * 0.0 + js12 * j02,
+        0.0 + js10 * 0.0 + js11 * j11 + js12 * j12,
+    )
+
+
 # ----------------------------------------------------------------------------------------------------
 # projection
 
@@ -161,19 +232,15 @@ def project_forward(
     """
     N = means.shape[0]
     C = viewmats.shape[0]
+    lims = np.empty((C, 4))
+    for c in range(C):
+        lims[c, 0], lims[c, 1], lims[c, 2], lims[c, 3] = _clamp_limits(Ks, c, width, height)
     nblk = (N + _BLOCK - 1) // _BLOCK
     for blk in prange(nblk):
-        R = np.empty((3, 3))
-        M = np.empty((3, 3))
-        S = np.empty((3, 3))
-        T1 = np.empty((3, 3))
-        Sc = np.empty((3, 3))
-        J = np.zeros((2, 3))
-        JS = np.empty((2, 3))
-        cov = np.empty((2, 2))
         for n in range(blk * _BLOCK, min(N, (blk + 1) * _BLOCK)):
-            _world_covar(quats, scales, n, R, M, S)
+            s00, s01, s02, s11, s12, s22 = _world_covar_sym(quats, scales, n)
             o = opacities[n]
+            reach = math.log(o / ALPHA_THRESHOLD) if o >= ALPHA_THRESHOLD else 0.0
             for c in range(C):
                 px, py, pz = _to_camera(viewmats, c, means, n)
                 depths[c, n] = pz
@@ -187,20 +254,13 @@ def project_forward(
                 my = fy * py / pz + cy
                 pack[c, n, 0] = mx
                 pack[c, n, 1] = my
-                _sandwich(viewmats, c, S, T1, Sc)
-                lxn, lxp, lyn, lyp = _clamp_limits(Ks, c, width, height)
-                tx = pz * min(lxp, max(-lxn, px / pz))
-                ty = pz * min(lyp, max(-lyn, py / pz))
-                J[0, 0] = fx / pz
-                J[0, 2] = -fx * tx / (pz * pz)
-                J[1, 1] = fy / pz
-                J[1, 2] = -fy * ty / (pz * pz)
-                _mm(J, Sc, JS)
-                _mm_nt(JS, J, cov)
-                a = cov[0, 0] + eps2d
-                b = cov[0, 1]
-                d = cov[1, 1] + eps2d
-                det = a * d - b * cov[1, 0]
+                tx = pz * min(lims[c, 1], max(-lims[c, 0], px / pz))
+                ty = pz * min(lims[c, 3], max(-lims[c, 2], py / pz))
+                a, b, b2, d = _cov2d(viewmats, c, s00, s01, s02, s11, s12, s22, fx / pz, -fx * tx / (pz * pz),
+                                     fy / pz, -fy * ty / (pz * pz))
+                a = a + eps2d
+                d = d + eps2d
+                det = a * d - b * b2
                 if det <= 0.0:
                     continue
                 pack[c, n, 2] = d / det
@@ -208,7 +268,7 @@ def project_forward(
                 pack[c, n, 4] = a / det
                 if o < ALPHA_THRESHOLD:
                     continue
-                k = min(RADIUS_K_MAX, math.sqrt(2.0 * math.log(o / ALPHA_THRESHOLD)))
+                k = min(RADIUS_K_MAX, math.sqrt(2.0 * reach))
                 rx = math.ceil(k * math.sqrt(a))
                 ry = math.ceil(k * math.sqrt(d))
                 if rx <= 0.0 and ry <= 0.0:
