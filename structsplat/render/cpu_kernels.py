@@ -19,10 +19,11 @@ Conventions and the math follow README sections 1-8 of ``tests/fixtures/raster``
   (camera-major) that takes the rows in that order, so every tile's run comes out depth-sorted and equal
   depths keep flatten-id order, as gsplat's stable CUB radix sort of (camera | tile | depth) keys does;
 - compositing: one tile per parallel iteration; Gaussians are walked in depth order and each one visits the
-  rows of its box that still have live pixels, each row as 16 masked lanes that LLVM vectorises (the float32
-  exponential of ``cpu_math`` keeps the loop free of calls). That is equivalent to gsplat's per-pixel walk,
-  because every pixel still sees the same Gaussians in the same order with the same tests; a tile ends when
-  all its pixels stopped;
+  rows of its box that still have live pixels, in each row the half tile rows its box reaches, as 8 masked
+  lanes that LLVM vectorises (the float32 exponential of ``cpu_math`` keeps the loop free of calls). That is
+  equivalent to gsplat's per-pixel walk, because the box holds every pixel where alpha ≥ 1/255 is possible
+  and every pixel still sees the same Gaussians in the same order with the same tests; a tile ends when all
+  its pixels stopped;
 - backward: the same walk back to front (per row, only the chord of the ellipse σ ≤ ln(o·255), slightly
   widened, where alpha ≥ 1/255 is possible), per pixel from its last composited Gaussian, recovering the
   transmittance from the final one (T ← T / (1 − α)); gradients are written per (Gaussian, tile) pair, so
@@ -36,7 +37,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from structsplat.render.cpu_math import exp_neg
+from structsplat.render.cpu_math import exp_neg, int_to_slot, slot_to_int
 from structsplat.render.cpu_projection import project_backward, project_forward
 from structsplat.render.meta import ALPHA_CAP, ALPHA_THRESHOLD, T_STOP, TILE_SIZE
 
@@ -226,31 +227,30 @@ def _row_span(mx, dy, cA, cB, cC, tau, lo, hi):
     return j0, max(j0, j1)
 
 
-# Per-tile compositing state of the forward, one block of _NQ·16 working-dtype values per tile row (the
-# 16 lanes of each quantity contiguous, so LLVM vectorises the lane loop with constant offsets) and one
-# block of 2·16 int32 per row. Offsets are uint64 so numba emits no negative-index wraparound, which
-# would make the accesses non-affine and stop the vectoriser.
+# Per-tile compositing state of the forward: one block of _NQ working-dtype values per tile row, the 16
+# lanes of each quantity contiguous, so that the lane loop reads and writes constant offsets from one base
+# (LLVM vectorises it without run-time alias checks). The last composited slot and the count are integers
+# kept in float slots (``cpu_math.int_to_slot``). Offsets are uint64 so numba emits no negative-index
+# wraparound, which would make the accesses non-affine and stop the vectoriser.
 _LANES = TILE_SIZE  # one lane per pixel of a tile row
-# T, Σw, live flag, this Gaussian's w, accumulated channels 0-3
-_Q_T, _Q_ASUM, _Q_LIVE, _Q_W, _Q_ACC = 0, _LANES, 2 * _LANES, 3 * _LANES, 4 * _LANES
-_NQ = 8 * _LANES
-_QI_LAST, _QI_CNT = 0, _LANES
-_NQI = 2 * _LANES
+# T, Σw, live flag, this Gaussian's w, last composited slot + 1, count, accumulated channels 0-3
+_Q_T, _Q_ASUM, _Q_LIVE, _Q_W, _Q_LAST, _Q_CNT, _Q_ACC = (q * _LANES for q in range(7))
+_NQ = 10 * _LANES
+_HALF = _LANES // 2  # lanes of one call of the lane loop: 8 float32 lanes fill a 256-bit register
 _RECOUNT = 32  # pairs between recounts of the live pixels of a tile (stops are rare: at most 256 a tile)
 
 
 @njit(cache=True, fastmath=False, error_model="numpy", inline="always")
-def _composite_row(st, si, b, bi, xl, mx, dy, cdy, cA, cB, o, f0, f1, f2, f3, kk, cst):
-    """Composite one Gaussian into the 16 pixels of one tile row, branch-free (masks), in lane order.
+def _composite_row(st, b, xl, mx, dy, cdy, cA, cB, o, f0, f1, f2, f3, kk, cst):
+    """Composite one Gaussian into 8 pixels of one tile row (half a tile row), branch-free (masks).
 
     Per pixel this is gsplat's rule: σ = ½(A·dx² + C·dy²) + B·dx·dy in the working dtype, alpha =
     min(0.999, o·exp(−σ)); skipped when σ < 0, alpha < 1/255 or the pixel already stopped; the pixel stops
     (and this Gaussian is not composited) when T·(1 − alpha) ≤ 1e-4.
 
     Args:
-        st: working-dtype tile state, this row's block at offset b (uint64) [16 · _NQ]
-        si: int32 tile state (last, count), this row's block at offset bi (uint64) [16 · _NQI]
-        xl: x of the centre of the tile's first column, working dtype
+        st: working-dtype tile state; this half row's first lane at offset b (uint64) [16 · _NQ]
+        xl: x of the centre of the half row's first column, working dtype
         mx: mean x, working dtype
         dy: my − row centre y, working dtype
         cdy: C·dy², working dtype
@@ -267,7 +267,8 @@ def _composite_row(st, si, b, bi, xl, mx, dy, cdy, cA, cB, o, f0, f1, f2, f3, kk
     zero = cst[3]
     one = cst[4]
     tstop = cst[5]
-    for lane in range(np.uint64(_LANES)):
+    k_slot = int_to_slot(kk, zero)
+    for lane in range(np.uint64(_HALF)):
         dx = mx - (np.float32(lane) + xl)
         sigma = half * (cA * dx * dx + cdy) + cB * dx * dy
         alpha = min(cap, o * exp_neg(max(sigma, zero)))
@@ -286,8 +287,9 @@ def _composite_row(st, si, b, bi, xl, mx, dy, cdy, cA, cB, o, f0, f1, f2, f3, kk
         st[b + np.uint64(_Q_ACC + _LANES) + lane] += w * f1
         st[b + np.uint64(_Q_ACC + 2 * _LANES) + lane] += w * f2
         st[b + np.uint64(_Q_ACC + 3 * _LANES) + lane] += w * f3
-        si[bi + np.uint64(_QI_LAST) + lane] = kk if comp else si[bi + np.uint64(_QI_LAST) + lane]
-        si[bi + np.uint64(_QI_CNT) + lane] += np.int32(1) if comp else np.int32(0)
+        st[b + np.uint64(_Q_LAST) + lane] = k_slot if comp else st[b + np.uint64(_Q_LAST) + lane]
+        n = slot_to_int(st[b + np.uint64(_Q_CNT) + lane])
+        st[b + np.uint64(_Q_CNT) + lane] = int_to_slot(n + 1 if comp else n, zero)
 
 
 @njit(parallel=True, cache=True, fastmath=False, error_model="numpy")
@@ -311,9 +313,10 @@ def composite_forward(
     """Front-to-back compositing of every tile (gsplat's alpha cap, skip and stop rules), 16-pixel tiles.
 
     One tile per parallel iteration; its Gaussians in depth order, each over the rows of its box that still
-    have live pixels, each row as 16 masked lanes (``_composite_row``). Arithmetic is in the working dtype
-    (float32 for float32 inputs, as gsplat's kernel; float64 for float64 inputs); a tile ends once all its
-    pixels stopped (checked every ``_RECOUNT`` pairs; later pairs cannot change a stopped pixel).
+    have live pixels and, in each, the half tile rows its box reaches, 8 masked lanes each
+    (``_composite_row``). Arithmetic is in the working dtype (float32 for float32 inputs, as gsplat's
+    kernel; float64 for float64 inputs); a tile ends once all its pixels stopped (checked every
+    ``_RECOUNT`` pairs; later pairs cannot change a stopped pixel).
 
     Args:
         pack: (mx, my, A, B, C, opacity, rx, ry) from ``project_forward`` [C*N, 8]
@@ -357,14 +360,14 @@ def composite_forward(
         ph = min(y_lo + _LANES, height) - y_lo
         s, e = tile_offsets[t], tile_offsets[t + 1]
         st = np.zeros(_LANES * _NQ, dtype=pack.dtype)
-        si = np.zeros(_LANES * _NQI, dtype=np.int32)
         accx = np.zeros(_LANES * max(NX, 1) * _LANES, dtype=pack.dtype)
         alive = np.zeros(_LANES, dtype=np.int64)
         for r in range(ph):
             for lane in range(_LANES):
                 st[r * _NQ + _Q_T + lane] = 1.0
                 st[r * _NQ + _Q_LIVE + lane] = 1.0 if lane < pw else 0.0
-                si[r * _NQI + _QI_LAST + lane] = s
+                st[r * _NQ + _Q_LAST + lane] = int_to_slot(np.int32(s), cst[3])
+                st[r * _NQ + _Q_CNT + lane] = int_to_slot(np.int32(0), cst[3])
             alive[r] = pw
         feat = np.zeros(max(DO, 4), dtype=pack.dtype)
         xl = half + np.float32(x_lo)
@@ -394,6 +397,13 @@ def composite_forward(
             if i0 >= i1:
                 continue
             mx = pack[f, 0]
+            rx = pack[f, 6]
+            # the halves of the tile row that the box's columns reach (the box holds every pixel with alpha
+            # ≥ 1/255, as it holds the rows)
+            l_lo = max(0, math.ceil(mx - rx - 0.5) - x_lo) // _HALF
+            l_hi = min(2, (math.floor(mx + rx - 0.5) + _HALF - x_lo) // _HALF)
+            if l_lo >= l_hi:
+                continue
             cA, cB, cC = pack[f, 2], pack[f, 3], pack[f, 4]
             g = f % N
             for ch in range(D):
@@ -405,14 +415,16 @@ def composite_forward(
                 if alive[r] == 0:
                     continue
                 dy = my - (half + np.float32(y_lo + r))
-                b = np.uint64(r * _NQ)
-                _composite_row(st, si, b, np.uint64(r * _NQI), xl, mx, dy, cC * dy * dy, cA, cB, o,
-                               feat[0], feat[1], feat[2], feat[3], kk, cst)
-                for x in range(NX):
-                    fx = feat[4 + x]
-                    bx = (r * NX + x) * _LANES
-                    for lane in range(_LANES):
-                        accx[bx + lane] += st[r * _NQ + _Q_W + lane] * fx
+                cdy = cC * dy * dy
+                for h in range(l_lo, l_hi):
+                    _composite_row(st, np.uint64(r * _NQ + h * _HALF), xl + np.float32(h * _HALF), mx, dy, cdy,
+                                   cA, cB, o,
+                                   feat[0], feat[1], feat[2], feat[3], kk, cst)
+                    for x in range(NX):
+                        fx = feat[4 + x]
+                        bx = (r * NX + x) * _LANES
+                        for lane in range(h * _HALF, (h + 1) * _HALF):
+                            accx[bx + lane] += st[r * _NQ + _Q_W + lane] * fx
         for r in range(ph):
             b = r * _NQ
             for lane in range(pw):
@@ -424,8 +436,8 @@ def composite_forward(
                     out_feat[c, i, j, 4 + x] = accx[(r * NX + x) * _LANES + lane]
                 out_alpha[c, i, j] = st[b + _Q_ASUM + lane]
                 out_t[c, i, j] = st[b + _Q_T + lane]
-                out_last[c, i, j] = si[r * _NQI + _QI_LAST + lane]
-                out_count[c, i, j] = si[r * _NQI + _QI_CNT + lane]
+                out_last[c, i, j] = slot_to_int(st[b + _Q_LAST + lane])
+                out_count[c, i, j] = slot_to_int(st[b + _Q_CNT + lane])
 
 
 @njit(parallel=True, cache=True, fastmath=False, error_model="numpy")

@@ -1,4 +1,5 @@
-"""Scalar math of the ``cpu`` compositing kernels that LLVM can vectorise: exp(−σ) in the working dtype.
+"""Scalar helpers of the ``cpu`` compositing kernels that LLVM can vectorise: exp(−σ) in the working dtype,
+and integers (slot indices, counts) kept in float slots of the tile state.
 
 Why not ``math.exp``: numba lowers it to a libm call, which stops LLVM's loop vectoriser, and numba
 ships no vector math library (SVML is an optional Intel runtime). The compositing lanes of a tile row
@@ -10,6 +11,11 @@ float32 accuracy: at most 1.21 ulp over σ ∈ [0, 80] (CUDA's ``__expf``, which
 2 + ⌊1.16·|x|⌋ ulp); σ is clamped at 80 (exp(−80) ≈ 1.8e-35, alpha far below 1/255 for any opacity ≤ 1),
 so the result is always a normal float. Tested against float64 ``exp`` in
 ``tests/render/test_cpu_math.py``.
+
+Integers in float slots: the lane loop's state is one working-dtype array, so that every access is a
+constant offset from one base and LLVM needs no run-time alias checks (which it refuses to emit for an
+8-iteration loop); the last composited slot and the count of each pixel live there too, as int32 bits in
+float32 slots and as exact values in float64 slots.
 """
 
 from __future__ import annotations
@@ -52,6 +58,44 @@ def _f32_from_bits(typingctx, bits):
         return builder.bitcast(v, ir.FloatType())
 
     return types.float32(bits), codegen
+
+
+@intrinsic
+def _f32_bits(typingctx, x):
+    """The IEEE bits of a float32 as an int32 (a bit cast, no conversion)."""
+    if x != types.float32:
+        return None
+
+    def codegen(context, builder, sig, args):
+        return builder.bitcast(args[0], ir.IntType(32))
+
+    return types.int32(x), codegen
+
+
+def int_to_slot(v, like):
+    """An integer kept in a float slot of the dtype of ``like`` (see the overload)."""
+    return float(v)
+
+
+@overload(int_to_slot, inline="always")
+def _int_to_slot_jit(v, like):
+    """float32 slots hold the int32 bits (exact for any int32; the slot is never used in arithmetic);
+    float64 slots hold the value (exact below 2^53). Either way a plain load/store/select, vectorisable."""
+    if like == types.float32:
+        return lambda v, like: _f32_from_bits(v)
+    return lambda v, like: np.float64(v)
+
+
+def slot_to_int(x):
+    """The integer kept by ``int_to_slot`` in a float slot."""
+    return int(x)
+
+
+@overload(slot_to_int, inline="always")
+def _slot_to_int_jit(x):
+    if x == types.float32:
+        return lambda x: _f32_bits(x)
+    return lambda x: np.int64(x)
 
 
 def exp_neg(s):

@@ -10,7 +10,7 @@ from numba import njit
 from raster_helpers import KINDS, random_scene
 
 from structsplat.render import rasterize
-from structsplat.render.cpu_math import exp_neg
+from structsplat.render.cpu_math import exp_neg, int_to_slot, slot_to_int
 
 
 @njit(cache=False)
@@ -66,3 +66,21 @@ def test_features_past_four_channels_match_the_torch_reference():
     assert (rt - rc).abs().max() < 1e-9 and (at - ac).abs().max() < 1e-10
     for a, b in zip(gt, gc, strict=True):
         assert float((a - b).abs().max() / a.abs().max().clamp_min(1e-12)) < 1e-8
+
+
+@njit(cache=False)
+def _roundtrip(values, like):
+    out = np.empty(values.shape[0], dtype=np.int64)
+    slots = np.empty(values.shape[0], dtype=like.dtype)
+    for i in range(values.shape[0]):
+        slots[i] = int_to_slot(values[i], like[0])
+    for i in range(values.shape[0]):
+        out[i] = slot_to_int(slots[i])
+    return out
+
+
+def test_integers_survive_float_slots_exactly():
+    """Slot indices past 2^24 (where float32 values would round) come back exactly from float32 slots."""
+    values = np.array([0, 1, 7, 2**24 + 1, 2**31 - 1, 123_456_789], dtype=np.int32)
+    for like in (np.zeros(1, np.float32), np.zeros(1, np.float64)):
+        assert np.array_equal(_roundtrip(values, like), values.astype(np.int64))
