@@ -71,7 +71,7 @@ def render_frames(gaussians: Gaussians, cameras: Cameras, *, backend: str = "aut
         with torch.no_grad():
             img, alpha, _ = rasterize(gaussians.means, gaussians.quats, gaussians.scales, gaussians.opacities,
                                       gaussians.colors, viewmats[i:i + 1], ks[i:i + 1], cameras.width,
-                                      cameras.height, mode=mode, backend=backend)
+                                      cameras.height, mode=mode, backend=backend, tile_meta=False)
         rgb = (img[0, :, :, :3].clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
         depth = valid = None
         if with_depth:

@@ -8,6 +8,8 @@ present, otherwise ``cpu``.
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 
 from structsplat.render.meta import BACKENDS, ED_ALPHA_MIN, RasterMeta, mode_channels
@@ -21,6 +23,9 @@ def resolve_backend(backend: str, device: torch.device | None = None) -> str:
 
     Args:
         backend: "auto", "torch", "cpu" or "gsplat"
+        tile_meta: fill meta's tile tensors (``tiles_per_gauss``, ``isect_ids``, ``flatten_ids``,
+            ``isect_offsets``); False leaves them None and lets the ``cpu`` backend skip the work (videos and
+            view renders want only the images)
         device: device of the inputs (``auto`` takes gsplat only for CUDA inputs)
 
     Returns:
@@ -74,6 +79,7 @@ def rasterize(
     background: torch.Tensor | None = None,
     mode: str = "RGB",
     backend: str = "auto",
+    tile_meta: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor, RasterMeta]:
     """Render Gaussians into C cameras, with the meaning of gsplat's ``rasterization`` in classic mode.
 
@@ -96,6 +102,9 @@ def rasterize(
         background: colour behind the Gaussians, per camera or shared [C, D] or [D]
         mode: "RGB", "D", "ED", "RGB+D" or "RGB+ED"
         backend: "auto", "torch", "cpu" or "gsplat"
+        tile_meta: fill meta's tile tensors (``tiles_per_gauss``, ``isect_ids``, ``flatten_ids``,
+            ``isect_offsets``); False leaves them None and lets the ``cpu`` backend skip the work (videos and
+            view renders want only the images)
 
     Returns:
         (renders, alphas, meta): the rendered channels [C, H, W, D or 1 or D+1], accumulated opacity
@@ -112,9 +121,16 @@ def rasterize(
         from structsplat.render.cpu_backend import rasterize_cpu as run
     else:
         from structsplat.render.gsplat_backend import rasterize_gsplat as run
-    feats, alphas, meta = run(
-        means, quats, scales, opacities, feats_in, viewmats, Ks, width, height, near, far, use_depth
-    )
+    if name == "cpu":
+        feats, alphas, meta = run(means, quats, scales, opacities, feats_in, viewmats, Ks, width, height, near,
+                                  far, use_depth, tile_meta=tile_meta)
+    else:
+        feats, alphas, meta = run(
+            means, quats, scales, opacities, feats_in, viewmats, Ks, width, height, near, far, use_depth
+        )
+    if not tile_meta:
+        meta = dataclasses.replace(meta, tiles_per_gauss=None, isect_ids=None, flatten_ids=None,
+                                   isect_offsets=None)
     n_col = feats_in.shape[-1]
     if use_depth and expected:
         depth = feats[..., n_col:] / alphas.clamp_min(ED_ALPHA_MIN)

@@ -68,7 +68,8 @@ class _Saved:
         self.__dict__.update(kw)
 
 
-def _forward_arrays(means, quats, scales, opac, colors, viewmats, Ks, width, height, near, far, use_depth):
+def _forward_arrays(means, quats, scales, opac, colors, viewmats, Ks, width, height, near, far, use_depth,
+                    want_perm=True, want_keys=True):
     C, N = viewmats.shape[0], means.shape[0]
     wd = means.dtype
     pack = np.empty((C, N, 8), dtype=wd)
@@ -90,11 +91,11 @@ def _forward_arrays(means, quats, scales, opac, colors, viewmats, Ks, width, hei
     row_keys.sort()
     n_rows = int(np.searchsorted(row_keys, ck._NO_KEY))
     tile_offsets = np.empty(n_tiles + 1, dtype=np.int64)
-    perm = np.empty(M, dtype=np.int32)
+    perm = np.empty(M if want_perm else 0, dtype=np.int32)
     sorted_fid = np.empty(M, dtype=np.int32)
-    sorted_keys = np.empty(M, dtype=np.int64)
+    sorted_keys = np.empty(M if want_keys else 0, dtype=np.int64)
     ck.bin_pairs(row_keys, n_rows, row_info, N, tw, th, (tw * th).bit_length(), numba.get_num_threads(),
-                 tile_offsets, perm, sorted_fid, sorted_keys)
+                 int(want_perm), int(want_keys), tile_offsets, perm, sorted_fid, sorted_keys)
     DO = colors.shape[1] + int(use_depth)
     out_feat = np.empty((C, height, width, DO), dtype=wd)
     out_alpha = np.empty((C, height, width, 1), dtype=wd)
@@ -136,17 +137,29 @@ def _forward_arrays(means, quats, scales, opac, colors, viewmats, Ks, width, hei
     )
 
 
+class _Options:
+    """What the caller wants beyond the images; ``st`` receives the forward state (for the tile tensors)."""
+
+    def __init__(self, needs_grad: bool, tile_meta: bool):
+        self.needs_grad = needs_grad
+        self.tile_meta = tile_meta
+        self.st: _Saved | None = None
+
+
 class _CpuRasterize(torch.autograd.Function):
     @staticmethod
     def forward(
-        ctx, means, quats, scales, opacities, colors, viewmats, Ks, width, height, near, far, use_depth
+        ctx, means, quats, scales, opacities, colors, viewmats, Ks, width, height, near, far, use_depth, opts
     ):
         _set_threads()
         wd = _work_dtype(means)
         ins = [_np(t, wd) for t in (means, quats, scales, opacities, colors, viewmats, Ks)]
-        st = _forward_arrays(*ins, width, height, near, far, use_depth)
-        ctx.ins = ins
-        ctx.st = st
+        st = _forward_arrays(*ins, width, height, near, far, use_depth, want_perm=opts.needs_grad,
+                             want_keys=opts.tile_meta)
+        opts.st = st
+        if opts.needs_grad:
+            ctx.ins = ins
+            ctx.st = st
         ctx.geom = (width, height, bool(use_depth))
         ctx.like = (means.dtype, means.device)
         dt, dev = ctx.like
@@ -154,7 +167,6 @@ class _CpuRasterize(torch.autograd.Function):
         def out(a: np.ndarray, dtype=dt) -> torch.Tensor:
             return torch.from_numpy(a).to(device=dev, dtype=dtype)
 
-        C, N = st.depths.shape
         pack = torch.from_numpy(st.pack)
         extras = (
             pack[..., 6:8].to(device=dev, dtype=torch.int32),
@@ -162,10 +174,6 @@ class _CpuRasterize(torch.autograd.Function):
             out(st.depths),
             pack[..., 2:5].to(device=dev, dtype=dt),
             out(st.out_count, torch.int32),
-            out(np.diff(st.goff).reshape(C, N), torch.int32),
-            out(st.sorted_keys, torch.int64),
-            out(st.sorted_fid, torch.int32),
-            out(st.tile_offsets[:-1].reshape(C, st.th, st.tw), torch.int32),
         )
         ctx.mark_non_differentiable(*extras)
         return (out(st.out_feat), out(st.out_alpha), *extras)
@@ -251,6 +259,7 @@ class _CpuRasterize(torch.autograd.Function):
             None,
             None,
             None,
+            None,
         )
 
 
@@ -267,6 +276,7 @@ def rasterize_cpu(
     near: float,
     far: float,
     use_depth: bool,
+    tile_meta: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor, RasterMeta]:
     """Accumulated features and alpha with the numba kernels.
 
@@ -283,6 +293,8 @@ def rasterize_cpu(
         near: near plane
         far: far plane
         use_depth: append camera z as a last composited channel
+        tile_meta: fill the tile tensors of meta (False skips gsplat's 64-bit keys and the per-Gaussian tile
+            counts); without gradients the backward's pair permutation is skipped too
 
     Returns:
         (Σwᵢfᵢ with the depth channel last when asked, Σwᵢ = 1 − T_final, meta) [C, H, W, D(+1)], [C, H, W, 1]
@@ -291,7 +303,9 @@ def rasterize_cpu(
         raise ValueError(
             "the cpu backend does not differentiate viewmats or Ks; use backend='torch' to optimise cameras"
         )
-    feats, alphas, radii, means2d, depths, conics, n_contrib, tpg, keys, fids, offs = _CpuRasterize.apply(
+    needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (means, quats, scales, opacities, colors))
+    opts = _Options(needs_grad, tile_meta)
+    feats, alphas, radii, means2d, depths, conics, n_contrib = _CpuRasterize.apply(
         means,
         quats,
         scales,
@@ -304,7 +318,21 @@ def rasterize_cpu(
         float(near),
         float(far),
         bool(use_depth),
+        opts,
     )
+    st = opts.st
+    C, N = st.depths.shape
+    dev = means.device
+    tiles = {}
+    if tile_meta:
+        tiles = {
+            "tiles_per_gauss": torch.from_numpy(np.diff(st.goff).reshape(C, N)).to(device=dev, dtype=torch.int32),
+            "isect_ids": torch.from_numpy(st.sorted_keys).to(device=dev),
+            "flatten_ids": torch.from_numpy(st.sorted_fid).to(device=dev),
+            "isect_offsets": torch.from_numpy(st.tile_offsets[:-1].reshape(C, st.th, st.tw)).to(
+                device=dev, dtype=torch.int32
+            ),
+        }
     meta = RasterMeta(
         backend="cpu",
         width=int(width),
@@ -314,11 +342,8 @@ def rasterize_cpu(
         means2d=means2d,
         depths=depths,
         conics=conics,
-        n_isects=int(fids.numel()),
-        tiles_per_gauss=tpg,
-        isect_ids=keys,
-        flatten_ids=fids,
-        isect_offsets=offs,
+        n_isects=int(st.sorted_fid.shape[0]),
         n_contrib=n_contrib,
+        **tiles,
     )
     return feats, alphas, meta

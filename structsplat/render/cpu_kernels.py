@@ -120,8 +120,8 @@ def tile_counts(pack, depths_flat, tile_size, tile_w, tile_h, gauss_offsets, row
 
 
 @njit(parallel=True, cache=True, fastmath=False, error_model="numpy")
-def bin_pairs(sorted_keys_rows, n_rows, row_info, N, tile_w, tile_h, key_bits, n_chunks, tile_offsets, perm,
-              sorted_fid, sorted_keys):
+def bin_pairs(sorted_keys_rows, n_rows, row_info, N, tile_w, tile_h, key_bits, n_chunks, want_perm, want_keys,
+              tile_offsets, perm, sorted_fid, sorted_keys):
     """Every (Gaussian, tile) pair in gsplat's sorted order: by camera, tile, float32 depth, flatten id.
 
     A stable parallel counting sort by global tile id (camera-major) of the pairs of the rows taken in depth
@@ -139,6 +139,8 @@ def bin_pairs(sorted_keys_rows, n_rows, row_info, N, tile_w, tile_h, key_bits, n
         tile_h: tiles per column
         key_bits: b = bit_length(th·tw); keys are camera·2^(32+b) + tile·2^32 + bits32(depth)
         n_chunks: runs of rows sorted in parallel (≥ 1)
+        want_perm: 1 to write ``perm`` (the backward needs it), 0 to leave it alone
+        want_keys: 1 to write ``sorted_keys`` (gsplat's ``isect_ids``), 0 to leave it alone
         tile_offsets: output first sorted slot of each tile [C*th*tw + 1] int64
         perm: output unsorted pair index (flatten-id order, ``gauss_offsets``) of each sorted slot [M] int32
         sorted_fid: output flatten id of each sorted slot [M] int32
@@ -184,9 +186,11 @@ def bin_pairs(sorted_keys_rows, n_rows, row_info, N, tile_w, tile_h, key_bits, n
                     tl = ty * tile_w + tx
                     slot = cursor[q, base + tl]
                     cursor[q, base + tl] = slot + 1
-                    perm[slot] = u
                     sorted_fid[slot] = f
-                    sorted_keys[slot] = head | (np.int64(tl) << 32)
+                    if want_perm:
+                        perm[slot] = u
+                    if want_keys:
+                        sorted_keys[slot] = head | (np.int64(tl) << 32)
                     u += 1
 
 

@@ -180,7 +180,7 @@ def _render_in_camera(means, quats, scales, opacities, colors, rot, trans, k, he
     cam_means, cam_quats = gaussians_in_camera(means, quats, torch.cat([rot, trans[:, None]], dim=1))
     eye = torch.eye(4, dtype=means.dtype, device=means.device)[None]
     out, _, _ = rasterize(cam_means, cam_quats, scales, opacities, colors, eye, k[None], width, height,
-                          mode="RGB", backend=backend)
+                          mode="RGB", backend=backend, tile_meta=False)
     return out[0].permute(2, 0, 1)
 
 

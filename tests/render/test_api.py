@@ -155,3 +155,29 @@ def test_any_number_of_feature_channels():
         assert out["cpu"][0].shape == (2, 19, 26, d + 1)
         assert torch.allclose(out["cpu"][0], out["torch"][0], atol=1e-10)
         assert torch.allclose(out["cpu"][1], out["torch"][1], atol=1e-9)
+
+
+@pytest.mark.parametrize("backend", ["torch", "cpu"])
+def test_tile_meta_off_gives_the_same_images_and_no_tile_tensors(backend):
+    s = get_scene("small")
+    ins, vm, K, W, H = scene_args(s)
+    with torch.no_grad():
+        r1, a1, m1 = rasterize(*ins, vm, K, W, H, mode="RGB+ED", backend=backend)
+        r2, a2, m2 = rasterize(*ins, vm, K, W, H, mode="RGB+ED", backend=backend, tile_meta=False)
+    assert torch.equal(r1, r2) and torch.equal(a1, a2)
+    assert m1.isect_ids is not None and m1.flatten_ids is not None and m1.tiles_per_gauss is not None
+    assert m2.isect_ids is None and m2.flatten_ids is None and m2.tiles_per_gauss is None
+    assert m2.isect_offsets is None
+    assert torch.equal(m1.radii, m2.radii) and m1.n_isects == m2.n_isects
+
+
+def test_cpu_images_are_the_same_with_and_without_gradients():
+    """Without gradients the cpu backend skips the backward's bookkeeping; the images must not change."""
+    s = get_scene("small")
+    ins, vm, K, W, H = scene_args(s, requires_grad=True)
+    r1, a1, _ = rasterize(*ins, vm, K, W, H, mode="RGB+ED", backend="cpu")
+    with torch.no_grad():
+        r2, a2, _ = rasterize(*ins, vm, K, W, H, mode="RGB+ED", backend="cpu", tile_meta=False)
+    assert torch.equal(r1.detach(), r2) and torch.equal(a1.detach(), a2)
+    r1.sum().backward()
+    assert ins[0].grad is not None and torch.isfinite(ins[0].grad).all()

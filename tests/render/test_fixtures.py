@@ -57,7 +57,8 @@ def test_cpu_tiles_match_fixture(scene_loader, name):
         perm = np.empty(M, dtype=np.int32)
         fid = np.empty(M, dtype=np.int32)
         keys = np.empty(M, dtype=np.int64)
-        ck.bin_pairs(row_keys, n_rows, row_info, N, tw, th, (tw * th).bit_length(), n_chunks, offs, perm, fid, keys)
+        ck.bin_pairs(row_keys, n_rows, row_info, N, tw, th, (tw * th).bit_length(), n_chunks, 1, 1, offs, perm, fid,
+                     keys)
         results.append((offs, perm, fid, keys))
     for other in results[1:]:
         assert all(np.array_equal(a, b) for a, b in zip(results[0], other, strict=True))
