@@ -37,7 +37,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from structsplat.render.cpu_math import exp_neg, int_to_slot, slot_to_int
+from structsplat.render.cpu_math import exp_neg, int_to_slot, prefetch_row, slot_to_int
 from structsplat.render.cpu_projection import project_backward, project_forward
 from structsplat.render.meta import ALPHA_CAP, ALPHA_THRESHOLD, T_STOP, TILE_SIZE
 
@@ -241,6 +241,7 @@ _LANES = TILE_SIZE  # one lane per pixel of a tile row
 _Q_T, _Q_ASUM, _Q_LIVE, _Q_W, _Q_LAST, _Q_CNT, _Q_ACC = (q * _LANES for q in range(7))
 _NQ = 10 * _LANES
 _HALF = _LANES // 2  # lanes of one call of the lane loop: 8 float32 lanes fill a 256-bit register
+_AHEAD = 4  # pairs ahead whose Gaussian is prefetched (a pair's rows take longer than a cache miss)
 _RECOUNT = 32  # pairs between recounts of the live pixels of a tile (stops are rare: at most 256 a tile)
 
 
@@ -390,6 +391,11 @@ def composite_forward(
                     r_hi -= 1
                 if r_lo >= r_hi:
                     break
+            if k + _AHEAD < e:
+                fa = sorted_fid[k + _AHEAD]
+                prefetch_row(pack, fa)
+                prefetch_row(colors, fa % N)
+                prefetch_row(depths, fa)
             f = sorted_fid[k]
             o = pack[f, 5]
             if o < thr:

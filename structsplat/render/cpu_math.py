@@ -25,6 +25,7 @@ import math
 import numpy as np
 from llvmlite import ir
 from numba import types
+from numba.core import cgutils
 from numba.extending import intrinsic, overload
 
 _F = np.float32
@@ -96,6 +97,36 @@ def _slot_to_int_jit(x):
     if x == types.float32:
         return lambda x: _f32_bits(x)
     return lambda x: np.int64(x)
+
+
+@intrinsic
+def prefetch_row(typingctx, arr, i):
+    """Hint the CPU to fetch row i of an array into the caches (``llvm.prefetch``; no effect on results).
+
+    The compositing walk reads each pair's Gaussian (projection row, colour, depth) at random; a tile's
+    next pairs are known ahead (``sorted_fid``), so their rows can be fetched while the current pair is
+    composited. numba exposes no prefetch, hence this intrinsic.
+    """
+    if not isinstance(arr, types.Array) or not isinstance(i, types.Integer):
+        return None
+
+    def codegen(context, builder, sig, args):
+        aty = sig.args[0]
+        a = context.make_array(aty)(context, builder, args[0])
+        stride0 = cgutils.unpack_tuple(builder, a.strides, aty.ndim)[0]
+        idx = args[1]
+        if idx.type.width < stride0.type.width:
+            idx = builder.sext(idx, stride0.type)
+        addr = builder.add(builder.ptrtoint(a.data, stride0.type), builder.mul(idx, stride0))
+        i8p = ir.PointerType(ir.IntType(8))
+        i32 = ir.IntType(32)
+        fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0")
+        # read, high temporal locality, data cache
+        builder.call(fn, [builder.inttoptr(addr, i8p), ir.Constant(i32, 0), ir.Constant(i32, 3), ir.Constant(i32, 1)])
+        return context.get_dummy_value()
+
+    return types.none(arr, i), codegen
 
 
 def exp_neg(s):
