@@ -16,6 +16,9 @@ Integers in float slots: the lane loop's state is one working-dtype array, so th
 constant offset from one base and LLVM needs no run-time alias checks (which it refuses to emit for an
 8-iteration loop); the last composited slot and the count of each pixel live there too, as int32 bits in
 float32 slots and as exact values in float64 slots.
+
+numba's on-disk cache keys a kernel on its own source file only: after editing this module, touch
+``cpu_kernels.py`` (or delete its ``__pycache__``) so that the kernels are compiled again.
 """
 
 from __future__ import annotations
