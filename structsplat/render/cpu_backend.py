@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from structsplat.render import cpu_kernels as ck
+from structsplat.render.cpu_binning import BOX_BITS, NO_KEY
 from structsplat.render.meta import EPS2D, TILE_SIZE, RasterMeta
 
 
@@ -81,15 +82,15 @@ def _forward_arrays(means, quats, scales, opac, colors, viewmats, Ks, width, hei
     tw = (width + TILE_SIZE - 1) // TILE_SIZE
     th = (height + TILE_SIZE - 1) // TILE_SIZE
     n_tiles = C * tw * th
-    if max(tw, th) >= 1 << ck._BOX_BITS:
-        raise ValueError(f"the cpu backend renders at most {TILE_SIZE * ((1 << ck._BOX_BITS) - 1)} pixels a side")
+    if max(tw, th) >= 1 << BOX_BITS:
+        raise ValueError(f"the cpu backend renders at most {TILE_SIZE * ((1 << BOX_BITS) - 1)} pixels a side")
     goff = np.empty(C * N + 1, dtype=np.int64)
     row_info = _WS.get("row_info", (C * N, 2), np.int64)
     row_keys = _WS.get("row_keys", (C * N,), np.int64)
     ck.tile_counts(packf, depths.reshape(-1), TILE_SIZE, tw, th, goff, row_info, row_keys)
     M = int(goff[-1])
     row_keys.sort()
-    n_rows = int(np.searchsorted(row_keys, ck._NO_KEY))
+    n_rows = int(np.searchsorted(row_keys, NO_KEY))
     tile_offsets = np.empty(n_tiles + 1, dtype=np.int64)
     perm = np.empty(M if want_perm else 0, dtype=np.int32)
     sorted_fid = np.empty(M, dtype=np.int32)

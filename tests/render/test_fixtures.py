@@ -9,6 +9,7 @@ from raster_helpers import SCENES, fixture_loss, image_diffs, projection_diffs, 
 
 from structsplat.render import cpu_kernels as ck
 from structsplat.render import rasterize
+from structsplat.render.cpu_binning import NO_KEY
 from structsplat.render.projection_torch import project_gaussians, quat_scale_to_covar
 from structsplat.render.raster_torch import intersect_tiles
 
@@ -50,7 +51,7 @@ def test_cpu_tiles_match_fixture(scene_loader, name):
     assert np.array_equal(np.diff(goff).reshape(C, N), s["tiles_per_gauss"].numpy())
     M = int(goff[-1])
     row_keys.sort()
-    n_rows = int(np.searchsorted(row_keys, ck._NO_KEY))
+    n_rows = int(np.searchsorted(row_keys, NO_KEY))
     results = []
     for n_chunks in (1, 3, 16):  # the order must not depend on how the rows are split between threads
         offs = np.empty(C * tw * th + 1, dtype=np.int64)
