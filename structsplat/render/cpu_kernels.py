@@ -400,6 +400,12 @@ def composite_backward(
         for k in range(k_end, e):
             g_pair[perm[k], :] = 0.0
         for k in range(k_end - 1, s - 1, -1):
+            if k - _AHEAD >= s:
+                fa = sorted_fid[k - _AHEAD]
+                prefetch_row(pack, fa)
+                prefetch_row(colors, fa % N)
+                prefetch_row(depths, fa)
+                prefetch_row(g_pair, perm[k - _AHEAD])
             f = sorted_fid[k]
             g = f % N
             mx, my = pack[f, 0], pack[f, 1]
