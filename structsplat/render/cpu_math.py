@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 
+import llvmlite.binding as llvm
 import numpy as np
 from llvmlite import ir
 from numba import types
@@ -45,6 +46,7 @@ _C7 = _F(1 / 5040)
 _ONE = _F(1.0)
 _HALF = _F(0.5)
 _SMAX = _F(80.0)
+_OPAQUE_POINTERS = llvm.llvm_version_info >= (17,)  # "llvm.prefetch.p0" is the name for opaque pointers
 
 
 @intrinsic
@@ -114,6 +116,8 @@ def prefetch_row(typingctx, arr, i):
         return None
 
     def codegen(context, builder, sig, args):
+        if not _OPAQUE_POINTERS:  # the intrinsic's name mangles the pointer type before LLVM 17: skip the hint
+            return context.get_dummy_value()
         aty = sig.args[0]
         a = context.make_array(aty)(context, builder, args[0])
         stride0 = cgutils.unpack_tuple(builder, a.strides, aty.ndim)[0]
