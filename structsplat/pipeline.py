@@ -146,7 +146,8 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
         prune: what to drop from the predicted Gaussians
         skip_bad: skip unreadable images instead of failing
         low_memory: decode one view at a time in the Gaussian head (about 3 GB less at the official size;
-            outputs within about 1e-6 of the default, not bit-identical)
+            outputs within about 1e-6 of the default, not bit-identical); bf16 on the CPU always does
+            (see ``head_view_by_view``)
         reporter: progress reporter
         prepared: frames and decoded images from :func:`load_views` (decoded ahead, e.g. by ``batch``)
         prepared_seconds: how long that decoding took, for the report
@@ -177,7 +178,8 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
 
     t2 = time.perf_counter()
     task = reporter.task(f"inference ({len(chosen)} views, {dev.type}, {str(dt).removeprefix('torch.')})", total=1)
-    pred = run_model(net, pre.images, dev, dt, views, low_memory=low_memory)
+    per_view = head_view_by_view(dev, dt, low_memory)
+    pred = run_model(net, pre.images, dev, dt, views, low_memory=per_view)
     reporter.done(task)
     timings["inference"] = time.perf_counter() - t2
 
@@ -202,7 +204,8 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
     settings = {"views": views, "strategy": strategy, "start": start, "end": end, "every": every,
                 "device": str(dev), "dtype": str(dt).removeprefix("torch."), "prune": prune.__dict__,
                 "preprocess": pre.as_dict(), "gaussians_predicted": int(pred.means.shape[1]),
-                "allocator": active_allocator(), "low_memory": low_memory}
+                "allocator": active_allocator(), "low_memory": low_memory,
+                "head_views_per_chunk": 1 if per_view else 8}
     return Reconstruction(gaussians=gaussians, cameras=cameras, depths=depths, views=views_t, frames=chosen,
                           model=loaded.name, weights=dict(loaded.weights), transposed=pre.transposed,
                           settings=settings, timings=timings)
@@ -259,6 +262,24 @@ def _out_of_memory(views: int, device: torch.device, dtype: torch.dtype, low_mem
     hint = ("try " + ", ".join(options[:-1]) + (" or " if len(options) > 1 else "") + options[-1]) if options \
         else "use a machine with more memory"
     return OutOfMemory(f"out of memory running {views} views on {device}: {hint}")
+
+
+def head_view_by_view(device: torch.device, dtype: torch.dtype, low_memory: bool) -> bool:
+    """Whether the Gaussian head decodes one view at a time: when asked, and always for bf16 on the CPU.
+
+    float32 keeps all views in one chunk by default, which is bit-identical to the official code.
+    bfloat16 on the CPU is not bit-identical to it anyway, and there one view at a time holds half the
+    full-resolution maps at 2 views (1.8 GB less anonymous memory at the official size, outputs within
+    about 1e-7 of the all-views chunk) and made a fresh process's pass 3–5 s faster on the 2-core
+    machine, where touching new memory is slow (docs/benchmarks.md); a second pass in the same process
+    is about 1 s slower.
+
+    Args:
+        device: where the model runs
+        dtype: float32 or bfloat16
+        low_memory: the user asked for one view at a time
+    """
+    return low_memory or (device.type == "cpu" and dtype == torch.bfloat16)
 
 
 def run_model(net, images: torch.Tensor, device: torch.device, dtype: torch.dtype, views: int,

@@ -10,7 +10,8 @@ MODEL = typer.Option("structsplat-dl3dv", "--model", help="Preset name, checkpoi
 DEVICE = typer.Option("auto", "--device", help="auto, cpu or cuda.")
 DTYPE = typer.Option("auto", "--dtype", help="auto, fp32 or bf16.")
 LOW_MEMORY = typer.Option(False, "--low-memory", help="Decode one view at a time (about 3 GB less at the "
-                          "official size; outputs within about 1e-6 of the default).")
+                          "official size; outputs within about 1e-6 of the default). Always on for bf16 "
+                          "on the CPU.")
 
 TRAJECTORY = typer.Option("interpolate", "--trajectory", help="interpolate, orbit, spiral or wander.")
 FRAMES = typer.Option(60, "--frames", help="Fly-through frames.")

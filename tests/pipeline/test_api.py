@@ -74,3 +74,21 @@ def test_low_memory_decodes_view_by_view_within_fixture_tolerance(tmp_path, fox,
     assert result.exit_code == 0, result.output
     report = json.loads((tmp_path / "cli" / "report.json").read_text())
     assert report["settings"]["low_memory"] is True
+    assert report["settings"]["head_views_per_chunk"] == 1
+
+
+def test_bf16_on_the_cpu_decodes_view_by_view(fox, small_checkpoint, monkeypatch):
+    from structsplat.models.gaussian_head import GaussianHead
+
+    chunks = []
+    original = GaussianHead._raw_chunk
+
+    def spy(self, tokens, images, *args, **kwargs):
+        chunks.append(images.shape[1])
+        return original(self, tokens, images, *args, **kwargs)
+
+    monkeypatch.setattr(GaussianHead, "_raw_chunk", spy)
+    rec = structsplat.reconstruct(fox, views=3, model=structsplat.create_model(small_checkpoint), dtype="bf16",
+                                  device="cpu")
+    assert chunks == [1, 1, 1]
+    assert rec.settings["low_memory"] is False and rec.settings["head_views_per_chunk"] == 1

@@ -114,6 +114,9 @@ def test_out_of_memory_names_the_option_that_fits(fox, out, small_checkpoint, mo
             "try --low-memory, --views 2 or --dtype bf16", out=out)
     _expect([fox, "--out", out, "--model", small_checkpoint, "--views", 4, "-q", "--low-memory", "--dtype", "bf16"],
             1, "running 4 views on cpu: try --views 2", out=out)
+    # bf16 on the CPU decodes view by view already, so --low-memory would change nothing
+    _expect([fox, "--out", out, "--model", small_checkpoint, "--views", 4, "-q", "--dtype", "bf16"],
+            1, "running 4 views on cpu: try --views 2", out=out)
 
 
 def test_failure_while_writing_leaves_nothing(fox, out, small_checkpoint, monkeypatch):
