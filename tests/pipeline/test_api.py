@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 from typer.testing import CliRunner
 
@@ -46,11 +47,12 @@ def test_batch_example_script_runs(tmp_path, fox, small_checkpoint):
     assert "done already, skipped" in again.stdout
 
 
-def test_low_memory_decodes_view_by_view_within_fixture_tolerance(tmp_path, fox, small_checkpoint, monkeypatch):
+@pytest.fixture
+def head_chunks(monkeypatch) -> list[int]:
+    """The number of views in each chunk the Gaussian head decodes, recorded as the model runs."""
     from structsplat.models.gaussian_head import GaussianHead
 
-    model = structsplat.create_model(small_checkpoint)
-    chunks = []
+    chunks: list[int] = []
     original = GaussianHead._raw_chunk
 
     def spy(self, tokens, images, *args, **kwargs):
@@ -58,6 +60,12 @@ def test_low_memory_decodes_view_by_view_within_fixture_tolerance(tmp_path, fox,
         return original(self, tokens, images, *args, **kwargs)
 
     monkeypatch.setattr(GaussianHead, "_raw_chunk", spy)
+    return chunks
+
+
+def test_low_memory_decodes_view_by_view_within_fixture_tolerance(tmp_path, fox, small_checkpoint, head_chunks):
+    model = structsplat.create_model(small_checkpoint)
+    chunks = head_chunks
     full = structsplat.reconstruct(fox, views=3, model=model, dtype="fp32")
     assert chunks == [3]
     chunks.clear()
@@ -77,17 +85,8 @@ def test_low_memory_decodes_view_by_view_within_fixture_tolerance(tmp_path, fox,
     assert report["settings"]["head_views_per_chunk"] == 1
 
 
-def test_bf16_on_the_cpu_decodes_view_by_view(fox, small_checkpoint, monkeypatch):
-    from structsplat.models.gaussian_head import GaussianHead
-
-    chunks = []
-    original = GaussianHead._raw_chunk
-
-    def spy(self, tokens, images, *args, **kwargs):
-        chunks.append(images.shape[1])
-        return original(self, tokens, images, *args, **kwargs)
-
-    monkeypatch.setattr(GaussianHead, "_raw_chunk", spy)
+def test_bf16_on_the_cpu_decodes_view_by_view(fox, small_checkpoint, head_chunks):
+    chunks = head_chunks
     rec = structsplat.reconstruct(fox, views=3, model=structsplat.create_model(small_checkpoint), dtype="bf16",
                                   device="cpu")
     assert chunks == [1, 1, 1]
