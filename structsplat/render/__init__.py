@@ -8,8 +8,6 @@ present, otherwise ``cpu``.
 
 from __future__ import annotations
 
-import dataclasses
-
 import torch
 
 from structsplat.render.meta import BACKENDS, ED_ALPHA_MIN, RasterMeta, mode_channels
@@ -23,9 +21,6 @@ def resolve_backend(backend: str, device: torch.device | None = None) -> str:
 
     Args:
         backend: "auto", "torch", "cpu" or "gsplat"
-        tile_meta: fill meta's tile tensors (``tiles_per_gauss``, ``isect_ids``, ``flatten_ids``,
-            ``isect_offsets``); False leaves them None and lets the ``cpu`` backend skip the work (videos and
-            view renders want only the images)
         device: device of the inputs (``auto`` takes gsplat only for CUDA inputs)
 
     Returns:
@@ -121,16 +116,10 @@ def rasterize(
         from structsplat.render.cpu_backend import rasterize_cpu as run
     else:
         from structsplat.render.gsplat_backend import rasterize_gsplat as run
-    if name == "cpu":
-        feats, alphas, meta = run(means, quats, scales, opacities, feats_in, viewmats, Ks, width, height, near,
-                                  far, use_depth, tile_meta=tile_meta)
-    else:
-        feats, alphas, meta = run(
-            means, quats, scales, opacities, feats_in, viewmats, Ks, width, height, near, far, use_depth
-        )
-    if not tile_meta:
-        meta = dataclasses.replace(meta, tiles_per_gauss=None, isect_ids=None, flatten_ids=None,
-                                   isect_offsets=None)
+    feats, alphas, meta = run(
+        means, quats, scales, opacities, feats_in, viewmats, Ks, width, height, near, far, use_depth,
+        tile_meta=tile_meta,
+    )
     n_col = feats_in.shape[-1]
     if use_depth and expected:
         depth = feats[..., n_col:] / alphas.clamp_min(ED_ALPHA_MIN)

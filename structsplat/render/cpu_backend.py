@@ -208,7 +208,6 @@ class _CpuRasterize(torch.autograd.Function):
             st.tile_offsets,
             width,
             height,
-            TILE_SIZE,
             st.tw,
             st.th,
             st.out_t,

@@ -7,7 +7,8 @@ Why numba: it is already a dependency, compiles at first use with no toolchain o
 caches the machine code on disk (``cache=True``), and its ``prange`` gives OpenMP/TBB/workqueue threads
 with no extension build to ship per platform. A C++ extension would need a compiler at install time (or
 wheels for every platform and torch ABI) for a speed-up we do not need: numba hands the same loops to
-LLVM, which compiles (and, for the compositing lanes, vectorises) them as a C compiler would. ``fastmath`` stays off so that the skip/stop decisions are IEEE.
+LLVM, which compiles (and, for the compositing lanes, vectorises) them as a C compiler would. ``fastmath``
+stays off so that the skip/stop decisions are IEEE.
 
 Projection and gradient arithmetic is float64; compositing (σ, alpha, transmittance, the accumulated
 channels) is in the working dtype, as gsplat's kernel: float32 for float32 inputs, float64 for float64
@@ -105,6 +106,25 @@ _AHEAD = 4  # pairs ahead whose Gaussian is prefetched (a pair's rows take longe
 _RECOUNT = 32  # pairs between recounts of the live pixels of a tile (stops are rare: at most 256 a tile)
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _work_constants(like):
+    """gsplat's compositing constants in the dtype of ``like``: (½, alpha cap, alpha threshold, 0, 1, T stop)."""
+    cst = np.empty(6, dtype=like.dtype)
+    cst[0] = 0.5
+    cst[1] = ALPHA_CAP
+    cst[2] = ALPHA_THRESHOLD
+    cst[3] = 0.0
+    cst[4] = 1.0
+    cst[5] = T_STOP
+    return cst
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _sigma(half, cA, cB, dx, dy, cdy):
+    """σ = ½(A·dx² + C·dy²) + B·dx·dy, with cdy = C·dy²: one expression, so forward and backward agree bitwise."""
+    return half * (cA * dx * dx + cdy) + cB * dx * dy
+
+
 @njit(cache=True, fastmath=False, error_model="numpy", inline="always")
 def _composite_row(st, b, xl, mx, dy, cdy, cA, cB, o, f0, f1, f2, f3, kk, cst):
     """Composite one Gaussian into 8 pixels of one tile row (half a tile row), branch-free (masks).
@@ -135,7 +155,7 @@ def _composite_row(st, b, xl, mx, dy, cdy, cA, cB, o, f0, f1, f2, f3, kk, cst):
     k_slot = int_to_slot(kk, zero)
     for lane in range(np.uint64(_HALF)):
         dx = mx - (np.float32(lane) + xl)
-        sigma = half * (cA * dx * dx + cdy) + cB * dx * dy
+        sigma = _sigma(half, cA, cB, dx, dy, cdy)
         alpha = min(cap, o * exp_neg(max(sigma, zero)))
         live = st[b + np.uint64(_Q_LIVE) + lane]
         ok = (sigma >= zero) & (alpha >= thr) & (live != zero)
@@ -206,13 +226,7 @@ def composite_forward(
     DO = D + use_depth
     NX = max(DO - 4, 0)  # channels past the four of the lane loop
     per_cam = tile_w * tile_h
-    cst = np.empty(6, dtype=pack.dtype)
-    cst[0] = 0.5
-    cst[1] = ALPHA_CAP
-    cst[2] = ALPHA_THRESHOLD
-    cst[3] = 0.0
-    cst[4] = 1.0
-    cst[5] = T_STOP
+    cst = _work_constants(pack)
     for t in prange(n_tiles):
         half = cst[0]
         thr = cst[2]
@@ -288,8 +302,7 @@ def composite_forward(
                 cdy = cC * dy * dy
                 for h in range(l_lo, l_hi):
                     _composite_row(st, np.uint64(r * _NQ + h * _HALF), xl + np.float32(h * _HALF), mx, dy, cdy,
-                                   cA, cB, o,
-                                   feat[0], feat[1], feat[2], feat[3], kk, cst)
+                                   cA, cB, o, feat[0], feat[1], feat[2], feat[3], kk, cst)
                     for x in range(NX):
                         fx = feat[4 + x]
                         bx = (r * NX + x) * _LANES
@@ -321,7 +334,6 @@ def composite_backward(
     tile_offsets,
     width,
     height,
-    tile_size,
     tile_w,
     tile_h,
     out_t,
@@ -330,7 +342,7 @@ def composite_backward(
     v_alpha,
     g_pair,
 ):
-    """Back-to-front gradient pass, per pair (Gaussian, tile); alpha = Σwᵢ = 1 − T_final.
+    """Back-to-front gradient pass, per pair (Gaussian, tile), 16-pixel tiles; alpha = Σwᵢ = 1 − T_final.
 
     Args:
         pack: (mx, my, A, B, C, opacity, rx, ry) from ``project_forward`` [C*N, 8]
@@ -342,7 +354,6 @@ def composite_backward(
         tile_offsets: first sorted slot of each tile [C*th*tw + 1]
         width: image width
         height: image height
-        tile_size: tile edge
         tile_w: tiles per row
         tile_h: tiles per column
         out_t: final transmittance from the forward [C, H, W]
@@ -356,11 +367,7 @@ def composite_backward(
     D = colors.shape[1]
     DO = D + use_depth
     per_cam = tile_w * tile_h
-    cst = np.empty(4, dtype=pack.dtype)
-    cst[0] = 0.5
-    cst[1] = ALPHA_CAP
-    cst[2] = ALPHA_THRESHOLD
-    cst[3] = 0.0
+    cst = _work_constants(pack)
     for t in prange(n_tiles):
         half = cst[0]
         cap = cst[1]
@@ -372,10 +379,10 @@ def composite_backward(
         c = t // per_cam
         ty = (t - c * per_cam) // tile_w
         tx = t - c * per_cam - ty * tile_w
-        x_lo = tx * tile_size
-        y_lo = ty * tile_size
-        x_hi = min(x_lo + tile_size, width)
-        y_hi = min(y_lo + tile_size, height)
+        x_lo = tx * _LANES
+        y_lo = ty * _LANES
+        x_hi = min(x_lo + _LANES, width)
+        y_hi = min(y_lo + _LANES, height)
         pw = x_hi - x_lo
         npix = pw * (y_hi - y_lo)
         T = np.empty(npix)
@@ -433,7 +440,7 @@ def composite_backward(
                     if k >= last[p]:
                         continue
                     dx = mx - (half + np.float32(j))
-                    sigma = half * (cA * dx * dx + cdy) + cB * dx * dy  # as the forward computes it
+                    sigma = _sigma(half, cA, cB, dx, dy, cdy)
                     if sigma < zero:
                         continue
                     ex = exp_neg(sigma)

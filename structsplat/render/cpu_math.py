@@ -1,5 +1,5 @@
 """Scalar helpers of the ``cpu`` compositing kernels that LLVM can vectorise: exp(−σ) in the working dtype,
-and integers (slot indices, counts) kept in float slots of the tile state.
+integers (slot indices, counts) kept in float slots of the tile state, and a prefetch hint.
 
 Why not ``math.exp``: numba lowers it to a libm call, which stops LLVM's loop vectoriser, and numba
 ships no vector math library (SVML is an optional Intel runtime). The compositing lanes of a tile row

@@ -45,6 +45,7 @@ def rasterize_gsplat(
     near: float,
     far: float,
     use_depth: bool,
+    tile_meta: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor, RasterMeta]:
     """Accumulated features and alpha with gsplat's CUDA kernels.
 
@@ -61,6 +62,7 @@ def rasterize_gsplat(
         near: near plane
         far: far plane
         use_depth: append camera z as a last composited channel
+        tile_meta: keep the tile tensors in meta (False sets them None; gsplat computes them anyway)
 
     Returns:
         (Σwᵢfᵢ with the depth channel last when asked, alpha, meta) [C, H, W, D(+1)], [C, H, W, 1]
@@ -116,4 +118,4 @@ def rasterize_gsplat(
         isect_offsets=info.get("isect_offsets"),
         n_contrib=None,
     )
-    return renders, alphas, meta
+    return renders, alphas, meta if tile_meta else meta.without_tiles()

@@ -6,6 +6,7 @@ thresholds are the float32 values the CUDA kernels compare against.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -86,6 +87,11 @@ class RasterMeta:
     flatten_ids: torch.Tensor | None = None
     isect_offsets: torch.Tensor | None = None
     n_contrib: torch.Tensor | None = None
+
+    def without_tiles(self) -> RasterMeta:
+        """This meta with the tile tensors (tiles_per_gauss, isect_ids, flatten_ids, isect_offsets) None."""
+        return dataclasses.replace(self, tiles_per_gauss=None, isect_ids=None, flatten_ids=None,
+                                   isect_offsets=None)
 
     @property
     def visible(self) -> torch.Tensor:

@@ -23,6 +23,7 @@ def rasterize_torch(
     far: float,
     use_depth: bool,
     chunk_elems: int = 1 << 22,
+    tile_meta: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor, RasterMeta]:
     """Accumulated features and alpha, reference implementation.
 
@@ -40,6 +41,7 @@ def rasterize_torch(
         far: far plane
         use_depth: append camera z as a last composited channel
         chunk_elems: memory bound of one compositing intermediate (elements)
+        tile_meta: keep the tile tensors in meta (False sets them None; they are computed anyway)
 
     Returns:
         (Σwᵢfᵢ with the depth channel last when asked, Σwᵢ, meta) [C, H, W, D(+1)], [C, H, W, 1]
@@ -78,4 +80,4 @@ def rasterize_torch(
         isect_offsets=bins.isect_offsets.to(torch.int32),
         n_contrib=n_contrib,
     )
-    return img, alpha, meta
+    return img, alpha, meta if tile_meta else meta.without_tiles()
