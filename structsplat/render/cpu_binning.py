@@ -40,6 +40,18 @@ BOX_BITS = 16  # a row's tile box packed as x0 | x1 << 16 | y0 << 32 | y1 << 48 
 BOX_MASK = (1 << BOX_BITS) - 1
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _box(x0, x1, y0, y1):
+    """A tile box (x0, x1, y0, y1) packed into one int64."""
+    return x0 | (x1 << BOX_BITS) | (y0 << 2 * BOX_BITS) | (y1 << 3 * BOX_BITS)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _unbox(box):
+    """The tile box (x0, x1, y0, y1) of a packed int64."""
+    return box & BOX_MASK, (box >> BOX_BITS) & BOX_MASK, (box >> 2 * BOX_BITS) & BOX_MASK, (box >> 3 * BOX_BITS) & BOX_MASK
+
+
 @njit(parallel=True, cache=True, fastmath=False, error_model="numpy")
 def tile_counts(pack, depths_flat, tile_size, tile_w, tile_h, gauss_offsets, row_info, row_keys):
     """Tile box of every (camera, Gaussian), the pair offsets, and the depth sort keys of the rows with pairs.
@@ -67,7 +79,7 @@ def tile_counts(pack, depths_flat, tile_size, tile_w, tile_h, gauss_offsets, row
             x0, x1, y0, y1 = _tile_range(pack, f, tile_size, tile_w, tile_h)
             n = (x1 - x0) * (y1 - y0)
             gauss_offsets[f + 1] = n
-            row_info[f, 0] = x0 | (x1 << BOX_BITS) | (y0 << 2 * BOX_BITS) | (y1 << 3 * BOX_BITS)
+            row_info[f, 0] = _box(x0, x1, y0, y1)
             if n > 0:
                 one[0] = np.float32(depths_flat[f])
                 row_keys[f] = (np.int64(bits[0]) << 32) | f
@@ -118,10 +130,10 @@ def bin_pairs(sorted_keys_rows, n_rows, row_info, N, tile_w, tile_h, key_bits, n
     step = (n_rows + n_chunks - 1) // n_chunks
     for q in prange(n_chunks):
         for r in range(q * step, min(n_rows, (q + 1) * step)):
-            box = rec[r, 0]
+            x0, x1, y0, y1 = _unbox(rec[r, 0])
             base = ((sorted_keys_rows[r] & 0xFFFFFFFF) // N) * per_cam
-            for ty in range((box >> 2 * BOX_BITS) & BOX_MASK, (box >> 3 * BOX_BITS) & BOX_MASK):
-                for tx in range(box & BOX_MASK, (box >> BOX_BITS) & BOX_MASK):
+            for ty in range(y0, y1):
+                for tx in range(x0, x1):
                     cursor[q, base + ty * tile_w + tx] += 1
     run = 0
     tile_offsets[0] = 0
@@ -135,13 +147,13 @@ def bin_pairs(sorted_keys_rows, n_rows, row_info, N, tile_w, tile_h, key_bits, n
         for r in range(q * step, min(n_rows, (q + 1) * step)):
             key = sorted_keys_rows[r]
             f = key & 0xFFFFFFFF
-            box = rec[r, 0]
+            x0, x1, y0, y1 = _unbox(rec[r, 0])
             u = rec[r, 1]
             cam = f // N
             base = cam * per_cam
             head = (np.int64(cam) << (32 + key_bits)) | (key >> 32)
-            for ty in range((box >> 2 * BOX_BITS) & BOX_MASK, (box >> 3 * BOX_BITS) & BOX_MASK):
-                for tx in range(box & BOX_MASK, (box >> BOX_BITS) & BOX_MASK):
+            for ty in range(y0, y1):
+                for tx in range(x0, x1):
                     tl = ty * tile_w + tx
                     slot = cursor[q, base + tl]
                     cursor[q, base + tl] = slot + 1
