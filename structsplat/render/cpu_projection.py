@@ -92,25 +92,39 @@ def _to_camera(viewmats, c, means, n):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
+def _unit_quat(quats, n):
+    """|q| and the unit quaternion (w, x, y, z) of Gaussian n."""
+    qw, qx, qy, qz = quats[n, 0], quats[n, 1], quats[n, 2], quats[n, 3]
+    qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    return qn, qw / qn, qx / qn, qy / qn, qz / qn
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _rot_entries(w, x, y, z):
+    """The rotation matrix of a unit quaternion (w, x, y, z), row by row (nine scalars)."""
+    return (
+        1.0 - 2.0 * (y * y + z * z),
+        2.0 * (x * y - w * z),
+        2.0 * (x * z + w * y),
+        2.0 * (x * y + w * z),
+        1.0 - 2.0 * (x * x + z * z),
+        2.0 * (y * z - w * x),
+        2.0 * (x * z - w * y),
+        2.0 * (y * z + w * x),
+        1.0 - 2.0 * (x * x + y * y),
+    )
+
+
+@njit(cache=True, inline="always", error_model="numpy")
 def _rotmat(w, x, y, z, R):
     """Rotation matrix of a unit quaternion (w, x, y, z) into R [3, 3]."""
-    R[0, 0] = 1.0 - 2.0 * (y * y + z * z)
-    R[0, 1] = 2.0 * (x * y - w * z)
-    R[0, 2] = 2.0 * (x * z + w * y)
-    R[1, 0] = 2.0 * (x * y + w * z)
-    R[1, 1] = 1.0 - 2.0 * (x * x + z * z)
-    R[1, 2] = 2.0 * (y * z - w * x)
-    R[2, 0] = 2.0 * (x * z - w * y)
-    R[2, 1] = 2.0 * (y * z + w * x)
-    R[2, 2] = 1.0 - 2.0 * (x * x + y * y)
+    R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0], R[2, 1], R[2, 2] = _rot_entries(w, x, y, z)
 
 
 @njit(cache=True, inline="always", error_model="numpy")
 def _world_covar(quats, scales, n, R, M, S):
     """Fill R (rotation), M = R·diag(s) and S = M·Mᵀ for Gaussian n; returns |q| and the unit quaternion."""
-    qw, qx, qy, qz = quats[n, 0], quats[n, 1], quats[n, 2], quats[n, 3]
-    qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-    w, x, y, z = qw / qn, qx / qn, qy / qn, qz / qn
+    qn, w, x, y, z = _unit_quat(quats, n)
     _rotmat(w, x, y, z, R)
     for i in range(3):
         for j in range(3):
@@ -140,19 +154,12 @@ def _world_covar_sym(quats, scales, n):
     The same products and sums in the same order as ``_world_covar`` (S is exactly symmetric there too),
     so the values are bit-identical; scalars let LLVM keep them in registers.
     """
-    qw, qx, qy, qz = quats[n, 0], quats[n, 1], quats[n, 2], quats[n, 3]
-    qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-    w, x, y, z = qw / qn, qx / qn, qy / qn, qz / qn
+    _, w, x, y, z = _unit_quat(quats, n)
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rot_entries(w, x, y, z)
     sx, sy, sz = scales[n, 0], scales[n, 1], scales[n, 2]
-    m00 = (1.0 - 2.0 * (y * y + z * z)) * sx
-    m01 = (2.0 * (x * y - w * z)) * sy
-    m02 = (2.0 * (x * z + w * y)) * sz
-    m10 = (2.0 * (x * y + w * z)) * sx
-    m11 = (1.0 - 2.0 * (x * x + z * z)) * sy
-    m12 = (2.0 * (y * z - w * x)) * sz
-    m20 = (2.0 * (x * z - w * y)) * sx
-    m21 = (2.0 * (y * z + w * x)) * sy
-    m22 = (1.0 - 2.0 * (x * x + y * y)) * sz
+    m00, m01, m02 = r00 * sx, r01 * sy, r02 * sz
+    m10, m11, m12 = r10 * sx, r11 * sy, r12 * sz
+    m20, m21, m22 = r20 * sx, r21 * sy, r22 * sz
     s00 = 0.0 + m00 * m00 + m01 * m01 + m02 * m02
     s01 = 0.0 + m00 * m10 + m01 * m11 + m02 * m12
     s02 = 0.0 + m00 * m20 + m01 * m21 + m02 * m22
