@@ -121,6 +121,7 @@ __all__ = [
     "write_spz",
     "read_spz",
     "read_spz_header",
+    "gunzip_spz",
 ]
 
 SPZ_MAGIC = 0x5053474E
@@ -485,21 +486,30 @@ def write_spz(path: str | os.PathLike[str], gaussians: Gaussians, *, fractional_
 
 
 def _gunzip(path: Path) -> bytes:
-    data = path.read_bytes()
+    return gunzip_spz(path.read_bytes(), source=str(path))
+
+
+def gunzip_spz(data: bytes, *, source: str = "SPZ") -> bytes:
+    """The uncompressed stream of an SPZ file's bytes (one or several gzip members).
+
+    Args:
+        data: the file's bytes
+        source: name used in error messages
+    """
     if data[:2] != b"\x1f\x8b":
         if data[:4] == b"NGSP":
-            raise SpzFormatError(f"{path}: SPZ version 4 (ZSTD streams) is not read here; versions 2 and 3 "
+            raise SpzFormatError(f"{source}: SPZ version 4 (ZSTD streams) is not read here; versions 2 and 3 "
                                  "(gzip) are")
-        raise SpzFormatError(f"{path}: not an SPZ file (no gzip stream)")
+        raise SpzFormatError(f"{source}: not an SPZ file (no gzip stream)")
     out = []
     while data:  # gzip allows several members one after the other
         d = zlib.decompressobj(wbits=31)
         try:
             out.append(d.decompress(data))
         except zlib.error as exc:
-            raise SpzFormatError(f"{path}: corrupt gzip stream ({exc})") from None
+            raise SpzFormatError(f"{source}: corrupt gzip stream ({exc})") from None
         if not d.eof:
-            raise SpzFormatError(f"{path}: truncated gzip stream")
+            raise SpzFormatError(f"{source}: truncated gzip stream")
         data = d.unused_data.lstrip(b"\x00")
     return b"".join(out)
 
