@@ -24,7 +24,8 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 HELD_OUT = 1_000_000
-COLUMNS = ("psnr", "ssim", "nearest_psnr", "nearest_ssim", "depth_absrel", "rot_err_deg", "trans_err_rel")
+COLUMNS = ("psnr", "ssim", "nearest_psnr", "nearest_ssim", "depth_absrel", "rot_err_deg", "rot_identity_deg",
+           "trans_err_rel")
 
 
 def _row(label: str, summary: dict) -> str:
@@ -62,8 +63,8 @@ def main(argv: list[str] | None = None) -> int:
         runs.append((f"{loaded.name} on examples/fox", model, fox))
     results = {}
     print("| model | cases | PSNR | SSIM | nearest-source PSNR | nearest-source SSIM | depth AbsRel | "
-          "target rot. err (°) | target centre err (× scene depth) |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+          "target rot. err (°) | no-rotation baseline (°) | target centre err (× scene depth) |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for label, net, cs in runs:
         t0 = time.perf_counter()
         report = evaluate(net, cs, align="ours", render_backend="cpu")

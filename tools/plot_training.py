@@ -93,6 +93,9 @@ def main(argv: list[str] | None = None) -> int:
         with_t = [r for r in evals if "eval_trans_err_rel" in r]  # logged from step 500 on
         ax.plot([r["step"] for r in with_t], [100 * r["eval_trans_err_rel"] for r in with_t], "s-",
                 label="centre (% of scene depth)")
+        ident = [r["eval_rot_identity_deg"] for r in evals if "eval_rot_identity_deg" in r]
+        if ident:  # the same held-out cases every time: one line
+            ax.axhline(ident[-1], color="tab:blue", ls="--", label="no-rotation baseline (°)")
         ax.axhline(5.0, color="gray", ls=":", label="goal 5°")
         ax.set_yscale("log")
         ax.set_xlabel("step")

@@ -66,7 +66,7 @@ from structsplat.render import rasterize
 from structsplat.train.step import gaussians_in_camera, render_views
 
 __all__ = ["ALIGNMENTS", "RESAMPLE_MODES", "CaseResult", "EvalCase", "EvalReport", "RefineConfig", "RefineResult", "camera_errors",
-           "cases_from_data", "depth_absrel", "evaluate", "refine_target_poses", "rotation_6d_to_matrix",
+           "cases_from_data", "depth_absrel", "evaluate", "identity_rotation_error", "refine_target_poses", "rotation_6d_to_matrix",
            "write_report"]
 
 ALIGNMENTS = ("ours", "anysplat", "umeyama")
@@ -111,6 +111,9 @@ class CaseResult:
         depth_absrel: source depth AbsRel (median-scaled), or None without ground-truth depth
         nearest_psnr: PSNR of the nearest source shown at each target (baseline)
         nearest_ssim: SSIM of that baseline
+        rot_identity_deg: the rotation error a model would have that predicts no rotation at all
+            (every target as the first source; see :func:`identity_rotation_error`): the baseline
+            for ``rot_err_deg``
     """
 
     name: str
@@ -127,6 +130,7 @@ class CaseResult:
     depth_absrel: float | None = None
     nearest_psnr: float | None = None
     nearest_ssim: float | None = None
+    rot_identity_deg: float | None = None
 
 
 @dataclass
@@ -338,6 +342,20 @@ def camera_errors(pred: torch.Tensor, gt: torch.Tensor, n_src: int, scene_size: 
     return float(rot.mean()), float(err.mean())
 
 
+def identity_rotation_error(gt: torch.Tensor, n_src: int) -> float:
+    """Mean rotation of the targets away from the first source (degrees): the error of a camera
+    head that always answers "no rotation", the baseline against which ``rot_err_deg`` says whether
+    the cameras were learned at all.
+
+    Args:
+        gt: ground-truth world-to-camera in the first source's frame, sources then targets [S + T, 3, 4]
+        n_src: number of sources S
+    """
+    rot = gt.double().cpu()[n_src:, :, :3]
+    eye = torch.eye(3, dtype=rot.dtype).expand_as(rot)
+    return float(torch.rad2deg(quat_angle(matrix_to_quat(rot), matrix_to_quat(eye))).mean())
+
+
 def depth_absrel(pred: torch.Tensor, gt: torch.Tensor) -> float:
     """AbsRel ``mean(|s·d − d*| / d*)`` with ``s = median(d*) / median(d)`` over all source pixels.
 
@@ -453,13 +471,14 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         geo = camera_errors(torch.cat([pred.extrinsics[0], ext]), gt, n_src, size)
         res = CaseResult(case.name, [names[i] for i in case.views.sources], [names[i] for i in case.views.targets],
                          means["psnr"], means["ssim"], means["lpips"], rot_err, pos_err, refine_loss,
-                         geo[0], geo[1], absrel, base["psnr"], base["ssim"])
+                         geo[0], geo[1], absrel, base["psnr"], base["ssim"],
+                         identity_rotation_error(gt, n_src))
         results.append(res)
         if progress is not None:
             progress(ci, res)
     totals = summary.summary()
     for key in ("ate_rot_deg", "ate_pos", "rot_err_deg", "trans_err_rel", "depth_absrel", "nearest_psnr",
-                "nearest_ssim"):
+                "nearest_ssim", "rot_identity_deg"):
         values = [getattr(r, key) for r in results]
         totals[key] = None if any(v is None for v in values) else sum(values) / len(values)
     settings = {"align": align, "refine": None if refine is None else asdict(refine),
@@ -470,7 +489,7 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
 
 
 _CSV_FIELDS = ("name", "sources", "targets", "psnr", "ssim", "lpips", "ate_rot_deg", "ate_pos", "rot_err_deg",
-               "trans_err_rel", "depth_absrel", "nearest_psnr", "nearest_ssim")
+               "trans_err_rel", "depth_absrel", "nearest_psnr", "nearest_ssim", "rot_identity_deg")
 
 
 def write_report(report: EvalReport, folder: str | os.PathLike[str]) -> tuple[Path, Path]:

@@ -320,7 +320,7 @@ _RESUME_FREE = {"stop_after", "output_dir", "log_every", "ckpt_every", "keep_che
                 "eval_every", "eval_data", "eval_gap"}
 
 #: summary keys of a held-out evaluation, as logged (``eval_`` + key)
-_EVAL_KEYS = ("psnr", "ssim", "nearest_psnr", "depth_absrel", "rot_err_deg", "trans_err_rel")
+_EVAL_KEYS = ("psnr", "ssim", "nearest_psnr", "depth_absrel", "rot_err_deg", "rot_identity_deg", "trans_err_rel")
 
 
 def _held_out_eval(model: StructSplat, cases, backend: str) -> dict[str, float]:

@@ -9,7 +9,7 @@ import torch
 
 from structsplat.geometry.pose_encoding import cameras_to_pose_encoding
 from structsplat.train.config import load_config
-from structsplat.train.evaluate import camera_errors, depth_absrel
+from structsplat.train.evaluate import camera_errors, depth_absrel, identity_rotation_error
 from structsplat.train.loop import train
 from structsplat.train.losses import GeometryLoss, LossTerms, camera_loss, depth_loss
 from structsplat.train.runtime import read_metrics
@@ -77,6 +77,16 @@ def test_camera_errors_and_absrel_are_the_textbook_numbers():
     assert depth_absrel(depth * torch.tensor([1.0, 1.2])[:, None, None], depth) > 0.05
 
 
+def test_the_no_rotation_baseline_is_the_targets_turn_from_the_first_source():
+    t = torch.zeros(3, 1)
+    gt = torch.stack([torch.cat([_rot_y(a), t], 1) for a in (0, 40, 10, -30)])  # 2 sources, 2 targets
+    assert identity_rotation_error(gt, 2) == pytest.approx(20.0, abs=1e-4)
+    # it is what camera_errors gives for a head that answers the identity for every target
+    ident = gt.clone()
+    ident[:, :, :3] = torch.eye(3)
+    assert camera_errors(ident, gt, 2)[0] == pytest.approx(identity_rotation_error(gt, 2), abs=1e-4)
+
+
 @pytest.mark.slow
 def test_training_on_procedural_scenes_supervises_geometry_and_logs_held_out_metrics(tmp_path):
     torch.manual_seed(0)
@@ -97,7 +107,8 @@ def test_training_on_procedural_scenes_supervises_geometry_and_logs_held_out_met
     evals = [r for r in records if "eval_psnr" in r]
     assert [r["step"] for r in trained] == [1, 2] and all({"camera", "depth_gt"} <= set(r) for r in trained)
     assert [r["step"] for r in evals] == [2]
-    assert {"eval_nearest_psnr", "eval_depth_absrel", "eval_rot_err_deg", "eval_trans_err_rel"} <= set(evals[0])
+    assert {"eval_nearest_psnr", "eval_depth_absrel", "eval_rot_err_deg", "eval_rot_identity_deg",
+            "eval_trans_err_rel"} <= set(evals[0])
     after = result.model.state_dict()
     for prefix in ("aggregator.", "camera_head.", "sem_encoder.", "gaussian_predictor."):
         changed = [k for k in after if k.startswith(prefix) and after[k].is_floating_point()
