@@ -225,7 +225,8 @@ def main() -> None:
 
     cpu = cpu_info()
     print(f"CPU: {cpu.model}; capability {cpu.capability}; bf16 "
-          + (f"native ({', '.join(cpu.bf16_flags)})" if cpu.bf16_native else "emulated"))
+          + (f"native ({', '.join(cpu.bf16_flags)})" if cpu.bf16_native else "emulated")
+          + (f"; oneDNN capped at {cpu.onednn_isa_cap}" if cpu.onednn_isa_cap else ""))
     with open("/proc/loadavg") as f:
         print(f"load average before: {f.read().split()[:3]}; {os.cpu_count()} cores; allocator {args.allocator}")
     results, saved = {}, {}

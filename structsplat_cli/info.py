@@ -102,7 +102,8 @@ def info(json_out: bool = typer.Option(False, "--json", help="Print a JSON objec
     console.print(table)
     console.print("Devices: " + ", ".join(data["devices"]) + f"  (CPU threads: {data['cpu_threads']})")
     cpu = data["cpu"]
-    console.print(f"CPU: {cpu['model']}, {cpu['capability']}, bf16 "
+    cap = f", oneDNN capped at {cpu['onednn_isa_cap']}" if cpu.get("onednn_isa_cap") else ""
+    console.print(f"CPU: {cpu['model']}, {cpu['capability']}{cap}, bf16 "
                   + (f"native ({', '.join(cpu['bf16_flags'])})" if cpu["bf16_native"] else "emulated (fp32 is faster)"))
     alloc = data["allocator"]
     heavy = "the system malloc" if alloc["heavy_commands"] == "system" else f"{alloc['heavy_commands']} preloaded"

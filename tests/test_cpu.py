@@ -2,14 +2,33 @@
 
 from __future__ import annotations
 
-from structsplat.cpu import CpuInfo, bf16_slow_note, cpu_info
+import os
+import subprocess
+import sys
+
+from structsplat.cpu import _BF16_ISA_CAPS, CpuInfo, bf16_slow_note, cpu_info
 
 
 def test_this_cpu_is_described():
     info = cpu_info()
     assert info.capability and info.model
-    assert info.bf16_native == bool(info.bf16_flags)
-    assert set(info.as_dict()) == {"model", "capability", "bf16_native", "bf16_flags"}
+    capped = info.onednn_isa_cap is not None and info.onednn_isa_cap not in _BF16_ISA_CAPS
+    assert info.bf16_native == (bool(info.bf16_flags) and not capped)
+    assert set(info.as_dict()) == {"model", "capability", "bf16_native", "bf16_flags", "onednn_isa_cap"}
+
+
+def test_an_avx2_cap_on_onednn_makes_bf16_emulated():
+    """ONEDNN_MAX_CPU_ISA=AVX2 (how an AVX2 machine is simulated) must not count as native bf16."""
+    code = "from structsplat.cpu import cpu_info, bf16_slow_note; i = cpu_info(); print(i.bf16_native, i.onednn_isa_cap); " \
+           "print(bf16_slow_note(i))"
+    for cap, native in (("AVX2", "False"), ("avx512_core", "False"), ("AVX512_CORE_AMX", None)):
+        env = {**os.environ, "ONEDNN_MAX_CPU_ISA": cap}
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
+        first, note = out.splitlines()
+        assert first.split()[1] == cap.upper()
+        if native is not None:
+            assert first.split()[0] == native
+            assert "emulated" in note and "--dtype fp32" in note
 
 
 def test_emulated_bf16_gets_one_line_and_native_none():
