@@ -20,7 +20,7 @@ from structsplat.weights.hashes import file_sha256
 from structsplat.weights.sources import cache_blob_sha256
 
 __all__ = ["OutputWriteError", "first_line", "first_missing", "image_u8", "log_rerun", "remove_created", "versions",
-           "weights_record", "write_failure", "write_reconstruction_preview"]
+           "weights_record", "write_failure", "write_reconstruction_preview", "write_reconstruction_viewer"]
 
 
 def image_u8(view: torch.Tensor) -> np.ndarray:
@@ -124,6 +124,15 @@ def write_reconstruction_preview(path: Path, rec, fly_frames: list[np.ndarray],
              f"{seconds:.1f} s")
     write_preview(path, [image_u8(v) for v in rec.views], [d.numpy() for d in rec.depths], novel,
                   view_names=list(rec.cameras.names), title=title)
+
+
+def write_reconstruction_viewer(tmp: Path, title: str, rec, written: dict[str, str]) -> None:
+    """``viewer.html`` in ``tmp``: the scene in one offline page, from ``scene.spz`` when it was exported
+    (else the SPZ is encoded in memory), starting at the first source camera, orbiting the scene's centre."""
+    from structsplat.io.viewer import scene_target, spz_bytes, write_viewer
+
+    spz = tmp / written["spz"] if "spz" in written else spz_bytes(rec.gaussians)
+    write_viewer(tmp / "viewer.html", spz, rec.cameras, title=title, target=scene_target(rec.gaussians))
 
 
 def log_rerun(rec, tmp: Path, mode: str, fly_cams: Cameras | None,

@@ -46,6 +46,7 @@ from structsplat.outputs import (
     weights_record,
     write_failure,
     write_reconstruction_preview,
+    write_reconstruction_viewer,
 )
 from structsplat.postprocess import PruneOptions, prune_mask, transpose_scene
 from structsplat.progress import Reporter
@@ -108,7 +109,7 @@ class Reconstruction:
     def save(self, out: str | os.PathLike, *, force: bool = False, colmap: bool = True, depth: bool = True,
              flythrough: FlythroughOptions | None = FlythroughOptions(), rerun: str | None = None,
              reporter: Reporter | None = None, preview: bool = True,
-             export: Sequence[str] = DEFAULT_EXPORT) -> dict[str, str]:
+             export: Sequence[str] = DEFAULT_EXPORT, viewer: bool = True) -> dict[str, str]:
         """Write the outputs of DESIGN.md section 6 into ``out``, atomically as a folder.
 
         The files are written from one CPU copy (:meth:`cpu`); the fly-through and the preview's novel
@@ -125,6 +126,7 @@ class Reconstruction:
             preview: write ``preview.png`` (views, depths, four novel views; :mod:`structsplat.io.preview`)
             export: Gaussian files, from ``ply`` (``gaussians.ply``) and ``spz`` (``scene.spz``);
                 see :mod:`structsplat.io.exports`
+            viewer: write ``viewer.html``, the scene in one offline web page (:mod:`structsplat.io.viewer`)
 
         Returns:
             output kind -> path (inside the final folder)
@@ -136,7 +138,7 @@ class Reconstruction:
         """
         return save_reconstruction(self, Path(out), force=force, colmap=colmap, depth=depth,
                                    flythrough=flythrough, rerun=rerun, reporter=reporter or Reporter(),
-                                   preview=preview, export=export)
+                                   preview=preview, export=export, viewer=viewer)
 
 
 def resolve_device(device: str) -> torch.device:
@@ -415,7 +417,8 @@ def _publish(tmp: Path, out: Path) -> None:
 
 def save_reconstruction(rec: Reconstruction, out: Path, *, force: bool, colmap: bool, depth: bool,
                         flythrough: FlythroughOptions | None, rerun: str | None, reporter: Reporter,
-                        preview: bool = True, export: Sequence[str] = DEFAULT_EXPORT) -> dict[str, str]:
+                        preview: bool = True, export: Sequence[str] = DEFAULT_EXPORT,
+                        viewer: bool = True) -> dict[str, str]:
     """See :meth:`Reconstruction.save`."""
     t0 = time.perf_counter()
     created = first_missing(out.parent)  # folders above out that this run creates, removed if it fails
@@ -495,6 +498,11 @@ def save_reconstruction(rec: Reconstruction, out: Path, *, force: bool, colmap: 
             write_reconstruction_preview(tmp / "preview.png", rec, fly_frames or [], flythrough, on_device)
             written["preview"] = "preview.png"
             rec.timings["preview"] = time.perf_counter() - t3
+        if viewer:
+            t4 = time.perf_counter()
+            write_reconstruction_viewer(tmp, out.name, rec, written)
+            written["viewer"] = "viewer.html"
+            rec.timings["viewer"] = time.perf_counter() - t4
         report = {
             "format": "structsplat-report", "version": 1,
             "inputs": sorted({str(f.source) for f in rec.frames}),

@@ -32,6 +32,8 @@ def reconstruct(
     no_colmap: bool = typer.Option(False, "--no-colmap", help="Do not write the COLMAP model."),
     no_preview: bool = typer.Option(False, "--no-preview", help="Do not write preview.png (views, depths, "
                                     "four novel views)."),
+    no_viewer: bool = typer.Option(False, "--no-viewer", help="Do not write viewer.html (the scene in one "
+                                   "offline web page; structsplat view serves it)."),
     min_opacity: float = typer.Option(0.0, "--min-opacity", help="Drop Gaussians below this opacity."),
     far_percentile: float = typer.Option(None, "--far-percentile", help="Drop Gaussians beyond this depth percentile."),
     border: int = typer.Option(0, "--border", help="Drop Gaussians from this many pixels at the image borders."),
@@ -80,7 +82,7 @@ def reconstruct(
         fly = None if no_flythrough else FlythroughOptions(trajectory, frames, fps, fly_size, depth_video, backend)
         try:
             paths = rec.save(out, force=force, colmap=not no_colmap, depth=not no_depth, flythrough=fly,
-                             preview=not no_preview, export=formats,
+                             preview=not no_preview, viewer=not no_viewer, export=formats,
                              rerun=rerun, reporter=reporter)
         except PartialOutputError as exc:  # saved without an optional output: say what was written, then exit 3
             if json_out:
@@ -92,6 +94,8 @@ def reconstruct(
             print(f"wrote {len(rec.gaussians):,} Gaussians and {len(rec.frames)} cameras to {out}", file=sys.stderr)
             if "preview" in paths:
                 print(f"preview: {paths['preview']}", file=sys.stderr)
+            if "viewer" in paths:
+                print(f"viewer: {paths['viewer']}", file=sys.stderr)
 
     run_guarded(job, quiet=quiet or json_out, debug=debug)
 

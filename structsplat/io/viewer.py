@@ -31,10 +31,10 @@ import torch
 
 import structsplat
 from structsplat.io.atomic import write_text_atomic
-from structsplat.io.spz import decode_spz, gunzip_spz
+from structsplat.io.spz import block_strategies, decode_spz, encode_spz, gunzip_spz, gzip_parallel
 from structsplat.types import Cameras, Gaussians
 
-__all__ = ["VIEWER_FILE", "ViewerScene", "viewer_config", "viewer_html", "write_viewer", "scene_target"]
+__all__ = ["VIEWER_FILE", "ViewerScene", "viewer_config", "viewer_html", "write_viewer", "scene_target", "spz_bytes"]
 
 VIEWER_FILE = "viewer.html"
 _ASSETS = "viewer_assets"
@@ -128,6 +128,16 @@ def scene_target(gaussians: Gaussians) -> list[float]:
     from structsplat.flythrough import scene_center
 
     return [float(v) for v in scene_center(gaussians).cpu()]
+
+
+def spz_bytes(gaussians: Gaussians) -> bytes:
+    """The bytes of the SPZ file :func:`structsplat.io.spz.write_spz` would write, in memory.
+
+    Args:
+        gaussians: the scene [N]
+    """
+    header, stream = encode_spz(gaussians)
+    return b"".join(gzip_parallel(stream, strategies=block_strategies(header)))
 
 
 def _scene_bytes(spz: bytes | str | os.PathLike[str]) -> bytes:

@@ -16,7 +16,7 @@ from structsplat_cli.main import app
 
 runner = CliRunner()
 SCENE_FILES = {"gaussians.ply", "scene.spz", "cameras.json", "transforms.json", "colmap", "depth", "views",
-               "preview.png", "report.json"}
+               "preview.png", "viewer.html", "report.json"}
 
 
 def _break_the_encoder(monkeypatch, at_frame: int = 2) -> list[int]:
