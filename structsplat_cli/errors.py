@@ -1,6 +1,7 @@
 """The one map from exceptions to a one-line message and an exit code, used by every command.
 
-Exit codes (the same for ``reconstruct``, ``render``, ``batch``, ``eval``, ``train``, ``weights``, ``info``):
+Exit codes (the same for ``reconstruct``, ``render``, ``batch``, ``eval``, ``train``, ``weights``, ``info``,
+``view``):
 
 - 0: success.
 - 2: bad usage or bad input, which the user can fix: an option value (:class:`UsageError`, click's

@@ -11,6 +11,7 @@ from structsplat_cli.info import info
 from structsplat_cli.reconstruct import reconstruct
 from structsplat_cli.render import render
 from structsplat_cli.train import TRAIN_CONTEXT, train
+from structsplat_cli.view import view
 from structsplat_cli.weights import app as weights_app
 
 app = typer.Typer(
@@ -42,6 +43,7 @@ app.command("render")(render)
 app.command("batch")(batch)
 app.command("train", context_settings=TRAIN_CONTEXT)(train)
 app.command("eval")(eval_command)
+app.command("view")(view)
 app.add_typer(weights_app, name="weights")
 
 
