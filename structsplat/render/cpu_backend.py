@@ -40,7 +40,14 @@ def _np(t: torch.Tensor, dtype) -> np.ndarray:
 
 
 def _set_threads() -> None:
-    numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
+    """numba's kernels use as many threads as torch. Starting numba's OpenMP layer (on the first call in a
+    process) sets the OpenMP runtime it shares with torch to all cores, so torch's own count is put back:
+    otherwise every model pass after the first render of a process ran with all cores, whatever
+    ``OMP_NUM_THREADS`` or ``torch.set_num_threads`` said (and a batch's scenes after the first got other bits)."""
+    n = torch.get_num_threads()
+    numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
 
 
 class _Workspace(threading.local):
