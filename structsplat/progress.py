@@ -21,6 +21,10 @@ class Reporter(AbstractContextManager):
     def done(self, task: Any) -> None:
         return None
 
+    def describe(self, task: Any, description: str) -> None:
+        """Change a task's text (e.g. a batch's per-worker throughput)."""
+        return None
+
     def note(self, message: str) -> None:
         return None
 
@@ -62,6 +66,9 @@ class RichReporter(Reporter):
     def done(self, task: Any) -> None:
         t = self._progress.tasks[[x.id for x in self._progress.tasks].index(task)]
         self._progress.update(task, completed=t.total if t.total is not None else 1, total=t.total or 1)
+
+    def describe(self, task: Any, description: str) -> None:
+        self._progress.update(task, description=description)
 
     def note(self, message: str) -> None:
         self._progress.console.print(message)

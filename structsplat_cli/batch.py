@@ -27,6 +27,16 @@ def batch(
     no_flythrough: bool = typer.Option(False, "--no-flythrough", help="No fly-through videos."),
     frames: int = opt.FRAMES,
     backend: str = opt.BACKEND,
+    ray: str | None = typer.Option(None, "--ray", metavar="auto|ADDRESS", help="Run the inputs as tasks on a Ray "
+                                   "cluster: auto (RAY_ADDRESS, a running local cluster, else a new local one) "
+                                   "or the cluster's address. Needs the extra: pip install \"structsplat[ray]\"."),
+    ray_cpus_per_worker: int | None = typer.Option(None, "--ray-cpus-per-worker", help="Cores per Ray worker "
+                                                   "(default: 1 beside each GPU, else 4 or a node's count)."),
+    ray_workers: int | None = typer.Option(None, "--ray-workers", help="Ray worker actors (default: one per "
+                                           "GPU, else as many as the cores hold)."),
+    retries: int = typer.Option(2, "--retries", help="With --ray: times an input whose worker died runs again."),
+    gather: bool = typer.Option(False, "--gather", help="With --ray: the workers send the scenes back and this "
+                                "machine writes them (an --out the workers cannot see)."),
     quiet: bool = opt.QUIET,
     json_out: bool = opt.JSON,
     debug: bool = opt.DEBUG,
@@ -37,6 +47,7 @@ def batch(
     checks.at_least("--frames", frames, 1, "frame")
     checks.device_and_dtype(device, dtype)
     checks.backend(backend, device)
+    _ray_options(ray, ray_cpus_per_worker, ray_workers, retries, gather)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out}: exists and is not a folder")
     rejected = _unusable_inputs(inputs, out, views)  # before anything is written or the model loads
@@ -52,11 +63,18 @@ def batch(
         from structsplat.models.presets import create_model
 
         fly = None if no_flythrough else FlythroughOptions(frames=frames, backend=backend)
-        # the model is created once the first input has decoded: none for a batch with nothing usable to do
-        items = run_batch(inputs, out, model=lambda: create_model(model), workers=workers,
-                          reconstruct_options={"views": views, "strategy": strategy, "device": device,
-                                               "dtype": dtype, "low_memory": low_memory},
-                          save_options={"flythrough": fly}, reporter=reporter)
+        ropts = {"views": views, "strategy": strategy, "device": device, "dtype": dtype, "low_memory": low_memory}
+        if ray is not None:
+            from structsplat.batch_ray import RayOptions, run_batch_ray
+
+            items = run_batch_ray(inputs, out, model=model, reconstruct_options=ropts, save_options={"flythrough": fly},
+                                  options=RayOptions(address=ray, cpus_per_worker=ray_cpus_per_worker,
+                                                     workers=ray_workers, retries=retries, gather=gather),
+                                  reporter=reporter)
+        else:
+            # the model is created once the first input has decoded: none for a batch with nothing usable to do
+            items = run_batch(inputs, out, model=lambda: create_model(model), workers=workers,
+                              reconstruct_options=ropts, save_options={"flythrough": fly}, reporter=reporter)
         failed.extend(i for i in items if i.status == "failed")
         partial.extend(i for i in items if i.status == "partial")
         if json_out:
@@ -77,6 +95,27 @@ def batch(
     if partial:
         raise fail(f"{len(partial)} input(s) saved without an optional output, first: {partial[0].error} "
                    f"(details in {out / 'batch_report.json'})", EXIT_PARTIAL)
+
+
+def _ray_options(ray: str | None, cpus: int | None, workers: int | None, retries: int, gather: bool) -> None:
+    """Refuse --ray's options without --ray, and values out of range (before anything starts)."""
+    if ray is None:
+        given = [name for name, v in (("--ray-cpus-per-worker", cpus), ("--ray-workers", workers),
+                                      ("--gather", gather or None)) if v is not None]
+        if given or retries != 2:
+            raise UsageError(f"{(given or ['--retries'])[0]}: only with --ray")
+        return
+    if not ray.strip():
+        raise UsageError("--ray '': give auto or the cluster's address (host:port or ray://host:port)")
+    if cpus is not None:
+        checks.at_least("--ray-cpus-per-worker", cpus, 1, "core")
+    if workers is not None:
+        checks.at_least("--ray-workers", workers, 1, "worker")
+    checks.at_least("--retries", retries, 0, "retries")
+    import importlib.util
+
+    if importlib.util.find_spec("ray") is None:  # found without importing it
+        raise UsageError('--ray needs Ray, which is not installed; install the extra: pip install "structsplat[ray]"')
 
 
 def _unusable_inputs(inputs: list[str], out: Path, views: int) -> list[str]:
@@ -114,10 +153,12 @@ def _table(items) -> None:
     from rich.table import Table
 
     table = Table(title="Batch")
-    for col in ("input", "folder", "status", "Gaussians", "seconds", "error"):
+    on_ray = any(getattr(i, "attempts", None) for i in items)  # a Ray batch: where each input ran
+    for col in ("input", "folder", "status", "Gaussians", "seconds", *(["worker"] if on_ray else []), "error"):
         table.add_column(col)
     for i in items:
         colour = {"done": "green", "skipped": "dim", "partial": "yellow", "failed": "red"}.get(i.status, "")
+        where = [f"{i.worker} {i.node}" if i.worker else ""] if on_ray else []
         table.add_row(i.input, i.name, f"[{colour}]{i.status}[/{colour}]", f"{i.gaussians:,}" if i.gaussians else "",
-                      f"{i.seconds:.1f}", i.error or "")
+                      f"{i.seconds:.1f}", *where, i.error or "")
     Console(stderr=True).print(table)
