@@ -31,6 +31,8 @@ def render(
                                "(CUDA when present, so --backend auto takes gsplat there), cpu or cuda."),
     export: str = typer.Option(None, "--export", help="Also write the Gaussians into the output folder, a comma "
                                "list: ply (gaussians.ply), spz (scene.spz, Niantic's compressed format)."),
+    viewer: bool = typer.Option(False, "--viewer", help="Also write viewer.html into the output folder: the scene "
+                                "in one offline web page (from its scene.spz when --export spz, else made here)."),
     force: bool = typer.Option(False, "--force", help="Replace existing renders."),
     quiet: bool = opt.QUIET,
     json_out: bool = opt.JSON,
@@ -64,6 +66,14 @@ def render(
 
             target.mkdir(parents=True, exist_ok=True)
             written += [str(target / name) for name in write_exports(target, host, formats).values()]
+        if viewer:
+            from structsplat.io.viewer import scene_target, spz_bytes, write_viewer
+
+            target.mkdir(parents=True, exist_ok=True)
+            spz = target / "scene.spz" if "spz" in formats else spz_bytes(host)
+            title = (scene if scene is not None else target).absolute().name
+            written.append(str(write_viewer(target / "viewer.html", spz, cams, title=title,
+                                            target=scene_target(host))))
         if json_out:
             print(json.dumps({"gaussians": len(gaussians), "cameras": len(cams), "written": written}, indent=2))
         elif not quiet:

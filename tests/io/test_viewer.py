@@ -163,6 +163,24 @@ def test_write_viewer_refuses_what_is_not_an_spz(tmp_path) -> None:
         ViewerScene(data=b"x", url="scene.spz")
 
 
+def test_render_viewer_writes_the_page_into_the_output_folder(scene, tmp_path) -> None:
+    folder, gaussians, _ = scene
+    out = tmp_path / "renders"
+    result = CliRunner().invoke(app, ["render", str(folder), "--no-views", "--viewer", "--out", str(out), "--json"])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["written"] == [str(out / "viewer.html")]
+    page = (out / "viewer.html").read_text(encoding="utf-8")
+    # no scene.spz was exported: the page holds one encoded from the scene's Gaussians
+    assert read_spz_bytes(base64.b64decode(_script(page, "structsplat-scene"))).means.equal(gaussians.means)
+    assert [c["name"] for c in json.loads(_script(page, "structsplat-config"))["cameras"]] == ["front", "turned"]
+
+
+def read_spz_bytes(data: bytes) -> Gaussians:
+    from structsplat.io.spz import decode_spz, gunzip_spz
+
+    return decode_spz(gunzip_spz(data))[1]
+
+
 # --------------------------------------------------------------------------------------------- the browser
 def test_file_page_matches_the_cpu_render_at_both_cameras(scene, chromium, tmp_path) -> None:
     folder, gaussians, cameras = scene
