@@ -114,7 +114,11 @@ def _ray_options(ray: str | None, cpus: int | None, workers: int | None, retries
     checks.at_least("--retries", retries, 0, "retries")
     import importlib.util
 
-    if importlib.util.find_spec("ray") is None:  # found without importing it
+    try:
+        found = importlib.util.find_spec("ray") is not None  # found without importing it
+    except (ImportError, ValueError):
+        found = False
+    if not found:
         raise UsageError('--ray needs Ray, which is not installed; install the extra: pip install "structsplat[ray]"')
 
 
