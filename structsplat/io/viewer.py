@@ -38,6 +38,7 @@ __all__ = ["VIEWER_FILE", "ViewerScene", "viewer_config", "viewer_html", "write_
 
 VIEWER_FILE = "viewer.html"
 _ASSETS = "viewer_assets"
+NEAR, FAR = 0.01, 1e6  # clipping planes, camera z in model units (near: our rasteriser's)
 _TOKEN = re.compile(r"@@([A-Z]+)@@")
 _SCENE_TYPES = {".spz": "scene.spz", ".ply": "scene.ply"}
 
@@ -76,7 +77,8 @@ def _matrix(m: torch.Tensor) -> list[list[float]]:
 
 def viewer_config(cameras: Cameras | None, *, scene: ViewerScene, title: str,
                   target: Sequence[float] | None = None) -> dict:
-    """The JSON the page reads: source cameras (OpenCV, row-major ``w2c`` 4×4 and ``K``), orbit target, scene.
+    """The JSON the page reads: source cameras (OpenCV, row-major ``w2c`` 4×4 and ``K``), orbit target, clipping
+    planes, scene.
 
     Args:
         cameras: the cameras to list (their first one is where the view starts) [S], or None
@@ -96,6 +98,7 @@ def viewer_config(cameras: Cameras | None, *, scene: ViewerScene, title: str,
         "axes": "opencv (x right, y down, z forward); w2c world-to-camera",
         "cameras": views,
         "target": [float(v) for v in target] if target is not None else None,
+        "near": NEAR, "far": FAR,
         "scene": {"url": scene.url, "name": scene.name},
     }
 

@@ -5,10 +5,10 @@ with SwiftShader's WebGL2 (tests/io/headless_chromium.py), wait for ``window.str
 screenshot of a known size and compare it with :func:`structsplat.flythrough.render_frames` (the ``cpu``
 backend) of the same camera and size, from the Gaussians decoded from the same SPZ bytes.
 
-Thresholds (docs/viewer.md has the measurements): PSNR >= 35 dB for the right image (measured 46.3 and
-46.5 dB on the hand-made scene's two cameras, 40.3 dB on the demo's reconstruction of examples/fox);
+Thresholds (docs/viewer.md has the measurements): PSNR >= 35 dB for the right image (measured 47.98 and
+48.13 dB on the hand-made scene's two cameras, 41.05 dB on the demo's reconstruction of examples/fox);
 the screenshot mirrored left-right, flipped upside down, or a black page all stay below 25 dB (measured
-at most 15.0 dB), so a page that mirrors or flips the view, or shows nothing, fails.
+at most 15.05 dB), so a page that mirrors or flips the view, or shows nothing, fails.
 
 Chromium: Debian's ``chromium``, installed by the session fixture with apt-get when missing and root;
 skipped, with the reason, only where it cannot be installed.

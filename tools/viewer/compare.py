@@ -84,7 +84,7 @@ def main() -> None:
     cameras = scaled(read_cameras_json(folder / "cameras.json")[0], args.scale)
     page_url = (folder / "viewer.html").absolute().as_uri()
     print(f"{folder}: {len(gaussians):,} Gaussians, window {cameras.width}x{cameras.height}")
-    print("camera  PSNR dB  mirrored  flipped  blank")
+    print("camera  PSNR dB  mirrored  flipped  blank  mean|diff|  >4 levels")
     first = None
     with HeadlessPage(cameras.width, cameras.height) as page:
         for i, name in enumerate(cameras.names):
@@ -95,8 +95,9 @@ def main() -> None:
                 page.wait_ready()
             shot = np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB"))
             ref = cpu_render(gaussians, cameras, i)
+            diff = np.abs(shot.astype(np.int16) - ref)
             print(f"{name:>6}  {psnr(shot, ref):7.2f}  {psnr(shot[:, ::-1], ref):8.2f}  {psnr(shot[::-1], ref):7.2f}  "
-                  f"{psnr(np.zeros_like(ref), ref):5.2f}")
+                  f"{psnr(np.zeros_like(ref), ref):5.2f}  {diff.mean():10.2f}  {(diff.max(-1) > 4).mean():8.1%}")
             if first is None:
                 first = (shot, ref)
     if args.images is not None:

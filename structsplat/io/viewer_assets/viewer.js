@@ -41,11 +41,13 @@
   renderer.setClearColor(0x000000, 1); // black background, as our rasteriser
   const scene = new L.Scene();
   let needsRender = true;
-  // preBlurAmount 0.3: the 0.3 px² low-pass of classic 3DGS (gsplat's eps2d); z-sorted, as our rasteriser
-  const spark = new L.SparkRenderer({ renderer, preBlurAmount: 0.3, sortRadial: false, onDirty: () => { needsRender = true; } });
+  // preBlurAmount 0.3: the 0.3 px² low-pass of classic 3DGS (gsplat's eps2d); z-sorted, as our rasteriser;
+  // extended splats (float32 centres, float16 colours and log scales) rather than Spark's 16-byte packing
+  // (8-bit log scales, 16-bit centres): 1-2 dB closer to our CPU render (docs/viewer.md)
+  const spark = new L.SparkRenderer({ renderer, preBlurAmount: 0.3, sortRadial: false, accumExtSplats: true, onDirty: () => { needsRender = true; } });
   scene.add(spark);
 
-  const camera = new L.PerspectiveCamera(50, 1, config.near || 0.01, config.far || 1000);
+  const camera = new L.PerspectiveCamera(50, 1, config.near, config.far);
   let intrinsics = null; // the K of the last source camera jumped to: {fx, fy, cx, cy, width, height}
   let viewChangedAt = performance.now();
   let stableFrames = 0;
@@ -182,8 +184,8 @@
   const bytes = sceneBytes();
   const source = config.scene || {};
   const mesh = bytes
-    ? new L.SplatMesh({ fileBytes: bytes, fileName: source.name || "scene.spz" })
-    : new L.SplatMesh({ url: source.url, fileName: source.name || source.url });
+    ? new L.SplatMesh({ fileBytes: bytes, fileName: source.name || "scene.spz", extSplats: true })
+    : new L.SplatMesh({ url: source.url, fileName: source.name || source.url, extSplats: true });
   scene.add(mesh);
   mesh.initialized.then(
     () => {
