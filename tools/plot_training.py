@@ -61,8 +61,9 @@ def main(argv: list[str] | None = None) -> int:
     fig, axes = plt.subplots(2, 2, figsize=(11, 7))
     ax = axes[0, 0]
     for key, label in (("loss", "total"), ("camera", "camera"), ("depth_gt", "depth (rel.)"), ("mse", "L2")):
-        if key in train[0]:
-            ax.plot(steps, _smooth([r[key] for r in train]), label=label)
+        rows = [r for r in train if key in r]
+        if rows:
+            ax.plot([r["step"] for r in rows], _smooth([r[key] for r in rows]), label=label)
     ax.set_yscale("log")
     ax.set_xlabel("step")
     ax.set_title("training loss terms (moving mean of 20 records)")
@@ -71,7 +72,10 @@ def main(argv: list[str] | None = None) -> int:
                                                 lambda h: h * max(steps[-1], 1) / max(train[-1]["cpu_hours"], 1e-9)))
     top.set_xlabel("CPU-hours")
     ax = axes[0, 1]
-    ax.plot(steps, _smooth([r["psnr"] for r in train]), label="train views (sources + targets)")
+    rendered = [r for r in train if "psnr" in r]  # geometry-only stages render nothing
+    if rendered:
+        ax.plot([r["step"] for r in rendered], _smooth([r["psnr"] for r in rendered]),
+                label="train views (sources + targets)")
     if evals:
         es = [r["step"] for r in evals]
         ax.plot(es, [r["eval_psnr"] for r in evals], "o-", label="held-out targets")

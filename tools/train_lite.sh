@@ -1,12 +1,20 @@
 #!/usr/bin/env bash
-# Start or continue the structsplat-lite training in the background; safe to run at any time.
-#   tools/train_lite.sh [RUN_DIR] [THREADS]      (default: /work/runs/lite outside the work tree, 2 threads)
+# Start or continue a structsplat-lite training stage in the background; safe to run at any time.
+#   tools/train_lite.sh [RUN_DIR] [THREADS] [CONFIG] [OVERRIDES...]
+#       RUN_DIR   default /work/runs/lite (outside the work tree); THREADS default 2;
+#       CONFIG    default examples/train_lite.yaml
+# The curriculum (docs/training.md) as run here:
+#   stage 1: tools/train_lite.sh /work/runs/lite 2 examples/train_lite.yaml --stop_after=1600
+#   stage 2: tools/train_lite.sh /work/runs/lite-geometry 2 examples/train_lite_geometry.yaml \
+#                --model.preset=/work/runs/lite-stage1-step_0001600      (a copy of stage 1's step 1600)
 # Resumes from RUN_DIR's latest checkpoint when there is one, else starts; never runs two at once.
-# Log: RUN_DIR.log. Stop with: pkill -f "structsplat_cli train"  (a checkpoint every 50 steps).
+# Log: RUN_DIR.log. Stop with: pkill -f "structsplat_cli train"  (checkpoints every ckpt_every steps).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUN="${1:-/work/runs/lite}"
 THREADS="${2:-2}"
+CONFIG="${3:-examples/train_lite.yaml}"
+shift $(( $# < 3 ? $# : 3 ))
 if pgrep -f "structsplat_cli train" >/dev/null; then
     echo "a training run is already going: $(pgrep -af 'structsplat_cli train' | head -1)"
     exit 0
@@ -14,6 +22,6 @@ fi
 mkdir -p "$(dirname "$RUN")"
 RESUME=()
 if [ -f "$RUN/checkpoints/latest" ]; then RESUME=(--resume); fi
-OMP_NUM_THREADS="$THREADS" nohup .venv/bin/structsplat train examples/train_lite.yaml "${RESUME[@]}" \
-    --output_dir="$RUN" --ckpt_every=50 --quiet >>"$RUN.log" 2>&1 &
-echo "training ${RESUME[*]:-(fresh)} in $RUN with $THREADS threads, pid $!"
+OMP_NUM_THREADS="$THREADS" nohup .venv/bin/structsplat train "$CONFIG" "${RESUME[@]}" "$@" \
+    --output_dir="$RUN" --quiet >>"$RUN.log" 2>&1 &
+echo "training $CONFIG ${RESUME[*]:-(fresh)} in $RUN with $THREADS threads, pid $!"

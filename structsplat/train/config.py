@@ -64,6 +64,9 @@ class ModelConfig:
         render_backend: rasterizer backend, "auto", "torch", "cpu" or "gsplat"
         render_camera_grad: let the rendering loss reach trainable cameras (False: detach them
             before rendering, so they learn from the camera loss only)
+        geometry_only: a geometry stage of a curriculum: only the aggregator and camera head run, on
+            every view of a sample in frame order, trained by the camera loss alone (no decoder, no
+            rendering: about a quarter of a full step); needs ground-truth poses (procedural data)
     """
 
     preset: str = "structsplat-small"
@@ -71,6 +74,7 @@ class ModelConfig:
     unfreeze: list[str] = field(default_factory=list)
     render_backend: str = "auto"
     render_camera_grad: bool = True
+    geometry_only: bool = False
 
 
 @dataclass

@@ -376,7 +376,8 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
     geometry = GeometryLoss(config.loss.camera, config.loss.depth_gt, config.loss.camera_gamma) \
         if config.loss.camera > 0 or config.loss.depth_gt > 0 else None
     module = TrainStep(model, loss, config.model.render_backend, amp, geometry,
-                       render_camera_grad=config.model.render_camera_grad).to(device)
+                       render_camera_grad=config.model.render_camera_grad,
+                       geometry_only=config.model.geometry_only).to(device)
     module.train()
     params = [p for _, p in trainable_parameters(model)]
     engine = make_engine(module, params, config, info, device)
@@ -453,7 +454,8 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
                         "grad_norm": grad_norm if math.isfinite(grad_norm) else None,
                         "steps_per_s": rate, "images_per_s": rate * views_per_step}
                 logs.write(last)
-                bar.update(done, f"loss {avg['loss']:.4f}  psnr {avg['psnr']:.2f}  {rate:.2f} step/s  "
+                shown = f"psnr {avg['psnr']:.2f}" if "psnr" in avg else f"camera {avg.get('camera', 0.0):.4f}"
+                bar.update(done, f"loss {avg['loss']:.4f}  {shown}  {rate:.2f} step/s  "
                                  f"{rate * views_per_step:.1f} img/s")
             else:
                 bar.update(done)

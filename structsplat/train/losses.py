@@ -51,29 +51,28 @@ class LossTerms:
 
     Args:
         total: the weighted sum, with gradient []
-        mse: mean squared error over the rendered views []
-        ssim: mean SSIM over the rendered views (the loss uses 1 − this) []
+        mse: mean squared error over the rendered views, or None when nothing was rendered []
+        ssim: mean SSIM over the rendered views (the loss uses 1 − this), or None likewise []
         lpips: mean LPIPS, or None when LPIPS is unavailable []
-        depth: the far-depth penalty []
-        psnr: PSNR of the mean squared error, for logs []
+        depth: the far-depth penalty, or None likewise []
+        psnr: PSNR of the mean squared error, for logs, or None likewise []
         camera: the camera supervision term, when the batch had ground-truth poses []
         depth_gt: the depth supervision term (mean relative error), when it had depths []
     """
 
     total: torch.Tensor
-    mse: torch.Tensor
-    ssim: torch.Tensor
+    mse: torch.Tensor | None
+    ssim: torch.Tensor | None
     lpips: torch.Tensor | None
-    depth: torch.Tensor
-    psnr: torch.Tensor
+    depth: torch.Tensor | None
+    psnr: torch.Tensor | None
     camera: torch.Tensor | None = None
     depth_gt: torch.Tensor | None = None
 
     def as_floats(self) -> dict[str, float]:
-        """The parts as Python floats (``lpips`` omitted when unavailable)."""
-        out = {"loss": float(self.total.detach()), "mse": float(self.mse), "ssim": float(self.ssim),
-               "depth": float(self.depth), "psnr": float(self.psnr)}
-        for name in ("lpips", "camera", "depth_gt"):
+        """The parts as Python floats (those that are None omitted)."""
+        out = {"loss": float(self.total.detach())}
+        for name in ("mse", "ssim", "depth", "psnr", "lpips", "camera", "depth_gt"):
             value = getattr(self, name)
             if value is not None:
                 out[name] = float(value)

@@ -31,7 +31,7 @@ from torch import nn
 from structsplat.geometry.quaternions import matrix_to_quat, quat_multiply
 from structsplat.models.structsplat import StructSplat
 from structsplat.render import rasterize, resolve_backend
-from structsplat.train.losses import GeometryLoss, LossTerms, StructSplatLoss
+from structsplat.train.losses import GeometryLoss, LossTerms, StructSplatLoss, camera_loss
 
 __all__ = ["FROZEN_BY_DEFAULT", "Batch", "TrainStep", "freeze", "gaussians_in_camera", "render_views",
            "trainable_parameters"]
@@ -173,12 +173,17 @@ class TrainStep(nn.Module):
         geometry_loss: camera and depth supervision, used when a batch carries ground truth
         render_camera_grad: let the rendering loss reach the predicted cameras (False: the cameras
             are detached before rendering; they then learn from the camera loss alone)
+        geometry_only: run only the aggregator and camera head on all views and train them by the
+            camera loss (a curriculum's geometry stage; see :meth:`geometry_terms`)
     """
 
     def __init__(self, model: StructSplat, loss: StructSplatLoss, render_backend: str = "auto",
                  autocast_dtype: torch.dtype | None = None, geometry_loss: GeometryLoss | None = None,
-                 render_camera_grad: bool = True) -> None:
+                 render_camera_grad: bool = True, geometry_only: bool = False) -> None:
         super().__init__()
+        if geometry_only and (geometry_loss is None or geometry_loss.camera_weight <= 0):
+            raise ValueError("geometry_only training needs the camera loss (loss.camera > 0)")
+        self.geometry_only = geometry_only
         self.model = model
         self.loss = loss
         self.render_backend = render_backend
@@ -214,6 +219,8 @@ class TrainStep(nn.Module):
         Returns:
             The loss terms (``total`` has the gradient).
         """
+        if self.geometry_only:
+            return self.geometry_terms(sources, targets, frame_order, gt_pose_enc)
         m = self.model
         b, s, _, h, w = sources.shape
         geometry_trains = any(p.requires_grad for p in m.aggregator.parameters()) or \
@@ -243,3 +250,33 @@ class TrainStep(nn.Module):
             joint = tc.joint_pose_enc if tc is not None else None
             terms = self.geometry_loss.add_to(terms, pred.pose_enc_list, joint, pred.depth, gt_pose_enc, gt_depth)
         return terms
+
+    def geometry_terms(self, sources: torch.Tensor, targets: torch.Tensor, frame_order: torch.Tensor,
+                       gt_pose_enc: torch.Tensor | None) -> LossTerms:
+        """Camera loss of the aggregator and camera head alone, on every view in frame order.
+
+        The views go in as the joint run of :meth:`StructSplat.predict_target_cameras` feeds them (the
+        first in frame order, the first source, is the reference camera of the ground truth); each
+        refinement iteration is weighted as in :class:`GeometryLoss`. The rendering terms are absent
+        (None): nothing is decoded or rendered.
+
+        Args:
+            sources: source views [B, S, 3, H, W]
+            targets: target views [B, T, 3, H, W]
+            frame_order: positions into ``cat(sources, targets)`` in frame order [B, S + T]
+            gt_pose_enc: ground-truth pose encodings, sources then targets [B, S + T, 9]
+        """
+        if gt_pose_enc is None:
+            raise ValueError("geometry_only training needs ground-truth poses: use procedural data (synthetic:...)")
+        images = torch.cat([sources, targets], dim=1)
+        order = torch.as_tensor(frame_order, device=images.device).long()
+        order = order.expand(images.shape[0], -1) if order.ndim == 1 else order
+        images = torch.gather(images, 1, order[:, :, None, None, None].expand_as(images))
+        gt = torch.gather(gt_pose_enc, 1, order[:, :, None].expand(-1, -1, gt_pose_enc.shape[-1]))
+        with self._autocast(sources.device):
+            _, pose_list = self.model.encode_geometry(images)
+        assert self.geometry_loss is not None
+        gamma, n = self.geometry_loss.gamma, len(pose_list)
+        cam = sum(gamma ** (n - 1 - i) * camera_loss(p, gt) for i, p in enumerate(pose_list))
+        return LossTerms(total=self.geometry_loss.camera_weight * cam, mse=None, ssim=None, lpips=None, depth=None,
+                         psnr=None, camera=cam.detach())

@@ -114,3 +114,40 @@ def test_training_on_procedural_scenes_supervises_geometry_and_logs_held_out_met
         changed = [k for k in after if k.startswith(prefix) and after[k].is_floating_point()
                    and not torch.equal(after[k], before[k])]
         assert changed, f"nothing under {prefix} trained"
+
+
+def test_a_geometry_only_stage_trains_the_geometry_towers_alone_on_the_camera_loss(tmp_path):
+    torch.manual_seed(0)
+    cfg = load_config(None, [
+        "model.preset=structsplat-small", "model.weights=random", "model.render_backend=cpu",
+        "model.unfreeze=[aggregator,camera_head]", "model.geometry_only=true",
+        "data.roots=[synthetic:0-99]", "data.gap=6", "data.num_targets=2", "data.synthetic_frames=12",
+        "loss.lpips=0", "loss.camera=1", "steps=2", "batch_size=2", "log_every=1",
+        "ckpt_every=2", "device=cpu", "precision=fp32", "tensorboard=false", f"output_dir={tmp_path / 'run'}"])
+    from structsplat.models.presets import create_model
+
+    before = {k: v.clone() for k, v in create_model("structsplat-small", random_init=True).model.state_dict().items()}
+    torch.manual_seed(0)
+    result = train(cfg, quiet=True)
+    rows = [r for r in read_metrics(tmp_path / "run") if "loss" in r]
+    assert [r["step"] for r in rows] == [1, 2]
+    assert all("camera" in r and "psnr" not in r and r["loss"] == pytest.approx(r["camera"]) for r in rows)
+    after = result.model.state_dict()
+    for prefix, trains in (("aggregator.", True), ("camera_head.", True), ("sem_encoder.", False),
+                           ("gaussian_predictor.", False)):
+        changed = [k for k in after if k.startswith(prefix) and after[k].is_floating_point()
+                   and not torch.equal(after[k], before[k])]
+        assert bool(changed) == trains, (prefix, changed[:3])
+
+
+def test_geometry_only_without_poses_or_camera_loss_is_refused(tmp_path):
+    from structsplat.models.presets import create_model
+    from structsplat.train.step import TrainStep
+
+    model = create_model("structsplat-small", random_init=True).model
+    with pytest.raises(ValueError, match="loss.camera"):
+        TrainStep(model, torch.nn.Module(), geometry_only=True)
+    step = TrainStep(model, torch.nn.Module(), geometry_loss=GeometryLoss(1.0, 0.0), geometry_only=True)
+    views = torch.rand(1, 2, 3, *model.image_size)
+    with pytest.raises(ValueError, match="ground-truth poses"):
+        step(views, views[:, :0], torch.arange(2)[None], None)
