@@ -199,8 +199,8 @@ def run_batch_ray(inputs: list[str], root: str | os.PathLike, *, model: str, opt
     if todo:
         # Ray's own notes to the driver (a worker that died) go to stderr, so stdout stays the caller's
         with contextlib.redirect_stdout(sys.stderr):
-            _connect(ray, options.address)
             try:
+                _connect(ray, options.address)
                 _drive(ray, todo, root, model, options, dict(reconstruct_options or {}), dict(save_options or {}),
                        reporter, task, report)
             finally:
@@ -227,7 +227,11 @@ def _drive(ray, todo: list[RayBatchItem], root: Path, model: str, options: RayOp
     pool = _Pool()
     waiting: dict = {}  # ref -> ("info", key, None, t) or ("run", key, name, t)
     probe = None if options.gather else root / f".ray-shared-check.partial-{secrets.token_hex(6)}"
-    report["ray"] = {"address": ray.get_runtime_context().gcs_address, "plan": asdict(plan),
+    try:
+        address = ray.get_runtime_context().gcs_address
+    except Exception:  # not known to every kind of driver (Ray Client)
+        address = options.address
+    report["ray"] = {"address": address, "plan": asdict(plan),
                      "gather": options.gather, "workers": {}}
 
     def start() -> None:
@@ -269,8 +273,8 @@ def _drive(ray, todo: list[RayBatchItem], root: Path, model: str, options: RayOp
                         _start_failed(pool, dispatcher, key, exc, plan)
                     else:
                         _died(pool, dispatcher, by_name[name], key, exc, t0, reporter, task)
-                    if not dispatcher.done:
-                        start()
+                    if dispatcher.pending and dispatcher.alive() < plan.count:
+                        start()  # a replacement, while inputs wait
                 except ray.exceptions.RayTaskError as exc:  # run() itself raised (not the input's error)
                     item = by_name[dispatcher.finished(key)]
                     failed = SceneResult(item.name, "failed", _line(exc), started=t0)
@@ -302,7 +306,7 @@ def _start_failed(pool: _Pool, dispatcher: Dispatcher, key: int, exc: BaseExcept
     dispatcher.died(key)
     pool.handles.pop(key, None)
     pool.start_failures += 1
-    if not pool.ever_ready and pool.start_failures >= plan.count:
+    if (not pool.ever_ready and pool.start_failures >= plan.count) or pool.start_failures >= 3 * plan.count + 3:
         raise StructsplatError(f"the Ray workers could not start: {_line(exc)}")
 
 

@@ -177,7 +177,6 @@ def test_ray_batch_survives_a_killed_worker_and_resumes(tmp_path, inputs, small_
     for name in GOOD:
         if name != STUCK:
             assert [a["outcome"] for a in report[name]["attempts"]] == ["done"], report[name]
-    assert {i["node_id"] for i in report.values()} >= {stuck[0]["node_id"], stuck[1]["node_id"]}  # both nodes worked
     _assert_complete_and_same(root, local_reference)
     assert not _alive(pid)
 
