@@ -253,6 +253,19 @@ class HeadlessPage:
                 raise PageError(f"not ready after {wait_s:.0f} s; console: {self.console[-5:]}")
             time.sleep(0.25)
 
+    def drag(self, start: tuple[float, float], end: tuple[float, float], steps: int = 10) -> None:
+        """Press the left mouse button at ``start``, move to ``end`` in ``steps`` moves, release (CSS pixels)."""
+        (x0, y0), (x1, y1) = start, end
+        self.call("Input.dispatchMouseEvent", {"type": "mouseMoved", "x": x0, "y": y0})
+        self.call("Input.dispatchMouseEvent", {"type": "mousePressed", "x": x0, "y": y0, "button": "left",
+                                               "buttons": 1, "clickCount": 1})
+        for k in range(1, steps + 1):
+            x, y = x0 + (x1 - x0) * k / steps, y0 + (y1 - y0) * k / steps
+            self.call("Input.dispatchMouseEvent", {"type": "mouseMoved", "x": x, "y": y, "button": "left",
+                                                   "buttons": 1})
+        self.call("Input.dispatchMouseEvent", {"type": "mouseReleased", "x": x1, "y": y1, "button": "left",
+                                               "buttons": 0, "clickCount": 1})
+
     def screenshot(self) -> bytes:
         """A PNG of the viewport."""
         return base64.b64decode(self.call("Page.captureScreenshot", {"format": "png"})["data"])

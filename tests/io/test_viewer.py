@@ -192,9 +192,19 @@ def test_file_page_matches_the_cpu_render_at_both_cameras(scene, chromium, tmp_p
         page.evaluate("window.structsplat.setCamera(0)")  # a jump, as the camera buttons do
         page.wait_ready()
         front = png_rgb(page.screenshot())
+        page.drag((W / 2, H / 2), (W / 2 + 60, H / 2 + 20))  # orbit: the view turns
+        assert page.evaluate("window.structsplatReady") is False
+        page.wait_ready()
+        orbited = png_rgb(page.screenshot())
+        page.evaluate("window.structsplat.mode('fly'); window.structsplat.setCamera(0)")  # fly controls, back at 0
+        page.wait_ready()
+        back = png_rgb(page.screenshot())
         assert page.evaluate("window.structsplatError") is None, page.console
+    ref0 = cpu_render(gaussians, cameras, 0)
     check_against(turned, cpu_render(gaussians, cameras, 1), "camera 1 (hash)")
-    check_against(front, cpu_render(gaussians, cameras, 0), "camera 0 (jump)")
+    check_against(front, ref0, "camera 0 (jump)")
+    assert psnr(orbited, ref0) < WRONG_MAX, "dragging did not turn the view"
+    check_against(back, ref0, "camera 0 again, fly controls")
 
 
 def test_served_page_fetches_the_scene_and_matches(scene, chromium, tmp_path) -> None:

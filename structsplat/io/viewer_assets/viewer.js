@@ -49,7 +49,6 @@
 
   const camera = new L.PerspectiveCamera(50, 1, config.near, config.far);
   let intrinsics = null; // the K of the last source camera jumped to: {fx, fy, cx, cy, width, height}
-  let viewChangedAt = performance.now();
   let stableFrames = 0;
 
   function applyProjection() {
@@ -77,7 +76,6 @@
   function changed() {
     needsRender = true;
     window.structsplatReady = false;
-    viewChangedAt = performance.now();
     stableFrames = 0;
   }
 
@@ -92,6 +90,7 @@
     const forward = new L.Vector3(0, 0, -1).applyQuaternion(camera.quaternion);
     orbit = new L.OrbitControls(camera, canvas);
     orbit.enableDamping = true;
+    orbit.dampingFactor = 0.15; // settles in fewer frames than three.js's 0.05 (software WebGL draws few a second)
     orbit.target.copy(camera.position).addScaledVector(forward, distance);
     orbit.addEventListener("change", changed);
     orbit.update();
@@ -215,10 +214,12 @@
     if (orbit) orbit.update(dt);
     if (needsRender) {
       needsRender = false;
-      renderer.render(scene, camera);
+      renderer.render(scene, camera); // Spark decides here whether the view moved enough to sort again
     }
-    // ready: the mesh is loaded and a sort that began after the last view change has been drawn
-    const settled = mesh.isInitialized && !spark.sorting && !spark.sortDirty && spark.lastSortTime > viewChangedAt;
+    // ready: the mesh is loaded, the view has not changed since the last frame drawn, and Spark has no sort
+    // running or pending (it re-sorts only past 0.001 units or about 2.6 degrees; a frame in between is
+    // drawn for the current camera with the order of a nearby view); then one more frame is drawn
+    const settled = mesh.isInitialized && !needsRender && !spark.sorting && !spark.sortDirty;
     stableFrames = settled ? stableFrames + 1 : 0;
     if (stableFrames === 1) needsRender = true; // draw once more with the finished order
     if (stableFrames === 2 && !window.structsplatReady) {
