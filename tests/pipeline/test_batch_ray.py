@@ -189,15 +189,18 @@ def test_ray_batch_survives_a_killed_worker_and_resumes(tmp_path, inputs, small_
     _assert_complete_and_same(root, local_reference)
 
 
-def test_ray_batch_gather_writes_through_the_driver(tmp_path, inputs, small_checkpoint, cluster, local_reference):
+def test_ray_auto_joins_ray_address_and_gathers_through_the_driver(tmp_path, inputs, small_checkpoint, cluster, local_reference):
     root = tmp_path / "scenes"
     args = ["batch", *inputs, "--out", root, "--model", small_checkpoint, "--no-flythrough", "--json",
-            "--ray", cluster.address, "--ray-cpus-per-worker", "1", "--gather"]
-    result = subprocess.run(_cli(args), capture_output=True, text=True, env=cluster.env(), timeout=300)
+            "--ray", "auto", "--ray-cpus-per-worker", "1", "--gather"]  # auto: joins RAY_ADDRESS
+    result = subprocess.run(_cli(args), capture_output=True, text=True, env=cluster.env(RAY_ADDRESS=cluster.address),
+                            timeout=300)
     assert result.returncode == 1, result.stderr
     items = {i["name"]: i for i in json.loads(result.stdout)["items"]}  # stdout is the JSON alone
     assert {n: i["status"] for n, i in items.items()} == {**dict.fromkeys(GOOD, "done"), "broken": "failed"}
-    assert json.loads((root / "batch_report.json").read_text())["ray"]["gather"] is True
+    ray_record = json.loads((root / "batch_report.json").read_text())["ray"]
+    assert ray_record["gather"] is True and ray_record["address"] == cluster.address
+    assert len(ray_record["workers"]) == 2
     _assert_complete_and_same(root, local_reference)
 
 
