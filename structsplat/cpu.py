@@ -3,7 +3,7 @@
 PyTorch runs bfloat16 matrix products and convolutions through oneDNN; on a CPU without native
 bf16 instructions (AMX-BF16, AVX512_BF16, or Arm's BF16) oneDNN emulates them, which is many times
 slower than float32 (on an AVX2 AMD EPYC a 1024³ matmul took 3.0 s in bf16 against 0.05 s in fp32,
-issue 13). So ``--dtype auto`` stays float32 on the CPU, an explicit ``--dtype bf16`` on such a
+issue 13). So ``--dtype auto`` stays float32 on such a CPU (bf16 where it is native), an explicit ``--dtype bf16`` on such a
 CPU is told so in one line, and no hint suggests bf16 there.
 
 A cap on oneDNN's instruction set (``ONEDNN_MAX_CPU_ISA`` / ``DNNL_MAX_CPU_ISA``, e.g. ``AVX2``, which

@@ -150,14 +150,31 @@ def resolve_device(device: str) -> torch.device:
     return torch.device(device)
 
 
-def resolve_dtype(dtype: str, device: torch.device) -> torch.dtype:
-    """"auto" is bf16 on CUDA (as the official demo) and float32 on the CPU."""
+def dtype_choice(dtype: str, device: torch.device) -> tuple[torch.dtype, str]:
+    """The compute dtype for ``--dtype`` on ``device``, and why (recorded in ``report.json``).
+
+    "auto" is bf16 on CUDA (as the official demo) and on a CPU whose bf16 is native (AMX-BF16 or
+    AVX512-BF16: the official preset's forward 16.6 s against 94.7 s in fp32 on this project's
+    Xeon, docs/benchmarks.md), else float32 (emulated bf16 is many times slower, issue 13).
+    """
     table = {"fp32": torch.float32, "float32": torch.float32, "bf16": torch.bfloat16, "bfloat16": torch.bfloat16}
     if dtype == "auto":
-        return torch.bfloat16 if device.type == "cuda" else torch.float32
+        if device.type == "cuda":
+            return torch.bfloat16, "auto: bf16 on CUDA"
+        if device.type == "cpu":
+            info = cpu_info()
+            if info.bf16_native:
+                return torch.bfloat16, f"auto: bf16, native on this CPU ({', '.join(info.bf16_flags)})"
+            return torch.float32, f"auto: fp32, bf16 would be emulated on this CPU ({info.capability})"
+        return torch.float32, f"auto: fp32 on {device.type}"
     if dtype not in table:
         raise StructsplatError(f"--dtype {dtype}: choose auto, fp32 or bf16")
-    return table[dtype]
+    return table[dtype], "asked for"
+
+
+def resolve_dtype(dtype: str, device: torch.device) -> torch.dtype:
+    """The compute dtype of :func:`dtype_choice` (without the reason)."""
+    return dtype_choice(dtype, device)[0]
 
 
 def _as_loaded(model: str | os.PathLike | LoadedModel | None, weights, progress: bool) -> LoadedModel:
@@ -220,7 +237,7 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
     net = loaded.model
     pre = preprocess_images(images, net.image_size)
     dev = resolve_device(device)
-    dt = resolve_dtype(dtype, dev)
+    dt, dtype_reason = dtype_choice(dtype, dev)
     if dev.type == "cpu" and dt == torch.bfloat16 and bf16_slow_note() is not None:
         reporter.note(bf16_slow_note())
 
@@ -250,7 +267,8 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
         depths = depths.transpose(1, 2).contiguous()
         views_t = views_t.transpose(2, 3).contiguous()
     settings = {"views": views, "strategy": strategy, "start": start, "end": end, "every": every,
-                "device": str(dev), "dtype": str(dt).removeprefix("torch."), "prune": prune.__dict__,
+                "device": str(dev), "dtype": str(dt).removeprefix("torch."),
+                "dtype_reason": dtype_reason, "prune": prune.__dict__,
                 "preprocess": pre.as_dict(), "gaussians_predicted": int(pred.means.shape[1]),
                 "allocator": active_allocator(), "low_memory": low_memory,
                 "head_views_per_chunk": 1 if per_view else 8,

@@ -104,7 +104,8 @@ def info(json_out: bool = typer.Option(False, "--json", help="Print a JSON objec
     cpu = data["cpu"]
     cap = f", oneDNN capped at {cpu['onednn_isa_cap']}" if cpu.get("onednn_isa_cap") else ""
     console.print(f"CPU: {cpu['model']}, {cpu['capability']}{cap}, bf16 "
-                  + (f"native ({', '.join(cpu['bf16_flags'])})" if cpu["bf16_native"] else "emulated (fp32 is faster)"))
+                  + (f"native ({', '.join(cpu['bf16_flags'])}): --dtype auto runs bf16 here" if cpu["bf16_native"]
+                     else "emulated (fp32 is faster): --dtype auto runs fp32 here"))
     alloc = data["allocator"]
     heavy = "the system malloc" if alloc["heavy_commands"] == "system" else f"{alloc['heavy_commands']} preloaded"
     line = f"Memory allocator: {'/'.join(alloc['commands'])} run with {heavy}"

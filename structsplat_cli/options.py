@@ -9,7 +9,7 @@ STRATEGY = typer.Option("uniform", "--strategy", help="View sampling: uniform, s
 MODEL = typer.Option("auto", "--model", help="auto (the official model when its weights are on this machine, "
                      "else the bundled structsplat-lite), a preset name, a checkpoint folder or file, or hf://.")
 DEVICE = typer.Option("auto", "--device", help="auto, cpu or cuda.")
-DTYPE = typer.Option("auto", "--dtype", help="auto, fp32 or bf16.")
+DTYPE = typer.Option("auto", "--dtype", help="auto (bf16 on CUDA and on CPUs with native bf16, else fp32), fp32 or bf16.")
 LOW_MEMORY = typer.Option(False, "--low-memory", help="Decode one view at a time (about 3 GB less at the "
                           "official size; outputs within about 1e-6 of the default). Always on for bf16 "
                           "on the CPU.")

@@ -121,8 +121,11 @@ def test_out_of_memory_names_the_option_that_fits(fox, out, small_checkpoint, mo
     _expect([fox, "--out", out, "--model", small_checkpoint, "--views", 4, "-q"], 1, "out of memory",
             "running 4 views on cpu: try --low-memory or --views 2", out=out)
     monkeypatch.setattr(pipeline, "cpu_info", _cpu(native=True))
-    _expect([fox, "--out", out, "--model", small_checkpoint, "--views", 4, "-q"], 1, "out of memory",
-            "try --low-memory, --views 2 or --dtype bf16", out=out)
+    _expect([fox, "--out", out, "--model", small_checkpoint, "--views", 4, "-q", "--dtype", "fp32"], 1,
+            "out of memory", "try --low-memory, --views 2 or --dtype bf16", out=out)
+    # native bf16: --dtype auto runs bf16 already, so it is not suggested again
+    _expect([fox, "--out", out, "--model", small_checkpoint, "--views", 4, "-q"], 1,
+            "running 4 views on cpu: try --views 2", out=out)
     _expect([fox, "--out", out, "--model", small_checkpoint, "--views", 4, "-q", "--low-memory", "--dtype", "bf16"],
             1, "running 4 views on cpu: try --views 2", out=out)
     # bf16 on the CPU decodes view by view already, so --low-memory would change nothing

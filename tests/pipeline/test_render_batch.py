@@ -22,7 +22,7 @@ runner = CliRunner()
 def scene(tmp_path_factory, fox, small_checkpoint):
     out = tmp_path_factory.mktemp("scene") / "fox"
     result = runner.invoke(app, ["reconstruct", str(fox), "--out", str(out), "--model", str(small_checkpoint),
-                                 "--no-flythrough", "--quiet"])
+                                 "--no-flythrough", "--quiet", "--dtype", "fp32"])  # the same scene on every CPU kind
     assert result.exit_code == 0, result.output
     return out
 
