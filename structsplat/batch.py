@@ -103,6 +103,32 @@ def remove_stale_partials(root: Path) -> list[Path]:
     return removed
 
 
+def plan_batch(inputs: list[str], root: Path, make_item: Callable[[str, str], BatchItem] = BatchItem,
+               ) -> tuple[list[BatchItem], list[BatchItem]]:
+    """Create ``root``, clear what a killed run left there, and list a batch's items.
+
+    Args:
+        inputs: inputs as given on the command line (expanded with :func:`expand_inputs`)
+        root: the output folder
+        make_item: builds an item from (input, output name)
+
+    Returns:
+        (every item, in input order; those still to do). An item whose folder has its
+        ``report.json`` was done before: its status is "skipped".
+    """
+    root.mkdir(parents=True, exist_ok=True)
+    remove_stale_partials(root)
+    expanded = expand_inputs(inputs)
+    items = [make_item(i, n) for i, n in zip(expanded, output_names(expanded), strict=True)]
+    todo = []
+    for item in items:
+        if (root / item.name / "report.json").is_file():
+            item.status = "skipped"
+        else:
+            todo.append(item)
+    return items, todo
+
+
 def run_batch(inputs: list[str], root: str | os.PathLike, *, model: LoadedModel | Callable[[], LoadedModel],
               workers: int = 1,
               reconstruct_options: dict | None = None, save_options: dict | None = None,
@@ -124,19 +150,10 @@ def run_batch(inputs: list[str], root: str | os.PathLike, *, model: LoadedModel 
     """
     reporter = reporter or Reporter()
     root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
-    remove_stale_partials(root)
-    expanded = expand_inputs(inputs)
-    items = [BatchItem(i, n) for i, n in zip(expanded, output_names(expanded), strict=True)]
+    items, todo = plan_batch(inputs, root)
     ropts = dict(reconstruct_options or {})
     view_keys = ("views", "strategy", "start", "end", "every", "skip_bad")
     view_opts = {k: ropts[k] for k in view_keys if k in ropts}
-    todo = []
-    for item in items:
-        if (root / item.name / "report.json").is_file():
-            item.status = "skipped"
-        else:
-            todo.append(item)
     task = reporter.task(f"batch ({len(todo)} to do, {len(items) - len(todo)} done before)", total=len(todo))
     pool = ThreadPoolExecutor(max_workers=workers) if workers > 0 else None
 

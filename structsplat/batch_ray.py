@@ -35,7 +35,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from structsplat.batch import BatchItem, expand_inputs, output_names, remove_stale_partials
+from structsplat.batch import BatchItem, plan_batch, remove_stale_partials
 from structsplat.errors import StructsplatError
 from structsplat.io.atomic import write_json_atomic
 from structsplat.progress import Reporter
@@ -183,16 +183,7 @@ def run_batch_ray(inputs: list[str], root: str | os.PathLike, *, model: str, opt
     ray = import_ray()
     reporter = reporter or Reporter()
     root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
-    remove_stale_partials(root)
-    expanded = expand_inputs(inputs)
-    items = [RayBatchItem(i, n) for i, n in zip(expanded, output_names(expanded), strict=True)]
-    todo = []
-    for item in items:
-        if (root / item.name / "report.json").is_file():
-            item.status = "skipped"
-        else:
-            todo.append(item)
+    items, todo = plan_batch(inputs, root, RayBatchItem)
     report: dict = {"items": items, "ray": None}
     _write_report(root, report)
     task = reporter.task(f"batch on Ray ({len(todo)} to do, {len(items) - len(todo)} done before)", total=len(todo))

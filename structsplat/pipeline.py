@@ -24,7 +24,7 @@ from structsplat.allocator import active as active_allocator
 from structsplat.cpu import bf16_slow_note, cpu_info
 from structsplat.errors import PartialOutputError, StructsplatError
 from structsplat.flythrough import FlythroughOptions, write_flythrough
-from structsplat.io.atomic import write_bytes_atomic, write_json_atomic
+from structsplat.io.atomic import replace_folder, write_bytes_atomic, write_json_atomic
 from structsplat.io.cameras import ViewMeta, write_cameras_json
 from structsplat.io.colmap import write_colmap_text
 from structsplat.io.depth import robust_near_far, write_depth_maps
@@ -417,22 +417,6 @@ def prepare_output(out: Path, force: bool) -> Path:
     return tmp
 
 
-def _publish(tmp: Path, out: Path) -> None:
-    """Move the finished temporary folder into place (replacing ``out`` when forced)."""
-    old = None
-    if out.exists():
-        old = out.parent / f".{out.name}.old-{os.getpid()}"
-        os.replace(out, old)
-    try:
-        os.replace(tmp, out)
-    except BaseException:
-        if old is not None:
-            os.replace(old, out)  # the replaced folder goes back
-        raise
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-
-
 def save_reconstruction(rec: Reconstruction, out: Path, *, force: bool, colmap: bool, depth: bool,
                         flythrough: FlythroughOptions | None, rerun: str | None, reporter: Reporter,
                         preview: bool = True, export: Sequence[str] = DEFAULT_EXPORT,
@@ -535,7 +519,7 @@ def save_reconstruction(rec: Reconstruction, out: Path, *, force: bool, colmap: 
             "versions": versions(), "timings": rec.timings,
         }
         write_json_atomic(tmp / "report.json", report)
-        _publish(tmp, out)
+        replace_folder(tmp, out)
     except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
         remove_created(created, out.parent)

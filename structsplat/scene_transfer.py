@@ -15,6 +15,8 @@ import os
 import shutil
 from pathlib import Path, PurePosixPath
 
+from structsplat.io.atomic import replace_folder
+
 __all__ = ["SceneFiles", "pack_scene", "publish_scene", "scene_bytes"]
 
 #: A scene folder's files: POSIX path relative to the folder -> content.
@@ -103,18 +105,7 @@ def publish_scene(files: SceneFiles, out: str | os.PathLike) -> Path:
                 os.fsync(f.fileno())
         for folder in sorted(folders, key=lambda p: len(p.parts), reverse=True):
             _fsync(folder)
-        old = None
-        if out.exists():
-            old = out.parent / f".{out.name}.old-{os.getpid()}"
-            os.replace(out, old)
-        try:
-            os.replace(tmp, out)
-        except BaseException:
-            if old is not None:
-                os.replace(old, out)
-            raise
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        replace_folder(tmp, out)
         _fsync(out.parent)
     except FileExistsError as exc:
         shutil.rmtree(tmp, ignore_errors=True)

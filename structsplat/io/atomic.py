@@ -43,6 +43,7 @@ __all__ = [
     "final_name",
     "is_temp_name",
     "remove_stale_temps",
+    "replace_folder",
 ]
 
 # ".<stem>.<12 hex digits>.tmp<suffix>": the pattern is specific enough that remove_stale_temps
@@ -257,3 +258,31 @@ def remove_stale_temps(folder: str | os.PathLike[str]) -> list[Path]:
             _remove_quietly(entry)
             removed.append(entry)
     return removed
+
+
+def replace_folder(tmp: str | os.PathLike[str], out: str | os.PathLike[str]) -> None:
+    """Move a finished temporary folder to ``out`` by rename, replacing a folder already there.
+
+    An existing ``out`` is first renamed aside (``.NAME.old-PID``) and deleted only once the new
+    folder is in place; if the move fails, it goes back, so ``out`` is always either the old
+    folder or the new one, never a mix. ``tmp`` and ``out`` must be on the same file system.
+
+    Args:
+        tmp: the complete folder (usually a sibling of ``out`` with a temporary name)
+        out: where it goes
+    """
+    import shutil
+
+    tmp, out = Path(tmp), Path(out)
+    old = None
+    if out.exists():
+        old = out.parent / f".{out.name}.old-{os.getpid()}"
+        os.replace(out, old)
+    try:
+        os.replace(tmp, out)
+    except BaseException:
+        if old is not None:
+            os.replace(old, out)  # the replaced folder goes back
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)

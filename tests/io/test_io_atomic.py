@@ -191,3 +191,30 @@ def test_json_helper_output_is_parseable(tmp_path: Path) -> None:
     write_json_atomic(tmp_path / "a.json", {"x": [1, 2.5], "s": "é"})
     assert json.loads((tmp_path / "a.json").read_text(encoding="utf-8")) == {"x": [1, 2.5], "s": "é"}
     assert (tmp_path / "a.json").read_text(encoding="utf-8").endswith("\n")
+
+
+def test_replace_folder_swaps_whole_folders_and_puts_the_old_one_back_on_failure(tmp_path, monkeypatch):
+    from structsplat.io import atomic
+
+    out, new = tmp_path / "scene", tmp_path / ".scene.partial-1"
+    out.mkdir()
+    (out / "old.txt").write_text("old")
+    new.mkdir()
+    (new / "new.txt").write_text("new")
+    atomic.replace_folder(new, out)
+    assert [p.name for p in out.iterdir()] == ["new.txt"] and not new.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scene"]  # the replaced folder is gone
+
+    again = tmp_path / ".scene.partial-2"
+    again.mkdir()
+    real_replace = atomic.os.replace
+
+    def fail_second(src, dst):
+        if src == again:
+            raise OSError(28, "No space left on device")
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(atomic.os, "replace", fail_second)
+    with pytest.raises(OSError):
+        atomic.replace_folder(again, out)
+    assert [p.name for p in out.iterdir()] == ["new.txt"]  # the folder that was there is back
