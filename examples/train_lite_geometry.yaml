@@ -22,10 +22,10 @@ loss:
   camera: 1.0
   depth_gt: 0.0
 optim:
-  lr: 2.0e-4
+  lr: 5.0e-5       # 2e-4 made the camera loss climb (0.45 -> 0.75 over 1,000 steps; docs/training.md)
   weight_decay: 0.01
 schedule:
-  warmup_steps: 200
+  warmup_steps: 100
   stable_ratio: 0.9
   decay_ratio: 0.09
 steps: 40000
