@@ -67,6 +67,9 @@ class ModelConfig:
         geometry_only: a geometry stage of a curriculum: only the aggregator and camera head run, on
             every view of a sample in frame order, trained by the camera loss alone (no decoder, no
             rendering: about a quarter of a full step); needs ground-truth poses (procedural data)
+        layer_scale: with ``weights: random``, the initial LayerScale of every aggregator and camera
+            head block instead of the preset's (VGGT's 0.01, made for fine-tuning from a pretrained
+            DINO; from scratch its blocks then barely touch the tokens, docs/training.md); None keeps it
     """
 
     preset: str = "structsplat-small"
@@ -75,6 +78,7 @@ class ModelConfig:
     render_backend: str = "auto"
     render_camera_grad: bool = True
     geometry_only: bool = False
+    layer_scale: float | None = None
 
 
 @dataclass
@@ -142,6 +146,9 @@ class OptimConfig:
         weight_decay: decoupled weight decay
         eps: Adam epsilon
         grad_clip: max global gradient norm (0 disables)
+        decay_matrices_only: apply the weight decay only to weight matrices and kernels (parameters
+            of 2 or more dimensions, learned tokens excepted); biases, norms, LayerScales and tokens
+            get none (the usual rule for ViTs trained from scratch)
     """
 
     lr: float = 1e-5
@@ -149,6 +156,7 @@ class OptimConfig:
     weight_decay: float = 0.0
     eps: float = 1e-8
     grad_clip: float = 1.0
+    decay_matrices_only: bool = False
 
 
 @dataclass

@@ -55,8 +55,8 @@ class TorchEngine:
 
             self.wrapped = DistributedDataParallel(module, device_ids=[device.index] if device.type == "cuda" else None)
         o = config.optim
-        self.optimizer = torch.optim.AdamW(params, lr=o.lr, betas=tuple(o.betas), weight_decay=o.weight_decay,
-                                           eps=o.eps)
+        self.optimizer = torch.optim.AdamW(param_groups(module, params, o), lr=o.lr, betas=tuple(o.betas),
+                                           weight_decay=o.weight_decay, eps=o.eps)
 
     def set_lr(self, lr: float) -> None:
         for group in self.optimizer.param_groups:
@@ -126,7 +126,8 @@ class DeepSpeedEngine(TorchEngine):
             "bf16": {"enabled": False},  # precision is our autocast; weights stay float32
             "steps_per_print": 2**31 - 1,
         }
-        optimizer = torch.optim.AdamW(params, lr=o.lr, betas=tuple(o.betas), weight_decay=o.weight_decay, eps=o.eps)
+        optimizer = torch.optim.AdamW(param_groups(module, params, o), lr=o.lr, betas=tuple(o.betas),
+                                      weight_decay=o.weight_decay, eps=o.eps)
         self.engine, self.optimizer, _, _ = deepspeed.initialize(model=module, optimizer=optimizer,
                                                                  model_parameters=params, config=ds_config)
         self.wrapped = self.engine
@@ -157,6 +158,27 @@ class DeepSpeedEngine(TorchEngine):
     def load_extra(self, folder: Path) -> None:
         self.engine.load_checkpoint(str(folder), tag=DEEPSPEED_TAG, load_optimizer_states=True,
                                     load_lr_scheduler_states=False)
+
+
+def param_groups(module: torch.nn.Module, params: list[torch.nn.Parameter], optim) -> list[dict[str, Any]]:
+    """AdamW parameter groups: one group, or with ``optim.decay_matrices_only`` the weight matrices
+    and kernels (2+ dimensions; learned tokens and position embeddings excepted) with the decay and
+    the rest without.
+
+    Args:
+        module: the module that owns ``params`` (for their names)
+        params: the trainable parameters [P]
+        optim: the :class:`~structsplat.train.config.OptimConfig`
+    """
+    if not optim.decay_matrices_only or optim.weight_decay == 0:
+        return [{"params": list(params)}]
+    names = {id(p): n for n, p in module.named_parameters()}
+    decay, rest = [], []
+    for p in params:
+        name = names.get(id(p), "")
+        leaf = name.rsplit(".", 1)[-1]
+        (decay if p.ndim >= 2 and not leaf.endswith(("token", "pos_embed")) else rest).append(p)
+    return [{"params": decay}, {"params": rest, "weight_decay": 0.0}]
 
 
 def _check_finite(terms: LossTerms) -> None:

@@ -254,13 +254,33 @@ class TrainResult:
     model: StructSplat | None = None
 
 
+def set_layer_scale(model: StructSplat, value: float) -> int:
+    """Fill every LayerScale of the aggregator's and camera head's blocks with ``value``.
+
+    The patch embedding's ViT keeps its own (1.0). Returns the number of LayerScales set.
+    """
+    n = 0
+    with torch.no_grad():
+        for tower in (model.aggregator, model.camera_head):
+            for name, p in tower.named_parameters():
+                if name.endswith(".gamma") and not name.startswith("patch_embed."):
+                    p.fill_(value)
+                    n += 1
+    return n
+
+
 def _load_model(config: TrainConfig, resume_folder: Path | None):
     if resume_folder is not None:
         return create_model(resume_folder, progress=False).model
     spec = config.model.preset
+    if config.model.layer_scale is not None and not (spec in PRESETS and config.model.weights == "random"):
+        raise ConfigError("model.layer_scale sets the initial LayerScale: it needs a preset with weights: random")
     if spec in PRESETS:
         if config.model.weights == "random":
-            return create_model(spec, random_init=True).model
+            model = create_model(spec, random_init=True).model
+            if config.model.layer_scale is not None:
+                set_layer_scale(model, config.model.layer_scale)
+            return model
         return create_model(spec, weights=config.model.weights, progress=False).model
     return create_model(spec, progress=False).model
 

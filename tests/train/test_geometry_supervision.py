@@ -151,3 +151,33 @@ def test_geometry_only_without_poses_or_camera_loss_is_refused(tmp_path):
     views = torch.rand(1, 2, 3, *model.image_size)
     with pytest.raises(ValueError, match="ground-truth poses"):
         step(views, views[:, :0], torch.arange(2)[None], None)
+
+
+def test_from_scratch_options_layer_scale_and_decay_on_matrices_only():
+    from types import SimpleNamespace
+
+    from structsplat.models.presets import create_model
+    from structsplat.train.config import ConfigError
+    from structsplat.train.engines import param_groups
+    from structsplat.train.loop import _load_model, set_layer_scale
+
+    model = create_model("structsplat-small", random_init=True).model
+    assert set_layer_scale(model, 0.5) > 0
+    for tower in (model.aggregator, model.camera_head):
+        for name, p in tower.named_parameters():
+            if name.endswith(".gamma"):
+                assert torch.all(p == (1.0 if name.startswith("patch_embed.") else 0.5)), name
+    params = [p for _, p in model.named_parameters()]
+    named = dict(model.named_parameters())
+    decay, rest = param_groups(model, params, SimpleNamespace(decay_matrices_only=True, weight_decay=0.01))
+    assert rest["weight_decay"] == 0.0 and len(decay["params"]) + len(rest["params"]) == len(params)
+    ids = {id(p) for p in rest["params"]}
+    for name in ("aggregator.camera_token", "aggregator.frame_blocks.0.ls1.gamma", "aggregator.frame_blocks.0.norm1.weight"):
+        assert id(named[name]) in ids, name
+    assert id(named["aggregator.frame_blocks.0.attn.qkv.weight"]) not in ids
+    assert len(param_groups(model, params, SimpleNamespace(decay_matrices_only=False, weight_decay=0.01))) == 1
+    cfg = load_config(None, ["model.preset=structsplat-small", "model.layer_scale=0.1"])  # released weights
+    with pytest.raises(ConfigError, match="weights: random"):
+        _load_model(cfg, None)
+    cfg = load_config(None, ["model.preset=structsplat-small", "model.weights=random", "model.layer_scale=0.1"])
+    assert float(_load_model(cfg, None).aggregator.frame_blocks[0].ls1.gamma[0]) == pytest.approx(0.1)
