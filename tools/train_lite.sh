@@ -7,6 +7,8 @@
 #   stage 1: tools/train_lite.sh /work/runs/lite 2 examples/train_lite.yaml --stop_after=1600
 #   stage 2: tools/train_lite.sh /work/runs/lite-geometry 2 examples/train_lite_geometry.yaml \
 #                --model.preset=/work/runs/lite-stage1-step_0001600      (a copy of stage 1's step 1600)
+#   a second start (geometry from scratch, larger LayerScales; docs/training.md):
+#            tools/train_lite.sh /work/runs/lite-scratch 2 examples/train_lite_scratch.yaml
 # Resumes from RUN_DIR's latest checkpoint when there is one, else starts; never runs two at once.
 # Log: RUN_DIR.log. Stop with: pkill -f "structsplat_cli train"  (checkpoints every ckpt_every steps).
 set -euo pipefail
