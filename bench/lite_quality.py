@@ -9,7 +9,9 @@ at the model's size. For each model it prints target PSNR and SSIM, the nearest-
 (the closest source image shown at the target), source depth AbsRel (median-scaled), and the
 rotation and centre-direction errors of the target cameras; the same model with random weights
 (same seed) is the untrained reference. ``examples/fox`` (real photos with COLMAP poses; never
-trained on) is evaluated the same way, without depth (it has no ground-truth depth).
+trained on) is evaluated the same way, without depth (it has no ground-truth depth), and the
+bundled video ``examples/apple_video/apple.mp4`` (no poses: sources at frames 0 and 10, 4 targets
+between, rendering metrics only, read as ``reconstruct`` reads it).
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cases", type=int, default=50, help="held-out procedural scenes")
     ap.add_argument("--no-untrained", action="store_true", help="skip the random-weights reference")
     ap.add_argument("--no-fox", action="store_true", help="skip examples/fox")
+    ap.add_argument("--no-video", action="store_true", help="skip examples/apple_video/apple.mp4")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None, help="also write the summaries here")
     args = ap.parse_args(argv)
@@ -61,6 +64,9 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_fox:
         fox = cases_from_data([ROOT / "examples/fox"], gap=10, num_targets=4)
         runs.append((f"{loaded.name} on examples/fox", model, fox))
+    if not args.no_video:
+        video = cases_from_data([ROOT / "examples/apple_video/apple.mp4"], gap=10, num_targets=4, pose_free=True)
+        runs.append((f"{loaded.name} on examples/apple_video (no poses)", model, video))
     results = {}
     print("| model | cases | PSNR | SSIM | nearest-source PSNR | nearest-source SSIM | depth AbsRel | "
           "target rot. err (°) | no-rotation baseline (°) | target centre err (× scene depth) |")

@@ -53,6 +53,7 @@ from typing import Any
 import torch
 
 from structsplat.data.eval_crop import EvalSummary, target_metrics
+from structsplat.data.posefree import PoseFreeScene, read_pose_free
 from structsplat.data.sampling import ViewSample, load_views, target_offsets, views_for_entry
 from structsplat.data.scenes import Scene, read_eval_annotations, read_scene
 from structsplat.data.synthetic import SPEC_PREFIX, SyntheticConfig, SyntheticScene, parse_synthetic_spec
@@ -82,12 +83,13 @@ class EvalCase:
 
     Args:
         name: case name (scene path, or scene and frames)
-        scene: the scene
+        scene: the scene (a :class:`~structsplat.data.posefree.PoseFreeScene` has no cameras: its
+            camera errors are None and only the ``ours`` alignment runs)
         views: frame indices of sources and targets
     """
 
     name: str
-    scene: Scene | SyntheticScene
+    scene: Scene | SyntheticScene | PoseFreeScene
     views: ViewSample
 
 
@@ -278,7 +280,7 @@ def refine_target_poses(means: torch.Tensor, quats: torch.Tensor, scales: torch.
 
 def cases_from_data(roots: Sequence[str | os.PathLike[str]], *, annotations: str | os.PathLike[str] | None = None,
                     gap: int = 10, num_targets: int = 4, allow_distortion: bool = True,
-                    synthetic: SyntheticConfig | None = None) -> list[EvalCase]:
+                    synthetic: SyntheticConfig | None = None, pose_free: bool = False) -> list[EvalCase]:
     """Evaluation cases from an official annotation file, or one per scene with the official spacing.
 
     Args:
@@ -289,6 +291,8 @@ def cases_from_data(roots: Sequence[str | os.PathLike[str]], *, annotations: str
         num_targets: without annotations: targets at ``round(i·gap/(T+1))`` between them
         allow_distortion: ignore lens distortion in camera files
         synthetic: settings of procedural scenes (their size must be the model's)
+        pose_free: take a root without cameras (a video, a folder of photos) as a
+            :class:`~structsplat.data.posefree.PoseFreeScene` (rendering metrics only) instead of refusing it
 
     Returns:
         The cases, in file / root order.
@@ -309,7 +313,12 @@ def cases_from_data(roots: Sequence[str | os.PathLike[str]], *, annotations: str
                 t = num_targets if num_targets > 0 else 2 + seed % 3  # 0: 2 to 4 targets, by seed
                 cases.append(EvalCase(scene.name, scene, ViewSample((0, gap), tuple(target_offsets(gap, t)))))
             continue
-        scene = read_scene(r, allow_distortion=allow_distortion)
+        try:
+            scene = read_scene(r, allow_distortion=allow_distortion)
+        except FileNotFoundError:
+            if not pose_free or not Path(r).exists():
+                raise
+            scene = read_pose_free(r)
         g = min(gap, len(scene) - 1)
         sample = ViewSample((0, g), tuple(target_offsets(g, num_targets)))
         cases.append(EvalCase(str(r), scene, sample))
@@ -439,13 +448,19 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         n_src = len(case.views.sources)
         if not case.views.targets:
             raise ValueError(f"case {case.name!r} has no target views")
-        if isinstance(case.scene, SyntheticScene):
-            views, gt_depth = case.scene.views(case.views, model.image_size)
+        gt_depth = gt = None
+        if isinstance(case.scene, PoseFreeScene):
+            if align != "ours":
+                raise ValueError(f"case {case.name!r} has no ground-truth cameras: only align 'ours' can run")
+            images = case.scene.images(case.views.indices, model.image_size).to(device)
         else:
-            views, gt_depth = load_views(case.scene, case.views, model.image_size, resample=resample), None
-        images = views.images.to(device)
+            if isinstance(case.scene, SyntheticScene):
+                views, gt_depth = case.scene.views(case.views, model.image_size)
+            else:
+                views = load_views(case.scene, case.views, model.image_size, resample=resample)
+            images = views.images.to(device)
+            gt = views.cameras.extrinsics.to(device)
         src, tar = images[None, :n_src], images[None, n_src:]
-        gt = views.cameras.extrinsics.to(device)
         with torch.no_grad():
             pred = model(src)
         ext, k = _target_cameras(model, src, tar, pred, case.views.frame_order, align, gt)
@@ -460,7 +475,7 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
             m = target_metrics(rgb, tar[0], lpips)
         means = summary.add(case.name, m)
         rot_err = pos_err = None
-        if len(case.views.targets) >= MIN_ATE_TARGETS:
+        if gt is not None and len(case.views.targets) >= MIN_ATE_TARGETS:
             errors = ate(ext.double(), gt[n_src:].double())
             rot_err, pos_err = float(errors.rotation_deg), float(errors.position)
         names = case.scene.names
@@ -468,11 +483,11 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         base = target_metrics(src[0, nearest], tar[0], None).means()
         absrel = None if gt_depth is None else depth_absrel(pred.depth[0].float().cpu(), gt_depth[:n_src])
         size = None if gt_depth is None else float(gt_depth[:n_src].median())
-        geo = camera_errors(torch.cat([pred.extrinsics[0], ext]), gt, n_src, size)
+        geo = (None, None) if gt is None else camera_errors(torch.cat([pred.extrinsics[0], ext]), gt, n_src, size)
         res = CaseResult(case.name, [names[i] for i in case.views.sources], [names[i] for i in case.views.targets],
                          means["psnr"], means["ssim"], means["lpips"], rot_err, pos_err, refine_loss,
                          geo[0], geo[1], absrel, base["psnr"], base["ssim"],
-                         identity_rotation_error(gt, n_src))
+                         None if gt is None else identity_rotation_error(gt, n_src))
         results.append(res)
         if progress is not None:
             progress(ci, res)
