@@ -25,6 +25,8 @@ def batch(
     low_memory: bool = opt.LOW_MEMORY,
     workers: int = typer.Option(1, "--workers", help="Background threads decoding the next inputs."),
     no_flythrough: bool = typer.Option(False, "--no-flythrough", help="No fly-through videos."),
+    no_preview: bool = typer.Option(False, "--no-preview", help="No preview.png sheets."),
+    no_viewer: bool = typer.Option(False, "--no-viewer", help="No viewer.html pages."),
     frames: int = opt.FRAMES,
     backend: str = opt.BACKEND,
     ray: str | None = typer.Option(None, "--ray", metavar="auto|ADDRESS", help="Run the inputs as tasks on a Ray "
@@ -64,17 +66,18 @@ def batch(
 
         fly = None if no_flythrough else FlythroughOptions(frames=frames, backend=backend)
         ropts = {"views": views, "strategy": strategy, "device": device, "dtype": dtype, "low_memory": low_memory}
+        sopts = {"flythrough": fly, "preview": not no_preview, "viewer": not no_viewer}
         if ray is not None:
             from structsplat.batch_ray import RayOptions, run_batch_ray
 
-            items = run_batch_ray(inputs, out, model=model, reconstruct_options=ropts, save_options={"flythrough": fly},
+            items = run_batch_ray(inputs, out, model=model, reconstruct_options=ropts, save_options=sopts,
                                   options=RayOptions(address=ray, cpus_per_worker=ray_cpus_per_worker,
                                                      workers=ray_workers, retries=retries, gather=gather),
                                   reporter=reporter)
         else:
             # the model is created once the first input has decoded: none for a batch with nothing usable to do
             items = run_batch(inputs, out, model=lambda: create_model(model), workers=workers,
-                              reconstruct_options=ropts, save_options={"flythrough": fly}, reporter=reporter)
+                              reconstruct_options=ropts, save_options=sopts, reporter=reporter)
         failed.extend(i for i in items if i.status == "failed")
         partial.extend(i for i in items if i.status == "partial")
         if json_out:

@@ -123,6 +123,20 @@ def test_batch_resumes_and_isolates_failures(tmp_path, fox, apple_video, small_c
     assert items["scene_a"]["status"] == "skipped" and items["apple"]["status"] == "skipped"
     assert (root / "scene_a" / "report.json").stat().st_mtime_ns == stamp
     assert json.loads((root / "batch_report.json").read_text())["items"][2]["status"] == "failed"
+    assert (root / "scene_a" / "viewer.html").is_file() and (root / "scene_a" / "preview.png").is_file()
+
+
+def test_batch_can_leave_out_the_preview_and_the_viewer(tmp_path, fox, small_checkpoint):
+    a = tmp_path / "scene_a"
+    a.mkdir()
+    for p in sorted(fox.iterdir())[:2]:
+        shutil.copy(p, a / p.name)
+    root = tmp_path / "out"
+    result = runner.invoke(app, ["batch", str(a), "--out", str(root), "--model", str(small_checkpoint),
+                                 "--no-flythrough", "--no-preview", "--no-viewer", "-q"])
+    assert result.exit_code == 0, result.output
+    assert (root / "scene_a" / "gaussians.ply").is_file() and (root / "scene_a" / "scene.spz").is_file()
+    assert not (root / "scene_a" / "preview.png").exists() and not (root / "scene_a" / "viewer.html").exists()
 
 
 def test_expand_inputs_and_names(tmp_path):
