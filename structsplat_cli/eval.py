@@ -16,7 +16,7 @@ from pathlib import Path
 import typer
 
 from structsplat_cli import checks
-from structsplat_cli.errors import fail, guarded
+from structsplat_cli.errors import UsageError, fail, guarded
 
 
 def _fmt(value: float | None, digits: int = 4) -> str:
@@ -38,6 +38,9 @@ def eval_command(
     refine_lr: float = typer.Option(5e-3, "--refine-lr", help="Refinement learning rate."),
     gap: int = typer.Option(10, "--gap", min=1, help="Without annotations: frames between the two sources."),
     targets: int = typer.Option(4, "--targets", min=1, help="Without annotations: targets between the sources."),
+    pose_free: bool = typer.Option(False, "--pose-free", help="Also take inputs without cameras (a video, a photo "
+                                   "folder): PSNR/SSIM/LPIPS from the model's own cameras, no camera errors "
+                                   "(--align ours)."),
     lpips_backbone: Path | None = typer.Option(None, "--lpips-backbone", help="torchvision vgg16-397923af.pth."),
     lpips_linear: Path | None = typer.Option(None, "--lpips-linear", help="lpips v0.1 vgg.pth."),
     out: Path | None = typer.Option(None, "--out", "-o", help="Folder for metrics.csv and metrics.json."),
@@ -51,11 +54,13 @@ def eval_command(
 
     checks.choice("--align", align, ALIGNMENTS)  # options before LPIPS or the model load
     checks.choice("--resample", resample, RESAMPLE_MODES)
+    if pose_free and align != "ours":
+        raise UsageError(f"--pose-free renders from the model's own cameras: it needs --align ours, not {align}")
     checks.positive_number("--refine-lr", refine_lr)
     checks.device_and_dtype(device)
     checks.backend(backend, device)
     report = _run(model, data, weights, annotations, align, refine, refine_steps, refine_lr, gap, targets,
-                  lpips_backbone, lpips_linear, backend, device, quiet, resample)
+                  lpips_backbone, lpips_linear, backend, device, quiet, resample, pose_free)
     if out is not None:
         from structsplat.train.evaluate import write_report
 
@@ -65,7 +70,7 @@ def eval_command(
 
 
 def _run(model, data, weights, annotations, align, refine, refine_steps, refine_lr, gap, targets, lpips_backbone,
-         lpips_linear, backend, device, quiet, resample):
+         lpips_linear, backend, device, quiet, resample, pose_free=False):
     from structsplat.metrics import LPIPS_EVAL_NET, load_lpips, lpips_available, lpips_missing_message
     from structsplat.models.presets import PRESETS, create_model
     from structsplat.train.checkpoint import find_latest
@@ -76,7 +81,8 @@ def _run(model, data, weights, annotations, align, refine, refine_steps, refine_
         model = str(latest)
     if model in PRESETS and weights is None:
         raise fail(f"preset {model!r} needs --weights (or give a checkpoint folder)")
-    cases = cases_from_data(data, annotations=annotations, gap=gap, num_targets=targets)  # the data first
+    cases = cases_from_data(data, annotations=annotations, gap=gap, num_targets=targets,  # the data first
+                            pose_free=pose_free)
     lp = None
     files = [lpips_backbone, lpips_linear]
     if lpips_available(files):

@@ -45,3 +45,24 @@ def test_pose_free_cases_get_rendering_metrics_only_from_the_inputs_reconstruct_
     assert report.summary["rot_err_deg"] is None and report.summary["psnr"] == pytest.approx(res.psnr)
     with pytest.raises(ValueError, match="no ground-truth cameras"):
         evaluate(model, [case], align="umeyama", render_backend="cpu")
+
+
+def test_cli_pose_free_flag(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from structsplat_cli.main import app
+
+    runner = CliRunner()
+    weights = ROOT / "tests/fixtures/structsplat_small/weights.safetensors"
+    common = ["eval", "structsplat-small", str(FRAMES), "--weights", str(weights), "--gap", "7", "--targets", "2",
+              "--backend", "cpu", "--quiet"]
+    refused = runner.invoke(app, common)
+    assert refused.exit_code == 2 and "no cameras" in refused.stderr
+    wrong = runner.invoke(app, [*common, "--pose-free", "--align", "umeyama"])
+    assert wrong.exit_code == 2 and "--align ours" in wrong.stderr
+    ok = runner.invoke(app, [*common, "--pose-free", "--out", str(tmp_path / "m")])
+    assert ok.exit_code == 0, ok.output
+    summary = json.loads((tmp_path / "m" / "metrics.json").read_text())["summary"]
+    assert summary["psnr"] > 0 and summary["rot_err_deg"] is None
