@@ -87,16 +87,26 @@ def test_the_no_rotation_baseline_is_the_targets_turn_from_the_first_source():
     assert camera_errors(ident, gt, 2)[0] == pytest.approx(identity_rotation_error(gt, 2), abs=1e-4)
 
 
+def _synthetic_run(tmp_path, *overrides: str):
+    """A 2-step structsplat-small run on procedural scenes, with these overrides."""
+    return load_config(None, [
+        "model.preset=structsplat-small", "model.weights=random", "model.render_backend=cpu",
+        "data.roots=[synthetic:0-99]", "data.gap=6", "data.num_targets=2", "data.synthetic_frames=12",
+        "loss.lpips=0", "loss.camera=1", "steps=2", "log_every=1", "ckpt_every=2", "device=cpu",
+        "precision=fp32", "tensorboard=false", f"output_dir={tmp_path / 'run'}", *overrides])
+
+
+def _changed(after: dict, before: dict, prefix: str) -> list[str]:
+    return [k for k in after if k.startswith(prefix) and after[k].is_floating_point()
+            and not torch.equal(after[k], before[k])]
+
+
 @pytest.mark.slow
 def test_training_on_procedural_scenes_supervises_geometry_and_logs_held_out_metrics(tmp_path):
     torch.manual_seed(0)
-    cfg = load_config(None, [
-        "model.preset=structsplat-small", "model.weights=random", "model.render_backend=cpu",
-        "model.unfreeze=[aggregator,camera_head,sem_encoder]", "model.render_camera_grad=false",
-        "data.roots=[synthetic:0-99]", "data.gap=6", "data.num_targets=2", "data.synthetic_frames=12",
-        "loss.lpips=0", "loss.camera=1", "loss.depth_gt=1", "steps=2", "batch_size=1", "log_every=1",
-        "ckpt_every=2", "device=cpu", "precision=fp32", "tensorboard=false", "eval_every=2",
-        "eval_data=[synthetic:1000000+1]", "eval_gap=6", f"output_dir={tmp_path / 'run'}"])
+    cfg = _synthetic_run(tmp_path, "model.unfreeze=[aggregator,camera_head,sem_encoder]",
+                         "model.render_camera_grad=false", "loss.depth_gt=1", "batch_size=1", "eval_every=2",
+                         "eval_data=[synthetic:1000000+1]", "eval_gap=6")
     from structsplat.models.presets import create_model
 
     before = {k: v.clone() for k, v in create_model("structsplat-small", random_init=True).model.state_dict().items()}
@@ -111,19 +121,13 @@ def test_training_on_procedural_scenes_supervises_geometry_and_logs_held_out_met
             "eval_trans_err_rel"} <= set(evals[0])
     after = result.model.state_dict()
     for prefix in ("aggregator.", "camera_head.", "sem_encoder.", "gaussian_predictor."):
-        changed = [k for k in after if k.startswith(prefix) and after[k].is_floating_point()
-                   and not torch.equal(after[k], before[k])]
-        assert changed, f"nothing under {prefix} trained"
+        assert _changed(after, before, prefix), f"nothing under {prefix} trained"
 
 
 def test_a_geometry_only_stage_trains_the_geometry_towers_alone_on_the_camera_loss(tmp_path):
     torch.manual_seed(0)
-    cfg = load_config(None, [
-        "model.preset=structsplat-small", "model.weights=random", "model.render_backend=cpu",
-        "model.unfreeze=[aggregator,camera_head]", "model.geometry_only=true",
-        "data.roots=[synthetic:0-99]", "data.gap=6", "data.num_targets=2", "data.synthetic_frames=12",
-        "loss.lpips=0", "loss.camera=1", "steps=2", "batch_size=2", "log_every=1",
-        "ckpt_every=2", "device=cpu", "precision=fp32", "tensorboard=false", f"output_dir={tmp_path / 'run'}"])
+    cfg = _synthetic_run(tmp_path, "model.unfreeze=[aggregator,camera_head]", "model.geometry_only=true",
+                         "batch_size=2")
     from structsplat.models.presets import create_model
 
     before = {k: v.clone() for k, v in create_model("structsplat-small", random_init=True).model.state_dict().items()}
@@ -135,8 +139,7 @@ def test_a_geometry_only_stage_trains_the_geometry_towers_alone_on_the_camera_lo
     after = result.model.state_dict()
     for prefix, trains in (("aggregator.", True), ("camera_head.", True), ("sem_encoder.", False),
                            ("gaussian_predictor.", False)):
-        changed = [k for k in after if k.startswith(prefix) and after[k].is_floating_point()
-                   and not torch.equal(after[k], before[k])]
+        changed = _changed(after, before, prefix)
         assert bool(changed) == trains, (prefix, changed[:3])
 
 
