@@ -183,4 +183,4 @@ def test_from_scratch_options_layer_scale_and_decay_on_matrices_only():
     with pytest.raises(ConfigError, match="weights: random"):
         _load_model(cfg, None)
     cfg = load_config(None, ["model.preset=structsplat-small", "model.weights=random", "model.layer_scale=0.1"])
-    assert float(_load_model(cfg, None).aggregator.frame_blocks[0].ls1.gamma[0]) == pytest.approx(0.1)
+    assert float(_load_model(cfg, None).aggregator.frame_blocks[0].ls1.gamma[0].detach()) == pytest.approx(0.1)
