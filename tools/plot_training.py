@@ -33,6 +33,32 @@ def _read(run: Path, cores: int):
     return train, evals
 
 
+def _no_rotation_baseline(run: Path) -> float | None:
+    """The held-out cases' no-rotation baseline, for runs logged before it was (procedural eval data only)."""
+    import yaml
+
+    latest = run / "checkpoints" / "latest"
+    cfg_path = run / "config.yaml"
+    if not latest.is_file() or not cfg_path.is_file():
+        return None
+    cfg = yaml.safe_load(cfg_path.read_text())
+    spec = cfg.get("eval_data") or []
+    if not spec or not all(str(s).startswith("synthetic:") for s in spec):
+        return None
+    folder = run / "checkpoints" / latest.read_text().strip()
+    size = tuple(json.loads((folder / "structsplat.json").read_text())["config"]["image_size"])
+    from structsplat.data.synthetic import SyntheticConfig
+    from structsplat.train.evaluate import cases_from_data, identity_rotation_error
+
+    gap = int(cfg.get("eval_gap", 10))
+    syn = SyntheticConfig(num_frames=max(int(cfg.get("data", {}).get("synthetic_frames", 24)), gap + 1), size=size)
+    values = []
+    for case in cases_from_data(spec, gap=gap, num_targets=0, synthetic=syn):
+        views, _ = case.scene.views(case.views, size)
+        values.append(identity_rotation_error(views.cameras.extrinsics, len(case.views.sources)))
+    return sum(values) / len(values)
+
+
 def _smooth(values: list[float], k: int = 20) -> list[float]:
     out, acc = [], []
     for v in values:
@@ -98,8 +124,9 @@ def main(argv: list[str] | None = None) -> int:
         ax.plot([r["step"] for r in with_t], [100 * r["eval_trans_err_rel"] for r in with_t], "s-",
                 label="centre (% of scene depth)")
         ident = [r["eval_rot_identity_deg"] for r in evals if "eval_rot_identity_deg" in r]
-        if ident:  # the same held-out cases every time: one line
-            ax.axhline(ident[-1], color="tab:blue", ls="--", label="no-rotation baseline (°)")
+        baseline = ident[-1] if ident else _no_rotation_baseline(args.run)
+        if baseline is not None:  # the same held-out cases every time: one line
+            ax.axhline(baseline, color="tab:blue", ls="--", label="no-rotation baseline (°)")
         ax.axhline(5.0, color="gray", ls=":", label="goal 5°")
         ax.set_yscale("log")
         ax.set_xlabel("step")
