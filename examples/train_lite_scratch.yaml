@@ -5,6 +5,8 @@
 # from random weights with LayerScales of 0.1 (CaiT's value for shallow stacks), no weight decay on
 # LayerScales, norms, biases and tokens, and train on the camera loss alone (geometry stage) first.
 #   structsplat train examples/train_lite_scratch.yaml            # --resume to continue
+# Measured (session 5): it learned the mean pose, then went unstable after step 2,000 at lr 1e-4;
+# the held-out rotation error never left the no-rotation baseline (docs/training.md). Not shipped.
 model:
   preset: structsplat-lite
   weights: random
