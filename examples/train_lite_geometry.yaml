@@ -5,6 +5,8 @@
 # and camera head on 2 sources + 2 targets in frame order, batch 2, about a quarter of a full step.
 #   structsplat train examples/train_lite_geometry.yaml --model.preset=RUN1/checkpoints/step_0001600
 # (tools/train_lite.sh runs the stages in order). Every key: structsplat/train/config.py.
+# Measured (session 5, 1,060 steps): the held-out rotation error stayed at the no-rotation baseline
+# (docs/training.md). Not shipped.
 model:
   preset: runs/lite/checkpoints/step_0001600   # the first stage's checkpoint (override with --model.preset=)
   unfreeze: [aggregator, camera_head]
