@@ -129,3 +129,15 @@ def test_loss_with_lpips_files(tmp_path):
     missing = StructSplatLoss(LossConfig(lpips_backbone=str(tmp_path / "nope.pth"),
                                          lpips_linear=str(tmp_path / "alex.pth")), announce=False)
     assert missing.lpips is None and "nope.pth" in missing.note and "w3 = 0" in missing.note
+
+
+def test_every_example_training_config_loads():
+    from pathlib import Path
+
+    from structsplat.train.config import load_config
+
+    configs = sorted((Path(__file__).resolve().parents[2] / "examples").glob("train_*.yaml"))
+    assert len(configs) >= 3
+    for path in configs:
+        cfg = load_config(path)
+        assert cfg.steps > 0 and cfg.model.preset, path.name
