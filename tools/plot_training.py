@@ -47,13 +47,12 @@ def _no_rotation_baseline(run: Path) -> float | None:
         return None
     folder = run / "checkpoints" / latest.read_text().strip()
     size = tuple(json.loads((folder / "structsplat.json").read_text())["config"]["image_size"])
-    from structsplat.data.synthetic import SyntheticConfig
-    from structsplat.train.evaluate import cases_from_data, identity_rotation_error
+    from structsplat.train.evaluate import identity_rotation_error
+    from structsplat.train.loop import held_out_cases
 
-    gap = int(cfg.get("eval_gap", 10))
-    syn = SyntheticConfig(num_frames=max(int(cfg.get("data", {}).get("synthetic_frames", 24)), gap + 1), size=size)
     values = []
-    for case in cases_from_data(spec, gap=gap, num_targets=0, synthetic=syn):
+    for case in held_out_cases(spec, int(cfg.get("eval_gap", 10)), int(cfg.get("data", {}).get("synthetic_frames", 24)),
+                               size):
         views, _ = case.scene.views(case.views, size)
         values.append(identity_rotation_error(views.cameras.extrinsics, len(case.views.sources)))
     return sum(values) / len(values)

@@ -254,6 +254,21 @@ class TrainResult:
     model: StructSplat | None = None
 
 
+def held_out_cases(eval_data: list[str], gap: int, synthetic_frames: int, size: tuple[int, int]):
+    """The held-out evaluation cases of a run (``eval_data``, sources ``gap`` frames apart).
+
+    Args:
+        eval_data: the run's ``eval_data`` roots [R]
+        gap: the run's ``eval_gap``
+        synthetic_frames: the run's ``data.synthetic_frames`` (procedural paths get at least gap + 1)
+        size: the model (height, width)
+    """
+    from structsplat.train.evaluate import cases_from_data
+
+    syn = SyntheticConfig(num_frames=max(synthetic_frames, gap + 1), size=size)
+    return cases_from_data(eval_data, gap=gap, num_targets=0, synthetic=syn)
+
+
 def set_layer_scale(model: StructSplat, value: float) -> int:
     """Fill every LayerScale of the aggregator's and camera head's blocks with ``value``.
 
@@ -441,10 +456,7 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
     cfg = config
     eval_cases = []
     if cfg.eval_every and info.main:
-        from structsplat.train.evaluate import cases_from_data
-
-        syn = SyntheticConfig(num_frames=max(cfg.data.synthetic_frames, cfg.eval_gap + 1), size=tuple(model.image_size))
-        eval_cases = cases_from_data(cfg.eval_data, gap=cfg.eval_gap, num_targets=0, synthetic=syn)
+        eval_cases = held_out_cases(cfg.eval_data, cfg.eval_gap, cfg.data.synthetic_frames, tuple(model.image_size))
     views_per_step = cfg.batch_size * cfg.grad_accum * info.world_size * (cfg.data.num_sources + cfg.data.num_targets)
     last: dict[str, Any] = {}
     checkpoint = state.folder if state else None

@@ -197,6 +197,16 @@ class GeometryLoss(torch.nn.Module):
         super().__init__()
         self.camera_weight, self.depth_weight, self.gamma = float(camera), float(depth), float(gamma)
 
+    def iterations_loss(self, pose_list: list[torch.Tensor], gt: torch.Tensor) -> torch.Tensor:
+        """:func:`camera_loss` of every refinement iteration, weighted ``gamma^(n-1-i)`` (the last weighs 1).
+
+        Args:
+            pose_list: encodings of every iteration, each [B, V, 9]
+            gt: ground truth of the same views [B, V, 9]
+        """
+        n = len(pose_list)
+        return sum(self.gamma ** (n - 1 - i) * camera_loss(p, gt) for i, p in enumerate(pose_list))
+
     def add_to(self, terms: LossTerms, pose_list: list[torch.Tensor], joint: torch.Tensor | None,
                depth: torch.Tensor, gt_pose_enc: torch.Tensor | None, gt_depth: torch.Tensor | None) -> LossTerms:
         """The terms with the geometry losses added to ``total``.
@@ -212,9 +222,7 @@ class GeometryLoss(torch.nn.Module):
         total = terms.total
         cam = dep = None
         if gt_pose_enc is not None and self.camera_weight > 0:
-            s = pose_list[-1].shape[1]
-            n = len(pose_list)
-            cam = sum(self.gamma ** (n - 1 - i) * camera_loss(p, gt_pose_enc[:, :s]) for i, p in enumerate(pose_list))
+            cam = self.iterations_loss(pose_list, gt_pose_enc[:, :pose_list[-1].shape[1]])
             if joint is not None:
                 cam = cam + camera_loss(joint, gt_pose_enc)
             total = total + self.camera_weight * cam

@@ -31,7 +31,7 @@ from torch import nn
 from structsplat.geometry.quaternions import matrix_to_quat, quat_multiply
 from structsplat.models.structsplat import StructSplat
 from structsplat.render import rasterize, resolve_backend
-from structsplat.train.losses import GeometryLoss, LossTerms, StructSplatLoss, camera_loss
+from structsplat.train.losses import GeometryLoss, LossTerms, StructSplatLoss
 
 __all__ = ["FROZEN_BY_DEFAULT", "Batch", "TrainStep", "freeze", "gaussians_in_camera", "render_views",
            "trainable_parameters"]
@@ -276,7 +276,6 @@ class TrainStep(nn.Module):
         with self._autocast(sources.device):
             _, pose_list = self.model.encode_geometry(images)
         assert self.geometry_loss is not None
-        gamma, n = self.geometry_loss.gamma, len(pose_list)
-        cam = sum(gamma ** (n - 1 - i) * camera_loss(p, gt) for i, p in enumerate(pose_list))
+        cam = self.geometry_loss.iterations_loss(pose_list, gt)
         return LossTerms(total=self.geometry_loss.camera_weight * cam, mse=None, ssim=None, lpips=None, depth=None,
                          psnr=None, camera=cam.detach())
