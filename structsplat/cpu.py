@@ -18,6 +18,7 @@ later) counts as native through ``sysctl hw.optional.arm.FEAT_BF16``.
 from __future__ import annotations
 
 import functools
+import os
 import platform
 import subprocess
 from dataclasses import asdict, dataclass
@@ -79,8 +80,6 @@ def _apple_bf16() -> bool:
 
 def onednn_isa_cap() -> str | None:
     """oneDNN's instruction-set cap from the environment (upper case), or None when unset."""
-    import os
-
     value = os.environ.get("ONEDNN_MAX_CPU_ISA") or os.environ.get("DNNL_MAX_CPU_ISA")
     return value.strip().upper() if value and value.strip() else None
 
