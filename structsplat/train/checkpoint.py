@@ -5,7 +5,9 @@ A run folder holds ``checkpoints/step_NNNNNNN/`` folders, each with
 - ``structsplat.json`` + ``model.safetensors``: :func:`structsplat.models.presets.save_checkpoint`
   (loadable by ``create_model(folder)`` and ``structsplat eval``, with the step in the JSON);
 - ``training_state.pt``: optimizer state, schedule state, step and the config, written by rank 0;
-- ``rng_rank{R}.pt``: each process's torch RNG state (and CUDA's where used).
+- ``rng_rank{R}.pt``: each process's torch RNG state (and CUDA's where used);
+- ``correspondence_head.safetensors``: the training-only head of the correspondence loss, when the
+  run has one (:mod:`structsplat.train.correspondence`; never part of the exported model).
 
 The ``.pt`` files hold only tensors, numbers, strings, lists and dicts, so they load with
 ``torch.load(weights_only=True)`` (no pickled code runs on resume). ``checkpoints/latest`` is a
@@ -28,11 +30,12 @@ from structsplat.io.atomic import atomic_path
 from structsplat.models.presets import save_checkpoint
 from structsplat.models.structsplat import StructSplat
 
-__all__ = ["ResumeState", "find_latest", "load_training_state", "prune_checkpoints", "save_training_checkpoint",
-           "step_folder"]
+__all__ = ["ResumeState", "find_latest", "load_correspondence_head", "load_training_state", "prune_checkpoints",
+           "save_correspondence_head", "save_training_checkpoint", "step_folder"]
 
 STATE_FILE = "training_state.pt"
 LATEST = "latest"
+CORRESPONDENCE_HEAD = "correspondence_head.safetensors"
 
 
 def step_folder(run_dir: str | os.PathLike[str], step: int) -> Path:
@@ -96,6 +99,35 @@ def save_training_checkpoint(run_dir: str | os.PathLike[str], step: int, model: 
     if barrier is not None:
         barrier()
     return folder
+
+
+def save_correspondence_head(head: torch.nn.Module, folder: str | os.PathLike[str]) -> Path:
+    """Write the correspondence head's weights into a checkpoint folder (atomically)."""
+    from safetensors.torch import save_file
+
+    path = Path(folder) / CORRESPONDENCE_HEAD
+    with atomic_path(path) as tmp:
+        save_file({k: v.detach().contiguous().cpu() for k, v in head.state_dict().items()}, str(tmp))
+    return path
+
+
+def load_correspondence_head(head: torch.nn.Module, folder: str | os.PathLike[str]) -> None:
+    """Restore the correspondence head from a checkpoint folder.
+
+    Raises:
+        CheckpointError: the folder has no head (its run trained without ``loss.correspondence``: the
+            optimizer state would not match) or the file does not fit the head.
+    """
+    from safetensors.torch import load_file
+
+    path = Path(folder) / CORRESPONDENCE_HEAD
+    if not path.is_file():
+        raise CheckpointError(f"{folder}: no {CORRESPONDENCE_HEAD}; this run trained without loss.correspondence, "
+                              "so it cannot be resumed with it (start a new run warm-started from its weights)")
+    try:
+        head.load_state_dict(load_file(str(path)))
+    except (RuntimeError, OSError) as exc:
+        raise CheckpointError(f"{path}: does not fit the correspondence head ({exc})") from None
 
 
 def find_latest(run_dir: str | os.PathLike[str]) -> Path | None:

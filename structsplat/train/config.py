@@ -122,6 +122,8 @@ class LossConfig:
         camera: weight of the camera supervision (needs ground-truth poses: synthetic data)
         depth_gt: weight of the depth supervision (needs ground-truth depths: synthetic data)
         camera_gamma: weight decay over the camera head's refinement iterations
+        correspondence: weight of the dense correspondence supervision of the geometry stage
+            (needs ``model.geometry_only`` and procedural data; :mod:`structsplat.train.correspondence`)
     """
 
     mse: float = 1.0
@@ -134,6 +136,7 @@ class LossConfig:
     camera: float = 0.0
     depth_gt: float = 0.0
     camera_gamma: float = 0.6
+    correspondence: float = 0.0
 
 
 @dataclass

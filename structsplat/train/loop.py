@@ -21,6 +21,7 @@ import platform
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -42,12 +43,15 @@ from structsplat.models.presets import PRESETS, create_model
 from structsplat.models.structsplat import StructSplat
 from structsplat.train.checkpoint import (
     find_latest,
+    load_correspondence_head,
     load_training_state,
     prune_checkpoints,
     restore_rng,
+    save_correspondence_head,
     save_training_checkpoint,
 )
 from structsplat.train.config import ConfigError, DataConfig, TrainConfig, dump_config
+from structsplat.train.correspondence import correspondence_targets
 from structsplat.train.engines import make_engine, require_strategy
 from structsplat.train.losses import GeometryLoss, StructSplatLoss, wsd_factor
 from structsplat.train.runtime import (
@@ -116,12 +120,15 @@ class TrainingData:
         config: view sampling settings
         size: model (height, width)
         synthetic: seed ranges of procedural scenes (lazy; a scene is built when drawn) [R]
+        correspondence_patch: patch size of the correspondence targets of procedural scenes
+            (:func:`~structsplat.train.correspondence.correspondence_targets`), or None for none
     """
 
     scenes: list[Scene]
     config: DataConfig
     size: tuple[int, int]
     synthetic: list[synthetic_scenes] = field(default_factory=list)
+    correspondence_patch: int | None = None
 
     def __post_init__(self) -> None:
         need = (self.config.num_sources - 1) * self.config.gap + 1
@@ -137,8 +144,15 @@ class TrainingData:
             raise ValueError("no training data: set data.roots (scene folders or folders of scenes)")
 
     @classmethod
-    def from_config(cls, config: DataConfig, size: tuple[int, int]) -> TrainingData:
-        """Read the scenes of ``config.roots`` (``synthetic:FIRST-LAST`` entries stay lazy)."""
+    def from_config(cls, config: DataConfig, size: tuple[int, int], correspondence_patch: int | None = None
+                    ) -> TrainingData:
+        """Read the scenes of ``config.roots`` (``synthetic:FIRST-LAST`` entries stay lazy).
+
+        Args:
+            config: the run's data settings
+            size: model (height, width)
+            correspondence_patch: patch size of the correspondence targets, or None for none
+        """
         if not config.roots:
             raise ValueError("no training data: set data.roots (scene folders or folders of scenes)")
         folders = [r for r in config.roots if not str(r).startswith(SPEC_PREFIX)]
@@ -146,7 +160,8 @@ class TrainingData:
                                   supersample=config.synthetic_supersample)
         synthetic = [synthetic_scenes(*parse_synthetic_spec(str(r)), syn_cfg) for r in config.roots
                      if str(r).startswith(SPEC_PREFIX)]
-        return cls(find_scenes(folders, config.allow_distortion) if folders else [], config, size, synthetic)
+        return cls(find_scenes(folders, config.allow_distortion) if folders else [], config, size, synthetic,
+                   correspondence_patch)
 
     def __len__(self) -> int:
         return len(self.scenes) + sum(len(s) for s in self.synthetic)
@@ -175,7 +190,9 @@ class TrainingData:
         Returns:
             (images [S + T, 3, H, W], number of sources, frame order [S + T], ground truth: for
             synthetic scenes ``gt_pose_enc`` [S + T, 9] and ``gt_depth`` [S, H, W], with the scene
-            scaled so the mean source depth is 1; empty for scenes on disk)
+            scaled so the mean source depth is 1, and with ``correspondence_patch`` set
+            ``gt_corr`` [S + T, P, 2] and ``gt_corr_visible`` [S + T, P] (reference: the first source);
+            empty for scenes on disk)
         """
         rng = step_rng(self.config.seed, index)
         scene = self._scene(rng.randrange(len(self)))
@@ -194,6 +211,9 @@ class TrainingData:
         h, w = self.size
         gt = {"gt_pose_enc": cameras_to_pose_encoding(ext, cams.intrinsics, h, w).float(),
               "gt_depth": (src_depth * scale).float()}
+        if self.correspondence_patch:
+            gt["gt_corr"], gt["gt_corr_visible"] = correspondence_targets(depth, cams.extrinsics, cams.intrinsics,
+                                                                          self.correspondence_patch)
         return views.images, n_src, sample.frame_order, gt
 
     def batch(self, first_index: int, batch_size: int) -> Batch:
@@ -371,6 +391,13 @@ def _held_out_eval(model: StructSplat, cases, backend: str) -> dict[str, float]:
     return {f"eval_{k}": round(float(summary[k]), 6) for k in _EVAL_KEYS if summary.get(k) is not None}
 
 
+def _save_extra(engine, head: torch.nn.Module | None, folder: Path) -> None:
+    """The engine's own state and, on the main rank, the correspondence head beside the model."""
+    engine.save_extra(folder)
+    if head is not None:
+        save_correspondence_head(head, folder)
+
+
 def _changed_keys(saved: dict[str, Any], current: dict[str, Any], prefix: str = "") -> list[str]:
     """Dotted keys whose values differ between two config dicts (ignoring bookkeeping keys)."""
     out = []
@@ -412,9 +439,14 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
         if config.loss.camera > 0 or config.loss.depth_gt > 0 else None
     module = TrainStep(model, loss, config.model.render_backend, amp, geometry,
                        render_camera_grad=config.model.render_camera_grad,
-                       geometry_only=config.model.geometry_only).to(device)
+                       geometry_only=config.model.geometry_only, correspondence=config.loss.correspondence).to(device)
     module.train()
     params = [p for _, p in trainable_parameters(model)]
+    head = module.correspondence_head
+    if head is not None:
+        params += list(head.parameters())
+        if state is not None:
+            load_correspondence_head(head, state.folder)
     engine = make_engine(module, params, config, info, device)
     start = 0
     notes = [loss.note]
@@ -435,7 +467,8 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
         if state.world_size != info.world_size:
             notes.append(f"resumed a {state.world_size}-process run on {info.world_size} processes: "
                          "later examples differ from an uninterrupted run")
-    data = TrainingData.from_config(config.data, model.image_size)
+    data = TrainingData.from_config(config.data, model.image_size,
+                                    model.aggregator.patch_size if head is not None else None)
     logs = MetricsLog(run_dir, resume_step=start if state else None, tensorboard=config.tensorboard,
                       enabled=info.main)
     notes += logs.notes
@@ -503,7 +536,8 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
                     run_dir, done, model, engine.state_dict(), {"kind": "wsd", "step": done, "base_lr": cfg.optim.lr},
                     config.to_dict(), rank=info.rank, world_size=info.world_size, device=device,
                     preset=cfg.model.preset if cfg.model.preset in PRESETS else None,
-                    barrier=info.barrier if info.distributed else None, save_extra=engine.save_extra)
+                    barrier=info.barrier if info.distributed else None, save_extra=partial(
+                        _save_extra, engine, head if info.main else None))
                 if info.main:
                     prune_checkpoints(run_dir, cfg.keep_checkpoints)
     finally:

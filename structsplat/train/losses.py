@@ -58,6 +58,7 @@ class LossTerms:
         psnr: PSNR of the mean squared error, for logs, or None likewise []
         camera: the camera supervision term, when the batch had ground-truth poses []
         depth_gt: the depth supervision term (mean relative error), when it had depths []
+        correspondence: the dense correspondence term of the geometry stage, when it is on []
     """
 
     total: torch.Tensor
@@ -68,11 +69,12 @@ class LossTerms:
     psnr: torch.Tensor | None
     camera: torch.Tensor | None = None
     depth_gt: torch.Tensor | None = None
+    correspondence: torch.Tensor | None = None
 
     def as_floats(self) -> dict[str, float]:
         """The parts as Python floats (those that are None omitted)."""
         out = {"loss": float(self.total.detach())}
-        for name in ("mse", "ssim", "depth", "psnr", "lpips", "camera", "depth_gt"):
+        for name in ("mse", "ssim", "depth", "psnr", "lpips", "camera", "depth_gt", "correspondence"):
             value = getattr(self, name)
             if value is not None:
                 out[name] = float(value)

@@ -31,6 +31,7 @@ from torch import nn
 from structsplat.geometry.quaternions import matrix_to_quat, quat_multiply
 from structsplat.models.structsplat import StructSplat
 from structsplat.render import rasterize, resolve_backend
+from structsplat.train.correspondence import CorrespondenceHead, correspondence_loss, patch_centres
 from structsplat.train.losses import GeometryLoss, LossTerms, StructSplatLoss
 
 __all__ = ["FROZEN_BY_DEFAULT", "Batch", "TrainStep", "freeze", "gaussians_in_camera", "render_views",
@@ -50,6 +51,9 @@ class Batch:
         gt_pose_enc: ground-truth pose encodings, sources then targets, world = first source, scene
             scale normalised (optional) [B, S + T, 9]
         gt_depth: ground-truth depths of the sources in the same scale (optional) [B, S, H, W]
+        gt_corr: each patch centre's position in the first source's image, normalised, sources
+            then targets (optional; :mod:`structsplat.train.correspondence`) [B, S + T, P, 2]
+        gt_corr_visible: whether it is seen there, 0/1 (optional) [B, S + T, P]
     """
 
     sources: torch.Tensor
@@ -57,17 +61,20 @@ class Batch:
     frame_order: torch.Tensor
     gt_pose_enc: torch.Tensor | None = None
     gt_depth: torch.Tensor | None = None
+    gt_corr: torch.Tensor | None = None
+    gt_corr_visible: torch.Tensor | None = None
 
     def to(self, device: torch.device | str) -> Batch:
         def move(t: torch.Tensor | None) -> torch.Tensor | None:
             return None if t is None else t.to(device)
 
         return Batch(self.sources.to(device), self.targets.to(device), self.frame_order.to(device),
-                     move(self.gt_pose_enc), move(self.gt_depth))
+                     move(self.gt_pose_enc), move(self.gt_depth), move(self.gt_corr), move(self.gt_corr_visible))
 
     def supervision(self) -> dict[str, torch.Tensor]:
         """The ground-truth tensors present, as keyword arguments of :meth:`TrainStep.forward`."""
-        out = {"gt_pose_enc": self.gt_pose_enc, "gt_depth": self.gt_depth}
+        out = {"gt_pose_enc": self.gt_pose_enc, "gt_depth": self.gt_depth, "gt_corr": self.gt_corr,
+               "gt_corr_visible": self.gt_corr_visible}
         return {k: v for k, v in out.items() if v is not None}
 
 
@@ -175,15 +182,23 @@ class TrainStep(nn.Module):
             are detached before rendering; they then learn from the camera loss alone)
         geometry_only: run only the aggregator and camera head on all views and train them by the
             camera loss (a curriculum's geometry stage; see :meth:`geometry_terms`)
+        correspondence: weight of the dense correspondence loss of the geometry stage (0 off; needs
+            ``geometry_only``); its head, :attr:`correspondence_head`, trains with the towers and is
+            not part of the model
     """
 
     def __init__(self, model: StructSplat, loss: StructSplatLoss, render_backend: str = "auto",
                  autocast_dtype: torch.dtype | None = None, geometry_loss: GeometryLoss | None = None,
-                 render_camera_grad: bool = True, geometry_only: bool = False) -> None:
+                 render_camera_grad: bool = True, geometry_only: bool = False, correspondence: float = 0.0) -> None:
         super().__init__()
         if geometry_only and (geometry_loss is None or geometry_loss.camera_weight <= 0):
             raise ValueError("geometry_only training needs the camera loss (loss.camera > 0)")
+        if correspondence > 0 and not geometry_only:
+            raise ValueError("loss.correspondence acts in the geometry stage: set model.geometry_only: true")
         self.geometry_only = geometry_only
+        self.correspondence_weight = float(correspondence)
+        self.correspondence_head = CorrespondenceHead(model.camera_head.token_norm.normalized_shape[0]) \
+            if correspondence > 0 else None
         self.model = model
         self.loss = loss
         self.render_backend = render_backend
@@ -206,7 +221,8 @@ class TrainStep(nn.Module):
         return torch.autocast(device.type, dtype=self.autocast_dtype)
 
     def forward(self, sources: torch.Tensor, targets: torch.Tensor, frame_order: torch.Tensor,
-                gt_pose_enc: torch.Tensor | None = None, gt_depth: torch.Tensor | None = None) -> LossTerms:
+                gt_pose_enc: torch.Tensor | None = None, gt_depth: torch.Tensor | None = None,
+                gt_corr: torch.Tensor | None = None, gt_corr_visible: torch.Tensor | None = None) -> LossTerms:
         """Loss of one batch.
 
         Args:
@@ -215,12 +231,14 @@ class TrainStep(nn.Module):
             frame_order: positions into ``cat(sources, targets)`` in frame order [B, S + T]
             gt_pose_enc: ground-truth pose encodings, sources then targets (optional) [B, S + T, 9]
             gt_depth: ground-truth source depths (optional) [B, S, H, W]
+            gt_corr: correspondence targets, sources then targets (optional) [B, S + T, P, 2]
+            gt_corr_visible: their visibility (optional) [B, S + T, P]
 
         Returns:
             The loss terms (``total`` has the gradient).
         """
         if self.geometry_only:
-            return self.geometry_terms(sources, targets, frame_order, gt_pose_enc)
+            return self.geometry_terms(sources, targets, frame_order, gt_pose_enc, gt_corr, gt_corr_visible)
         m = self.model
         b, s, _, h, w = sources.shape
         geometry_trains = any(p.requires_grad for p in m.aggregator.parameters()) or \
@@ -252,30 +270,49 @@ class TrainStep(nn.Module):
         return terms
 
     def geometry_terms(self, sources: torch.Tensor, targets: torch.Tensor, frame_order: torch.Tensor,
-                       gt_pose_enc: torch.Tensor | None) -> LossTerms:
+                       gt_pose_enc: torch.Tensor | None, gt_corr: torch.Tensor | None = None,
+                       gt_corr_visible: torch.Tensor | None = None) -> LossTerms:
         """Camera loss of the aggregator and camera head alone, on every view in frame order.
 
         The views go in as the joint run of :meth:`StructSplat.predict_target_cameras` feeds them (the
         first in frame order, the first source, is the reference camera of the ground truth); each
-        refinement iteration is weighted as in :class:`GeometryLoss`. The rendering terms are absent
-        (None): nothing is decoded or rendered.
+        refinement iteration is weighted as in :class:`GeometryLoss`. With a correspondence weight, the
+        :class:`~structsplat.train.correspondence.CorrespondenceHead` reads the last layer's patch
+        tokens and :func:`~structsplat.train.correspondence.correspondence_loss` is added. The
+        rendering terms are absent (None): nothing is decoded or rendered.
 
         Args:
             sources: source views [B, S, 3, H, W]
             targets: target views [B, T, 3, H, W]
             frame_order: positions into ``cat(sources, targets)`` in frame order [B, S + T]
             gt_pose_enc: ground-truth pose encodings, sources then targets [B, S + T, 9]
+            gt_corr: correspondence targets, sources then targets [B, S + T, P, 2]
+            gt_corr_visible: their visibility [B, S + T, P]
         """
         if gt_pose_enc is None:
             raise ValueError("geometry_only training needs ground-truth poses: use procedural data (synthetic:...)")
+        head = self.correspondence_head
+        if head is not None and (gt_corr is None or gt_corr_visible is None):
+            raise ValueError("loss.correspondence needs correspondence targets: use procedural data (synthetic:...)")
         images = torch.cat([sources, targets], dim=1)
         order = torch.as_tensor(frame_order, device=images.device).long()
         order = order.expand(images.shape[0], -1) if order.ndim == 1 else order
         images = torch.gather(images, 1, order[:, :, None, None, None].expand_as(images))
         gt = torch.gather(gt_pose_enc, 1, order[:, :, None].expand(-1, -1, gt_pose_enc.shape[-1]))
         with self._autocast(sources.device):
-            _, pose_list = self.model.encode_geometry(images)
+            tokens, pose_list = self.model.encode_geometry(images)
+            if head is not None:
+                _, _, own = patch_centres(images.shape[-2], images.shape[-1], self.model.aggregator.patch_size)
+                positions, logits = head(tokens.last[:, :, tokens.patch_start_idx:], own)
         assert self.geometry_loss is not None
         cam = self.geometry_loss.iterations_loss(pose_list, gt)
-        return LossTerms(total=self.geometry_loss.camera_weight * cam, mse=None, ssim=None, lpips=None, depth=None,
-                         psnr=None, camera=cam.detach())
+        total = self.geometry_loss.camera_weight * cam
+        corr = None
+        if head is not None:
+            assert gt_corr is not None and gt_corr_visible is not None
+            idx = order[:, :, None].expand(-1, -1, gt_corr.shape[2])
+            corr = correspondence_loss(positions, logits, torch.gather(gt_corr, 1, idx[..., None].expand(-1, -1, -1, 2)),
+                                       torch.gather(gt_corr_visible, 1, idx))
+            total = total + self.correspondence_weight * corr
+        return LossTerms(total=total, mse=None, ssim=None, lpips=None, depth=None, psnr=None, camera=cam.detach(),
+                         correspondence=None if corr is None else corr.detach())

@@ -1,0 +1,135 @@
+"""Dense correspondence supervision of the geometry towers (training only, procedural scenes).
+
+VGGT does not learn its cameras from the camera loss alone: its aggregator is trained with camera,
+depth, point-map and track losses, the last two dense and across views. ``structsplat-lite``
+trains that aggregator from random weights, where the nine numbers of the camera loss per view
+proved too weak a signal for the tokens to learn cross-view correspondence at this project's budget
+(``docs/training.md``). This module gives the tokens the dense signal instead of VGGT's tracking
+head (a CoTracker-style refiner, far heavier than the model it would train): a small head on the
+last aggregator layer predicts, for every patch of every view, where the patch centre's surface
+point appears in the reference view (the first in frame order, the world of the camera loss) and
+whether it is visible there. The targets come from the exact depths and cameras of the procedural
+scenes; the head is dropped when the weights are exported, so the shipped model keeps the official
+structure.
+
+Conventions (``docs/conventions.md``): pixel centres at ``(j + 0.5, i + 0.5)``; image positions are
+normalised by the image size, ``(u / W, v / H)``, so (0, 0) is the top-left corner and (1, 1) the
+bottom-right one. The head predicts the displacement from the patch's own centre, so an untrained
+head starts at "no motion".
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["CorrespondenceHead", "correspondence_loss", "correspondence_targets", "patch_centres"]
+
+
+def patch_centres(height: int, width: int, patch: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Integer pixel (row, column) of each patch's centre pixel and its normalised centre.
+
+    Args:
+        height: image height (a multiple of ``patch``)
+        width: image width (a multiple of ``patch``)
+        patch: patch size in pixels
+
+    Returns:
+        (rows, cols) of the centre pixels [Hp, Wp] each, and the normalised pixel-centre positions
+        ``((col + 0.5) / W, (row + 0.5) / H)`` in row-major patch order [Hp·Wp, 2].
+    """
+    if height % patch or width % patch:
+        raise ValueError(f"image size {height}x{width} is not a multiple of the patch size {patch}")
+    rows = torch.arange(height // patch) * patch + patch // 2
+    cols = torch.arange(width // patch) * patch + patch // 2
+    r, c = torch.meshgrid(rows, cols, indexing="ij")
+    own = torch.stack([(c + 0.5) / width, (r + 0.5) / height], -1).reshape(-1, 2)
+    return r, c, own
+
+
+def correspondence_targets(depth: torch.Tensor, extrinsics: torch.Tensor, intrinsics: torch.Tensor, patch: int,
+                           *, reference: int = 0, occlusion_tol: float = 0.03) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where each patch centre of each view lands in the reference view, and whether it is seen there.
+
+    A patch centre is back-projected with its exact depth, moved into the reference camera and
+    projected. It counts as visible when it lies in front of the reference camera, inside its image
+    and not behind the reference view's own surface at that pixel (depth more than
+    ``occlusion_tol`` relative beyond it).
+
+    Args:
+        depth: camera-space depths of every view, at pixel centres [S, H, W]
+        extrinsics: world-to-camera [S, 3, 4]
+        intrinsics: pixel intrinsics [S, 3, 3]
+        patch: patch size in pixels
+        reference: index of the reference view in ``depth``
+        occlusion_tol: relative depth margin of the occlusion test
+
+    Returns:
+        (positions in the reference view, normalised [S, P, 2]; visibility 0/1 [S, P]), P = Hp·Wp in
+        row-major order, float32.
+    """
+    s, h, w = depth.shape
+    rows, cols, _ = patch_centres(h, w, patch)
+    d = depth.double()
+    ext, k = extrinsics.double(), intrinsics.double()
+    z = d[:, rows, cols]  # [S, Hp, Wp]
+    pix = torch.stack([cols + 0.5, rows + 0.5, torch.ones_like(rows)], -1).double()  # [Hp, Wp, 3]
+    rays = torch.einsum("sij,hwj->shwi", torch.linalg.inv(k), pix)
+    cam = rays * z[..., None]
+    world = torch.einsum("shwi,sij->shwj", cam - ext[:, None, None, :, 3], ext[:, :, :3])  # R^T (p - t)
+    ref = torch.einsum("ij,shwj->shwi", ext[reference, :, :3], world) + ext[reference, :, 3]
+    proj = torch.einsum("ij,shwj->shwi", k[reference], ref)
+    zr = proj[..., 2]
+    uv = proj[..., :2] / zr.clamp_min(1e-9)[..., None]
+    pos = torch.stack([uv[..., 0] / w, uv[..., 1] / h], -1)
+    inside = (zr > 1e-6) & (pos >= 0).all(-1) & (pos < 1).all(-1)
+    ui = uv[..., 0].floor().clamp(0, w - 1).long()
+    vi = uv[..., 1].floor().clamp(0, h - 1).long()
+    surface = d[reference][vi, ui]
+    visible = inside & (zr <= surface * (1 + occlusion_tol))
+    return pos.reshape(s, -1, 2).float(), visible.reshape(s, -1).float()
+
+
+class CorrespondenceHead(nn.Module):
+    """Per patch token: displacement to its point in the reference view (2) and a visibility logit (1).
+
+    Args:
+        dim_in: channels of the aggregator's tokens (2C: frame and global halves)
+        hidden: width of the hidden layer
+    """
+
+    def __init__(self, dim_in: int, hidden: int = 256) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(dim_in)
+        self.fc1 = nn.Linear(dim_in, hidden)
+        self.fc2 = nn.Linear(hidden, 3)
+
+    def forward(self, patch_tokens: torch.Tensor, own: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Predicted positions in the reference view and visibility logits.
+
+        Args:
+            patch_tokens: the last layer's patch tokens (camera and register tokens removed) [B, S, P, 2C]
+            own: each patch's own normalised centre [P, 2]
+
+        Returns:
+            (positions [B, S, P, 2], visibility logits [B, S, P]), float32.
+        """
+        out = self.fc2(F.gelu(self.fc1(self.norm(patch_tokens)))).float()
+        return out[..., :2] + own.to(out.device, out.dtype), out[..., 2]
+
+
+def correspondence_loss(positions: torch.Tensor, logits: torch.Tensor, gt_positions: torch.Tensor,
+                        gt_visible: torch.Tensor, visibility_weight: float = 0.1) -> torch.Tensor:
+    """L1 of the positions over the visible patches plus ``visibility_weight`` × the visibility BCE.
+
+    Args:
+        positions: predicted positions in the reference view [B, S, P, 2]
+        logits: predicted visibility logits [B, S, P]
+        gt_positions: true positions [B, S, P, 2]
+        gt_visible: true visibility 0/1 [B, S, P]
+        visibility_weight: weight of the visibility term
+    """
+    err = (positions - gt_positions).abs().sum(-1)
+    l1 = (err * gt_visible).sum() / gt_visible.sum().clamp_min(1.0)
+    return l1 + visibility_weight * F.binary_cross_entropy_with_logits(logits, gt_visible)
