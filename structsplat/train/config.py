@@ -124,6 +124,8 @@ class LossConfig:
         camera_gamma: weight decay over the camera head's refinement iterations
         correspondence: weight of the dense correspondence supervision of the geometry stage
             (needs ``model.geometry_only`` and procedural data; :mod:`structsplat.train.correspondence`)
+        attention_match: weight of the attention-matching supervision of the geometry stage (same needs)
+        attention_match_layer: index of the global-attention block whose first head it supervises
     """
 
     mse: float = 1.0
@@ -137,6 +139,8 @@ class LossConfig:
     depth_gt: float = 0.0
     camera_gamma: float = 0.6
     correspondence: float = 0.0
+    attention_match: float = 0.0
+    attention_match_layer: int = 1
 
 
 @dataclass

@@ -16,6 +16,15 @@ Conventions (``docs/conventions.md``): pixel centres at ``(j + 0.5, i + 0.5)``; 
 normalised by the image size, ``(u / W, v / H)``, so (0, 0) is the top-left corner and (1, 1) the
 bottom-right one. The head predicts the displacement from the patch's own centre, so an untrained
 head starts at "no motion".
+
+The second signal acts inside the aggregator: :func:`attention_match_loss` asks one head of one
+global-attention block to attend, from every patch of every other view, to the reference patch that
+holds the same surface point (a cross-entropy over all tokens of all views, the target being that
+patch). A token cannot tell its own view's patches from the reference's by anything but content and
+position, so without this signal the global attention has to discover cross-view matching from the
+nine pose numbers per view; measured on a toy (a view and its copy shifted by whole patches), the
+camera head then stays at "no motion" for thousands of pairs, while with it the head attends to the
+right patch within a few hundred steps and the shift follows (``docs/training.md``).
 """
 
 from __future__ import annotations
@@ -24,7 +33,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["CorrespondenceHead", "correspondence_loss", "correspondence_targets", "patch_centres"]
+__all__ = ["AttentionMatch", "CorrespondenceHead", "attention_match_loss", "correspondence_loss",
+           "correspondence_targets", "patch_centres"]
 
 
 def patch_centres(height: int, width: int, patch: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -133,3 +143,70 @@ def correspondence_loss(positions: torch.Tensor, logits: torch.Tensor, gt_positi
     err = (positions - gt_positions).abs().sum(-1)
     l1 = (err * gt_visible).sum() / gt_visible.sum().clamp_min(1.0)
     return l1 + visibility_weight * F.binary_cross_entropy_with_logits(logits, gt_visible)
+
+
+class AttentionMatch:
+    """Captures the input of one global-attention block during a forward pass (a context manager).
+
+    Args:
+        attention: the block's :class:`~structsplat.models.layers.transformer.Attention`
+    """
+
+    def __init__(self, attention: nn.Module) -> None:
+        self.attention = attention
+        self.inputs: tuple[torch.Tensor, object] | None = None
+        self._handle = None
+
+    def __enter__(self) -> AttentionMatch:
+        def keep(_module: nn.Module, args: tuple) -> None:
+            self.inputs = (args[0], args[1] if len(args) > 1 else None)
+
+        self._handle = self.attention.register_forward_pre_hook(keep)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._handle is not None:
+            self._handle.remove()
+            self._handle = None
+
+
+def attention_match_loss(attention: nn.Module, tokens: torch.Tensor, rope, gt_positions: torch.Tensor,
+                         gt_visible: torch.Tensor, *, views: int, patch_start: int, grid: tuple[int, int],
+                         head: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cross-entropy of one head's global attention against the true reference patch.
+
+    Queries: the patch tokens of every view but the reference (view 0 in the order fed). Keys: every
+    token of every view, as the block attends. Target: the reference patch holding the query's true
+    position (visible patches only).
+
+    Args:
+        attention: the global block's attention module (with ``project``)
+        tokens: the block's input tokens, views flattened [B, S·N, C]
+        rope: the block's RoPE tables (or None) [S·N, head_dim]
+        gt_positions: true positions in the reference view, in the order fed [B, S, P, 2]
+        gt_visible: their visibility [B, S, P]
+        views: S
+        patch_start: index of the first patch token in a view's N tokens
+        grid: the patch grid (Hp, Wp), P = Hp·Wp
+        head: which head is supervised
+
+    Returns:
+        (the loss [], the fraction of visible queries whose most attended token is the target []).
+    """
+    b, total, _ = tokens.shape
+    n = total // views
+    hp, wp = grid
+    q, k, _ = attention.project(tokens, rope)
+    q, k = q[:, head].float(), k[:, head].float()  # [B, S·N, d]
+    idx = torch.arange(1, views, device=tokens.device)[:, None] * n + patch_start + \
+        torch.arange(hp * wp, device=tokens.device)[None]
+    logits = torch.einsum("bqd,bkd->bqk", q[:, idx.reshape(-1)], k) * q.shape[-1] ** -0.5
+    pos = gt_positions[:, 1:].reshape(b, -1, 2)
+    col = (pos[..., 0] * wp).floor().clamp(0, wp - 1)
+    row = (pos[..., 1] * hp).floor().clamp(0, hp - 1)
+    target = (patch_start + row * wp + col).long()
+    vis = gt_visible[:, 1:].reshape(b, -1)
+    ce = F.cross_entropy(logits.flatten(0, 1), target.flatten(), reduction="none").view(b, -1)
+    denom = vis.sum().clamp_min(1.0)
+    hit = (logits.argmax(-1) == target).float()
+    return (ce * vis).sum() / denom, ((hit * vis).sum() / denom).detach()

@@ -439,7 +439,9 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
         if config.loss.camera > 0 or config.loss.depth_gt > 0 else None
     module = TrainStep(model, loss, config.model.render_backend, amp, geometry,
                        render_camera_grad=config.model.render_camera_grad,
-                       geometry_only=config.model.geometry_only, correspondence=config.loss.correspondence).to(device)
+                       geometry_only=config.model.geometry_only, correspondence=config.loss.correspondence,
+                       attention_match=config.loss.attention_match,
+                       attention_match_layer=config.loss.attention_match_layer).to(device)
     module.train()
     params = [p for _, p in trainable_parameters(model)]
     head = module.correspondence_head
@@ -467,8 +469,8 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
         if state.world_size != info.world_size:
             notes.append(f"resumed a {state.world_size}-process run on {info.world_size} processes: "
                          "later examples differ from an uninterrupted run")
-    data = TrainingData.from_config(config.data, model.image_size,
-                                    model.aggregator.patch_size if head is not None else None)
+    wants_corr = head is not None or config.loss.attention_match > 0
+    data = TrainingData.from_config(config.data, model.image_size, model.aggregator.patch_size if wants_corr else None)
     logs = MetricsLog(run_dir, resume_step=start if state else None, tensorboard=config.tensorboard,
                       enabled=info.main)
     notes += logs.notes

@@ -59,6 +59,8 @@ class LossTerms:
         camera: the camera supervision term, when the batch had ground-truth poses []
         depth_gt: the depth supervision term (mean relative error), when it had depths []
         correspondence: the dense correspondence term of the geometry stage, when it is on []
+        attention_match: the attention-matching term of the geometry stage, when it is on []
+        attention_match_acc: the fraction of its queries whose most attended token is the right one []
     """
 
     total: torch.Tensor
@@ -70,11 +72,14 @@ class LossTerms:
     camera: torch.Tensor | None = None
     depth_gt: torch.Tensor | None = None
     correspondence: torch.Tensor | None = None
+    attention_match: torch.Tensor | None = None
+    attention_match_acc: torch.Tensor | None = None
 
     def as_floats(self) -> dict[str, float]:
         """The parts as Python floats (those that are None omitted)."""
         out = {"loss": float(self.total.detach())}
-        for name in ("mse", "ssim", "depth", "psnr", "lpips", "camera", "depth_gt", "correspondence"):
+        for name in ("mse", "ssim", "depth", "psnr", "lpips", "camera", "depth_gt", "correspondence",
+                     "attention_match", "attention_match_acc"):
             value = getattr(self, name)
             if value is not None:
                 out[name] = float(value)

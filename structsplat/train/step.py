@@ -31,7 +31,13 @@ from torch import nn
 from structsplat.geometry.quaternions import matrix_to_quat, quat_multiply
 from structsplat.models.structsplat import StructSplat
 from structsplat.render import rasterize, resolve_backend
-from structsplat.train.correspondence import CorrespondenceHead, correspondence_loss, patch_centres
+from structsplat.train.correspondence import (
+    AttentionMatch,
+    CorrespondenceHead,
+    attention_match_loss,
+    correspondence_loss,
+    patch_centres,
+)
 from structsplat.train.losses import GeometryLoss, LossTerms, StructSplatLoss
 
 __all__ = ["FROZEN_BY_DEFAULT", "Batch", "TrainStep", "freeze", "gaussians_in_camera", "render_views",
@@ -185,16 +191,27 @@ class TrainStep(nn.Module):
         correspondence: weight of the dense correspondence loss of the geometry stage (0 off; needs
             ``geometry_only``); its head, :attr:`correspondence_head`, trains with the towers and is
             not part of the model
+        attention_match: weight of the attention-matching loss of the geometry stage (0 off; needs
+            ``geometry_only``; :func:`~structsplat.train.correspondence.attention_match_loss`)
+        attention_match_layer: the global-attention block whose first head it supervises
     """
 
     def __init__(self, model: StructSplat, loss: StructSplatLoss, render_backend: str = "auto",
                  autocast_dtype: torch.dtype | None = None, geometry_loss: GeometryLoss | None = None,
-                 render_camera_grad: bool = True, geometry_only: bool = False, correspondence: float = 0.0) -> None:
+                 render_camera_grad: bool = True, geometry_only: bool = False, correspondence: float = 0.0,
+                 attention_match: float = 0.0, attention_match_layer: int = 1) -> None:
         super().__init__()
         if geometry_only and (geometry_loss is None or geometry_loss.camera_weight <= 0):
             raise ValueError("geometry_only training needs the camera loss (loss.camera > 0)")
-        if correspondence > 0 and not geometry_only:
-            raise ValueError("loss.correspondence acts in the geometry stage: set model.geometry_only: true")
+        if (correspondence > 0 or attention_match > 0) and not geometry_only:
+            raise ValueError("loss.correspondence and loss.attention_match act in the geometry stage: "
+                             "set model.geometry_only: true")
+        depth = len(model.aggregator.global_blocks)
+        if attention_match > 0 and not 0 <= attention_match_layer < depth:
+            raise ValueError(f"loss.attention_match_layer must be a global block index 0..{depth - 1}, "
+                             f"got {attention_match_layer}")
+        self.attention_match_weight = float(attention_match)
+        self.attention_match_layer = int(attention_match_layer)
         self.geometry_only = geometry_only
         self.correspondence_weight = float(correspondence)
         self.correspondence_head = CorrespondenceHead(model.camera_head.token_norm.normalized_shape[0]) \
@@ -292,27 +309,43 @@ class TrainStep(nn.Module):
         if gt_pose_enc is None:
             raise ValueError("geometry_only training needs ground-truth poses: use procedural data (synthetic:...)")
         head = self.correspondence_head
-        if head is not None and (gt_corr is None or gt_corr_visible is None):
-            raise ValueError("loss.correspondence needs correspondence targets: use procedural data (synthetic:...)")
+        match = self.attention_match_weight > 0
+        if (head is not None or match) and (gt_corr is None or gt_corr_visible is None):
+            raise ValueError("loss.correspondence and loss.attention_match need correspondence targets: use "
+                             "procedural data (synthetic:...)")
         images = torch.cat([sources, targets], dim=1)
         order = torch.as_tensor(frame_order, device=images.device).long()
         order = order.expand(images.shape[0], -1) if order.ndim == 1 else order
         images = torch.gather(images, 1, order[:, :, None, None, None].expand_as(images))
         gt = torch.gather(gt_pose_enc, 1, order[:, :, None].expand(-1, -1, gt_pose_enc.shape[-1]))
-        with self._autocast(sources.device):
+        agg = self.model.aggregator
+        capture = AttentionMatch(agg.global_blocks[self.attention_match_layer].attn) if match else nullcontext()
+        with self._autocast(sources.device), capture:
             tokens, pose_list = self.model.encode_geometry(images)
             if head is not None:
-                _, _, own = patch_centres(images.shape[-2], images.shape[-1], self.model.aggregator.patch_size)
+                _, _, own = patch_centres(images.shape[-2], images.shape[-1], agg.patch_size)
                 positions, logits = head(tokens.last[:, :, tokens.patch_start_idx:], own)
         assert self.geometry_loss is not None
         cam = self.geometry_loss.iterations_loss(pose_list, gt)
         total = self.geometry_loss.camera_weight * cam
-        corr = None
-        if head is not None:
+        corr = attn = attn_acc = None
+        if head is not None or match:
             assert gt_corr is not None and gt_corr_visible is not None
+            if bool((order[:, 0] != 0).any()):
+                raise ValueError("correspondence targets refer to the first source, which must come first in frame order")
             idx = order[:, :, None].expand(-1, -1, gt_corr.shape[2])
-            corr = correspondence_loss(positions, logits, torch.gather(gt_corr, 1, idx[..., None].expand(-1, -1, -1, 2)),
-                                       torch.gather(gt_corr_visible, 1, idx))
+            corr_pos = torch.gather(gt_corr, 1, idx[..., None].expand(-1, -1, -1, 2))
+            corr_vis = torch.gather(gt_corr_visible, 1, idx)
+        if head is not None:
+            corr = correspondence_loss(positions, logits, corr_pos, corr_vis)
             total = total + self.correspondence_weight * corr
+        if match:
+            assert isinstance(capture, AttentionMatch) and capture.inputs is not None
+            with self._autocast(sources.device):
+                attn, attn_acc = attention_match_loss(capture.attention, *capture.inputs, corr_pos, corr_vis,
+                                                      views=images.shape[1], patch_start=tokens.patch_start_idx,
+                                                      grid=tokens.patch_grid)
+            total = total + self.attention_match_weight * attn
         return LossTerms(total=total, mse=None, ssim=None, lpips=None, depth=None, psnr=None, camera=cam.detach(),
-                         correspondence=None if corr is None else corr.detach())
+                         correspondence=None if corr is None else corr.detach(),
+                         attention_match=None if attn is None else attn.detach(), attention_match_acc=attn_acc)

@@ -138,3 +138,56 @@ def test_correspondence_outside_the_geometry_stage_and_resume_without_a_head_are
         step(views, views[:, :0], torch.arange(2)[None], torch.zeros(1, 2, 9))
     with pytest.raises(CheckpointError, match="without loss.correspondence"):
         load_correspondence_head(step.correspondence_head, tmp_path)
+
+
+class _Crafted(torch.nn.Module):
+    """An attention whose head 0 keys are one-hot token ids and queries point at chosen tokens."""
+
+    def __init__(self, pointers: torch.Tensor, total: int) -> None:
+        super().__init__()
+        self.pointers, self.total = pointers, total
+
+    def project(self, x, rope=None):
+        b = x.shape[0]
+        k = torch.eye(self.total).expand(b, 1, -1, -1) * 20.0
+        q = torch.zeros(b, 1, self.total, self.total)
+        for i, j in self.pointers.tolist():
+            q[:, 0, i, j] = 20.0
+        return q, k, k
+
+
+def test_attention_match_counts_a_query_right_only_when_it_attends_to_the_true_reference_patch():
+    from structsplat.train.correspondence import attention_match_loss
+
+    grid, start, views = (2, 2), 1, 2
+    n = start + 4  # tokens per view: 1 special + 4 patches
+    gt = torch.tensor([[0.1, 0.1], [0.6, 0.1], [0.1, 0.6], [0.6, 0.6]])  # reference patches 0, 1, 2, 3
+    gt_pos = torch.stack([gt, gt.flip(0)])[None]  # view 1's patch p sits in reference patch 3 - p
+    vis = torch.ones(1, 2, 4)
+    right = torch.tensor([[n + start + p, start + 3 - p] for p in range(4)])
+    loss, acc = attention_match_loss(_Crafted(right, 2 * n), torch.zeros(1, 2 * n, 8), None, gt_pos, vis,
+                                     views=views, patch_start=start, grid=grid)
+    assert float(acc) == 1.0 and float(loss) < 1e-3
+    self_match = torch.tensor([[n + start + p, n + start + p] for p in range(4)])  # each attends to itself
+    loss, acc = attention_match_loss(_Crafted(self_match, 2 * n), torch.zeros(1, 2 * n, 8), None, gt_pos, vis,
+                                     views=views, patch_start=start, grid=grid)
+    assert float(acc) == 0.0 and float(loss) > 10
+    vis[0, 1, :2] = 0  # hidden queries do not count
+    wrong_first_two = torch.cat([self_match[:2], right[2:]])
+    loss, acc = attention_match_loss(_Crafted(wrong_first_two, 2 * n), torch.zeros(1, 2 * n, 8), None, gt_pos, vis,
+                                     views=views, patch_start=start, grid=grid)
+    assert float(acc) == 1.0 and float(loss) < 1e-3
+
+
+@pytest.mark.slow
+def test_a_geometry_stage_with_attention_matching_logs_its_terms(tmp_path):
+    torch.manual_seed(0)
+    train(_run(tmp_path, "loss.correspondence=0", "loss.attention_match=1", "loss.attention_match_layer=0",
+               "steps=2"), quiet=True)
+    rows = [r for r in read_metrics(tmp_path / "run") if "loss" in r]
+    assert len(rows) == 2
+    for r in rows:
+        assert r["loss"] == pytest.approx(r["camera"] + r["attention_match"], rel=1e-5)
+        assert 0.0 <= r["attention_match_acc"] <= 1.0 and "correspondence" not in r
+    with pytest.raises(ValueError, match="global block index"):
+        train(_run(tmp_path / "bad", "loss.attention_match=1", "loss.attention_match_layer=9"), quiet=True)

@@ -116,15 +116,30 @@ class Attention(nn.Module):
             Attention output after ``proj`` [B, N, C].
         """
         b, n, c = x.shape
+        q, k, v = self.project(x, rope)
+        out = F.scaled_dot_product_attention(q, k, v)
+        return self.proj(out.transpose(1, 2).reshape(b, n, c))
+
+    def project(self, x: torch.Tensor, rope: RopeTables | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Queries and keys (normalised and rotated, as attention uses them) and values.
+
+        Args:
+            x: tokens [B, N, C]
+            rope: cos/sin tables of the N tokens, or None [N, head_dim]
+
+        Returns:
+            (q, k, v), each [B, heads, N, head_dim].
+        """
+        b, n, _ = x.shape
         qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
-        q, k, v = qkv.unbind(0)  # each [B, heads, N, head_dim]
+        q, k, v = qkv.unbind(0)
         q = self.q_norm(q)
         k = self.k_norm(k)
         if rope is not None:
             q = apply_rope_2d(q, rope)
             k = apply_rope_2d(k, rope)
-        out = F.scaled_dot_product_attention(q, k, v)
-        return self.proj(out.transpose(1, 2).reshape(b, n, c))
+        return q, k, v
 
 
 class Block(nn.Module):
