@@ -176,8 +176,10 @@ def attention_match_loss(attention: nn.Module, tokens: torch.Tensor, rope, gt_po
     """Cross-entropy of one head's global attention against the true reference patch.
 
     Queries: the patch tokens of every view but the reference (view 0 in the order fed). Keys: every
-    token of every view, as the block attends. Target: the reference patch holding the query's true
-    position (visible patches only).
+    token of every view, as the block attends. Target: the query's true position in the reference
+    view, shared between the four nearest reference patch centres by bilinear weights (a point between
+    patches is not forced onto one); visible patches only. The accuracy counts a query right when its
+    most attended token is the reference patch nearest the true position.
 
     Args:
         attention: the global block's attention module (with ``project``)
@@ -191,7 +193,8 @@ def attention_match_loss(attention: nn.Module, tokens: torch.Tensor, rope, gt_po
         head: which head is supervised
 
     Returns:
-        (the loss [], the fraction of visible queries whose most attended token is the target []).
+        (the loss [], the fraction of visible queries whose most attended token is the nearest
+        reference patch []).
     """
     b, total, _ = tokens.shape
     n = total // views
@@ -200,13 +203,20 @@ def attention_match_loss(attention: nn.Module, tokens: torch.Tensor, rope, gt_po
     q, k = q[:, head].float(), k[:, head].float()  # [B, S·N, d]
     idx = torch.arange(1, views, device=tokens.device)[:, None] * n + patch_start + \
         torch.arange(hp * wp, device=tokens.device)[None]
-    logits = torch.einsum("bqd,bkd->bqk", q[:, idx.reshape(-1)], k) * q.shape[-1] ** -0.5
+    logp = (torch.einsum("bqd,bkd->bqk", q[:, idx.reshape(-1)], k) * q.shape[-1] ** -0.5).log_softmax(-1)
     pos = gt_positions[:, 1:].reshape(b, -1, 2)
-    col = (pos[..., 0] * wp).floor().clamp(0, wp - 1)
-    row = (pos[..., 1] * hp).floor().clamp(0, hp - 1)
-    target = (patch_start + row * wp + col).long()
+    # the true position in patch-centre units, shared bilinearly between the four nearest patches
+    gx = (pos[..., 0] * wp - 0.5).clamp(0, wp - 1)
+    gy = (pos[..., 1] * hp - 0.5).clamp(0, hp - 1)
+    x0, y0 = gx.floor().clamp(max=wp - 2 if wp > 1 else 0), gy.floor().clamp(max=hp - 2 if hp > 1 else 0)
+    fx, fy = gx - x0, gy - y0
+    ce = torch.zeros_like(gx)
+    for dy, wy in ((0, 1 - fy), (1, fy)):
+        for dx, wx in ((0, 1 - fx), (1, fx)):
+            tok = (patch_start + (y0 + dy).clamp(max=hp - 1) * wp + (x0 + dx).clamp(max=wp - 1)).long()
+            ce = ce - wy * wx * logp.gather(-1, tok[..., None])[..., 0]
+    nearest = (patch_start + gy.round() * wp + gx.round()).long()
     vis = gt_visible[:, 1:].reshape(b, -1)
-    ce = F.cross_entropy(logits.flatten(0, 1), target.flatten(), reduction="none").view(b, -1)
     denom = vis.sum().clamp_min(1.0)
-    hit = (logits.argmax(-1) == target).float()
+    hit = (logp.argmax(-1) == nearest).float()
     return (ce * vis).sum() / denom, ((hit * vis).sum() / denom).detach()

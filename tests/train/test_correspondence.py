@@ -161,7 +161,7 @@ def test_attention_match_counts_a_query_right_only_when_it_attends_to_the_true_r
 
     grid, start, views = (2, 2), 1, 2
     n = start + 4  # tokens per view: 1 special + 4 patches
-    gt = torch.tensor([[0.1, 0.1], [0.6, 0.1], [0.1, 0.6], [0.6, 0.6]])  # reference patches 0, 1, 2, 3
+    gt = torch.tensor([[0.25, 0.25], [0.75, 0.25], [0.25, 0.75], [0.75, 0.75]])  # reference patch centres 0..3
     gt_pos = torch.stack([gt, gt.flip(0)])[None]  # view 1's patch p sits in reference patch 3 - p
     vis = torch.ones(1, 2, 4)
     right = torch.tensor([[n + start + p, start + 3 - p] for p in range(4)])
@@ -177,6 +177,20 @@ def test_attention_match_counts_a_query_right_only_when_it_attends_to_the_true_r
     loss, acc = attention_match_loss(_Crafted(wrong_first_two, 2 * n), torch.zeros(1, 2 * n, 8), None, gt_pos, vis,
                                      views=views, patch_start=start, grid=grid)
     assert float(acc) == 1.0 and float(loss) < 1e-3
+    # a point halfway between reference patches 0 and 1 is shared by them: attending to one of the two
+    # loses only the other's half of the target, attending to a third loses all of it
+    halfway = gt_pos.clone()
+    halfway[0, 1, 0] = torch.tensor([0.5, 0.25])
+    vis = torch.zeros(1, 2, 4)
+    vis[0, 1, 0] = 1
+    one = torch.tensor([[n + start, start + 1]])
+    loss, _ = attention_match_loss(_Crafted(one, 2 * n), torch.zeros(1, 2 * n, 8), None, halfway, vis,
+                                   views=views, patch_start=start, grid=grid)
+    assert float(loss) > 10
+    third = torch.tensor([[n + start, start + 3]])
+    worse, _ = attention_match_loss(_Crafted(third, 2 * n), torch.zeros(1, 2 * n, 8), None, halfway, vis,
+                                    views=views, patch_start=start, grid=grid)
+    assert float(worse) == pytest.approx(2 * float(loss), rel=0.01)
 
 
 @pytest.mark.slow
