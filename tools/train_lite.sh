@@ -9,6 +9,8 @@
 #                --model.preset=/work/runs/lite-stage1-step_0001600      (a copy of stage 1's step 1600)
 #   a second start (geometry from scratch, larger LayerScales; docs/training.md):
 #            tools/train_lite.sh /work/runs/lite-scratch 2 examples/train_lite_scratch.yaml
+#   a third start (cross-view matching supervised; docs/training.md, session 6):
+#            tools/train_lite.sh /work/runs/lite-match 1 examples/train_lite_match.yaml
 # Resumes from RUN_DIR's latest checkpoint when there is one, else starts; never runs two at once.
 # Log: RUN_DIR.log. Stop with: pkill -f "structsplat_cli train"  (checkpoints every ckpt_every steps).
 set -euo pipefail
