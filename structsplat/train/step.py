@@ -295,8 +295,10 @@ class TrainStep(nn.Module):
         first in frame order, the first source, is the reference camera of the ground truth); each
         refinement iteration is weighted as in :class:`GeometryLoss`. With a correspondence weight, the
         :class:`~structsplat.train.correspondence.CorrespondenceHead` reads the last layer's patch
-        tokens and :func:`~structsplat.train.correspondence.correspondence_loss` is added. The
-        rendering terms are absent (None): nothing is decoded or rendered.
+        tokens and :func:`~structsplat.train.correspondence.correspondence_loss` is added; with an
+        attention-matching weight, :func:`~structsplat.train.correspondence.attention_match_loss` on
+        the first head of global block ``attention_match_layer``. The rendering terms are absent
+        (None): nothing is decoded or rendered.
 
         Args:
             sources: source views [B, S, 3, H, W]
