@@ -26,7 +26,8 @@ import torch
 import torch.nn.functional as F
 
 from structsplat.cpu import cpu_info
-from structsplat.geometry.pose_encoding import pose_encoding_to_extrinsics
+from structsplat.geometry.pose_encoding import camera_quats_from_pose_encoding
+from structsplat.geometry.quaternions import quat_angle, quat_canonical
 from structsplat.models.presets import create_model
 from structsplat.train.correspondence import patch_centres
 from structsplat.train.loop import set_layer_scale
@@ -72,10 +73,8 @@ def pairs(gen: torch.Generator, n: int):
 
 def rotation_error(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     """Geodesic angle between the rotations of two pose encodings, degrees [...]."""
-    rp = pose_encoding_to_extrinsics(pred.double())[..., :3]
-    rg = pose_encoding_to_extrinsics(gt.double())[..., :3]
-    trace = (rp @ rg.transpose(-1, -2)).diagonal(dim1=-2, dim2=-1).sum(-1)
-    return torch.rad2deg(torch.arccos(((trace - 1) / 2).clamp(-1, 1)))
+    return torch.rad2deg(quat_angle(camera_quats_from_pose_encoding(pred.double()),
+                                    camera_quats_from_pose_encoding(gt.double())))
 
 
 def main() -> None:
@@ -124,8 +123,8 @@ def main() -> None:
                 pred = torch.cat([model.encode_geometry(ev_im[j:j + 8])[1][-1].float() for j in range(0, 32, 8)])
             model.train()
             err = float(rotation_error(pred, ev_pe)[:, 1].mean())
-            sign = torch.where(pred[:, 1, 6] < 0, -1.0, 1.0)  # q and -q are the same turn: take w >= 0
-            turn = torch.rad2deg(2 * torch.atan2(sign * pred[:, 1, 4], sign * pred[:, 1, 6])).std()
+            q = quat_canonical(camera_quats_from_pose_encoding(pred[:, 1]))  # w, x, y, z with w >= 0
+            turn = torch.rad2deg(2 * torch.atan2(q[:, 2], q[:, 0])).std()
             acc = f"{sum(accs) / len(accs):.3f}" if accs else "-"
             print(f"{i + 1:5d}  {err:11.2f}  {baseline:8.2f}  {float(turn):17.2f}  {acc:>13}  "
                   f"{(time.perf_counter() - t0) / (i + 1):6.2f}", flush=True)
