@@ -8,10 +8,11 @@
 # cameras; structsplat/train/correspondence.py), beside the camera loss (docs/training.md).
 #   structsplat train examples/train_lite_match.yaml            # --resume to continue
 #   tools/train_lite.sh /work/runs/lite-match 1 examples/train_lite_match.yaml
-# Measured (session 6, 1,200 steps): on the toy of bench/pose_learnability.py this supervision makes
+# Measured (session 6, 4,580 steps): on the toy of bench/pose_learnability.py this supervision makes
 # the camera learn (7.6 -> 5.4 deg); on these scenes the supervised head found the right reference
-# patch for only 14-17 % of the queries and the held-out rotation error stayed at the no-rotation
-# baseline (docs/training.md, "Can the towers learn a pose at all?"). Not shipped.
+# patch for 10-14 % of the queries to step 1,000 and 32-44 % from step 2,500, while the held-out
+# rotation error stayed at the no-rotation baseline (docs/training.md, "Can the towers learn a pose
+# at all?"). Not shipped. Resume: tools/train_lite.sh /work/runs/lite-match 1 examples/train_lite_match.yaml
 model:
   preset: structsplat-lite
   weights: random
