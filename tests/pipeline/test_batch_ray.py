@@ -223,10 +223,15 @@ def test_ctrl_c_stops_a_cluster_the_batch_started(tmp_path, inputs, small_checkp
         assert proc.returncode == 1, err
         assert _last_line(err) == "structsplat: error: interrupted; nothing was written under the output name"
         assert not _alive(pid)
-        left = [p for p in root.iterdir() if p.name.startswith(".") or p.name == STUCK]
+        # the root this run created goes when no input had finished before Ctrl-C (which input the
+        # other worker finishes first, if any, depends on the machine's speed); else what is there is complete
+        entries = list(root.iterdir()) if root.exists() else []
+        left = [p for p in entries if p.name.startswith(".") or p.name == STUCK]
         assert left == [], left  # no partial folder, and STUCK not published
-        for scene in (p for p in root.iterdir() if p.is_dir()):
+        scenes = [p for p in entries if p.is_dir()]
+        for scene in scenes:
             assert (scene / "report.json").is_file(), scene  # what is there is complete
+        assert not root.exists() or scenes, "an output root with no finished input was left behind"
         deadline = time.monotonic() + 30
         while (survivors := _processes_under(ray_tmp)) and time.monotonic() < deadline:
             time.sleep(0.5)
