@@ -4,6 +4,13 @@ Each primitive's ``intersect(o, d)`` takes rays in world space (origins [N, 3], 
 [N, 3]) and returns (t [N] with inf for a miss, normal [N, 3] facing the ray, uv [N, 2] in texture
 repeats, texture id [N]); :func:`cast` keeps the nearest hit per ray and shades it. Everything is
 vectorised numpy (see :mod:`structsplat.data.synthetic` for why this is hand-written).
+
+Textures are filtered as a GPU filters them (:func:`mip_pyramid`, :func:`sample_texture_lod`): given
+each ray's angular footprint, :func:`cast` picks the mip level whose texels match the pixel's
+footprint on the surface and blends the two nearest levels (trilinear). A far or grazing surface
+then shows its texture's average instead of aliased noise, as a camera's lens and sensor would, so
+the same surface looks alike from views at different distances; point sampling (no footprint) is
+kept for exactness tests.
 """
 
 from __future__ import annotations
@@ -13,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Box", "Cylinder", "Layout", "Plane", "Sphere", "cast", "sample_texture"]
+__all__ = ["Box", "Cylinder", "Layout", "Plane", "Sphere", "cast", "mip_pyramid", "sample_texture", "sample_texture_lod"]
 
 _EPS = 1e-6
 _INF = np.float32(np.inf)
@@ -155,6 +162,13 @@ class Layout:
     light: np.ndarray
     ambient: float
     lit: list[bool] = field(default_factory=list)  # per texture: shaded (False: emissive sky)
+    _mips: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def mips(self, k: int) -> list[np.ndarray]:
+        """The mip pyramid of texture ``k`` (built on first use, then kept)."""
+        if k not in self._mips:
+            self._mips[k] = mip_pyramid(self.textures[k])
+        return self._mips[k]
 
 
 def sample_texture(tex: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -172,14 +186,60 @@ def sample_texture(tex: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return top * (1 - fy) + bottom * fy
 
 
-def cast(layout: Layout, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Colour [N, 3] and ray length [N] of rays from one origin [3] along unit ``dirs`` [N, 3]."""
+def mip_pyramid(tex: np.ndarray) -> list[np.ndarray]:
+    """Mip levels of a square texture [T, T, 3]: level 0 is ``tex``, each next one the 2×2 box average of
+    the previous (an odd side drops its last texel row and column), down to one texel."""
+    levels = [np.ascontiguousarray(tex, dtype=np.float32)]
+    while levels[-1].shape[0] > 1:
+        t = levels[-1]
+        n = t.shape[0] // 2
+        t = t[:2 * n, :2 * n]
+        levels.append(0.25 * (t[0::2, 0::2] + t[1::2, 0::2] + t[0::2, 1::2] + t[1::2, 1::2]))
+    return levels
+
+
+def sample_texture_lod(levels: list[np.ndarray], uv: np.ndarray, lod: np.ndarray) -> np.ndarray:
+    """Trilinear lookup: bilinear in the two mip levels around ``lod`` [N] (0: full resolution), blended.
+
+    Args:
+        levels: :func:`mip_pyramid` of one texture
+        uv: texture repeats [N, 2]
+        lod: level of detail, log2 of texels per pixel footprint (clamped to the pyramid) [N]
+
+    Returns:
+        colours [N, 3]
+    """
+    lod = np.clip(lod, 0.0, len(levels) - 1)
+    lo = np.floor(lod).astype(np.int64)
+    frac = (lod - lo)[:, None].astype(np.float32)
+    out = np.zeros((len(uv), 3), np.float32)
+    for level in np.unique(lo):
+        sel = lo == level
+        c = sample_texture(levels[int(level)], uv[sel])
+        if level + 1 < len(levels):
+            c = c * (1 - frac[sel]) + sample_texture(levels[int(level) + 1], uv[sel]) * frac[sel]
+        out[sel] = c
+    return out
+
+
+def cast(layout: Layout, origin: np.ndarray, dirs: np.ndarray,
+         pixel_angle: np.ndarray | float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Colour [N, 3] and ray length [N] of rays from one origin [3] along unit ``dirs`` [N, 3].
+
+    Args:
+        layout: the scene
+        origin: the camera centre [3]
+        dirs: unit ray directions [N, 3]
+        pixel_angle: each ray's angular footprint in radians (a pixel's side seen from the camera),
+            for mipmapped texture filtering; None samples textures at the hit point only [N] or scalar
+    """
     n = len(dirs)
     o = np.broadcast_to(origin.astype(np.float32), (n, 3))
     best_t = np.full(n, _INF, np.float32)
     normal = np.zeros((n, 3), np.float32)
     uv = np.zeros((n, 2), np.float32)
     tex = np.zeros(n, np.int32)
+    scale = np.ones(n, np.float32)
     for prim in layout.prims:
         t, nrm, puv, ptex = prim.intersect(o, dirs)
         closer = t < best_t
@@ -187,10 +247,21 @@ def cast(layout: Layout, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarr
         normal = np.where(closer[:, None], nrm, normal)
         uv = np.where(closer[:, None], puv, uv)
         tex = np.where(closer, ptex, tex)
+        scale = np.where(closer, np.float32(prim.texel_scale), scale)
+    if pixel_angle is not None:
+        # the footprint's side on the surface: distance × angle, stretched by 1/cos of the incidence
+        # along one axis; its geometric mean (the footprint's area) against the texel's side
+        cos = np.clip(np.abs((normal * dirs).sum(1)), 0.02, 1.0)
+        footprint = np.where(np.isfinite(best_t), best_t, 0.0) * pixel_angle / np.sqrt(cos)
     color = np.zeros((n, 3), np.float32)
     for k in np.unique(tex):
         sel = tex == k
-        c = sample_texture(layout.textures[int(k)], uv[sel])
+        texture = layout.textures[int(k)]
+        if pixel_angle is None:
+            c = sample_texture(texture, uv[sel])
+        else:
+            texels = footprint[sel] * scale[sel] * texture.shape[0]
+            c = sample_texture_lod(layout.mips(int(k)), uv[sel], np.log2(np.maximum(texels, 1.0)))
         if layout.lit[int(k)]:
             shade = layout.ambient + (1 - layout.ambient) * np.clip(normal[sel] @ layout.light, 0, None)
             c = c * shade[:, None]

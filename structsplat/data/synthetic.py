@@ -12,8 +12,9 @@ the model's 16:9-like size, as ``reconstruct`` resizes without cropping).
 Rays are cast exactly (analytic intersections with planes, boxes, spheres and capped cylinders,
 vectorised in numpy) through pixel centres ``(col + 0.5, row + 0.5)`` (the rasterizer's
 convention, ``docs/conventions.md``); depth is the camera-space z of the first hit, so every
-pixel has a finite depth (the sky dome is a sphere far away). Cameras are OpenCV axes,
-world-to-camera, in metres of a world with y up.
+pixel has a finite depth (the sky dome is a sphere far away). Textures are mipmapped by each
+ray's footprint (``SyntheticConfig.mipmap``), so colours are what a camera would record, not
+aliased texel noise. Cameras are OpenCV axes, world-to-camera, in metres of a world with y up.
 
 Why hand-written: the point is an unbounded, seedable stream of exact images, depths and poses at
 a few milliseconds a view with no stored dataset; mesh renderers (pyrender, Open3D, Blender) need a
@@ -56,6 +57,9 @@ class SyntheticConfig:
         room_prob: chance of a room (else an open scene)
         texture_size: side of each texture in texels
         supersample: rays per pixel side (2: 4 rays a pixel, averaged; depth from the centre-most ray)
+        mipmap: filter textures by each ray's footprint (trilinear mipmapping, as a GPU does), so far
+            and grazing surfaces show their average colour, not aliased noise that changes with every
+            sub-pixel move of the camera; False samples each texture at the hit point only
     """
 
     num_frames: int = 24
@@ -64,6 +68,7 @@ class SyntheticConfig:
     room_prob: float = 0.5
     texture_size: int = 256
     supersample: int = 1
+    mipmap: bool = True
 
 
 # --- scene layout -------------------------------------------------------------------------------------
@@ -318,7 +323,9 @@ class SyntheticScene:
         norm = np.linalg.norm(rays_cam, axis=1)
         dirs = (rays_cam / norm[:, None]) @ rot  # camera -> world: R^T d, written as d @ R
         origin = -rot.T @ t
-        color, dist = cast(self.layout, origin, dirs.astype(np.float32))
+        # a pixel's angular side along each ray: 1 / f at the centre, shrinking off-axis with the ray's length
+        angle = 1.0 / (math.sqrt(k[0, 0] * k[1, 1]) * ss * norm) if self.config.mipmap else None
+        color, dist = cast(self.layout, origin, dirs.astype(np.float32), angle)
         depth = (dist / norm).reshape(h * ss, w * ss)
         color = color.reshape(h * ss, w * ss, 3)
         if ss > 1:

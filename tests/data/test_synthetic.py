@@ -124,3 +124,31 @@ def test_textures_of_every_kind_and_only_licensed_photos():
     photos = load_photos()
     assert len(photos) == len(PHOTO_SOURCES)  # scikit-image is a dev dependency: every licensed photo is read
     assert all(lic in ("public domain", "CC0") for lic, _ in PHOTO_SOURCES.values())
+
+
+def test_mip_pyramid_keeps_the_mean_and_level_zero_is_the_texture():
+    from structsplat.data.raycast import mip_pyramid, sample_texture, sample_texture_lod
+
+    tex = make_texture(np.random.default_rng(3), 64, "checkers")
+    levels = mip_pyramid(tex)
+    assert [lv.shape[0] for lv in levels] == [64, 32, 16, 8, 4, 2, 1]
+    for lv in levels:
+        np.testing.assert_allclose(lv.mean(axis=(0, 1)), tex.mean(axis=(0, 1)), atol=1e-5)
+    uv = np.random.default_rng(0).random((500, 2)).astype(np.float32) * 3
+    np.testing.assert_allclose(sample_texture_lod(levels, uv, np.zeros(500)), sample_texture(tex, uv), atol=1e-6)
+    far = sample_texture_lod(levels, uv, np.full(500, 20.0))  # beyond the last level: the average colour
+    np.testing.assert_allclose(far, np.broadcast_to(tex.mean(axis=(0, 1)), far.shape), atol=1e-5)
+
+
+def test_mipmapped_frames_are_close_to_a_supersampled_render_and_point_sampled_ones_are_not():
+    """Far and grazing textured surfaces: one mipmapped ray a pixel is within half the error of point
+    sampling against 6×6 rays a pixel (what a camera records); depth is unchanged by the filtering."""
+    scene_cfg = dict(num_frames=12, size=(56, 98), texture_size=256)
+    errors = {True: [], False: []}
+    for seed in (4, 5, 33, 44):
+        ref, ref_depth = SyntheticScene(seed, SyntheticConfig(**scene_cfg, mipmap=False, supersample=6)).render(2)
+        for mip in (True, False):
+            img, depth = SyntheticScene(seed, SyntheticConfig(**scene_cfg, mipmap=mip)).render(2)
+            errors[mip].append(float(np.abs(img - ref).mean()))
+            assert np.array_equal(depth, SyntheticScene(seed, SyntheticConfig(**scene_cfg, mipmap=not mip)).render(2)[1])
+    assert np.mean(errors[True]) < 0.5 * np.mean(errors[False]), errors
