@@ -5,7 +5,8 @@ Run: ``python bench/lite_quality.py [--model structsplat-lite|CHECKPOINT] [--cas
 Held-out cases are the procedural scenes ``synthetic:1000000+N`` (training uses seeds below
 900000): sources at frames 0 and 10, 2 to 4 targets between (by seed), the paper's protocol
 (:func:`structsplat.train.evaluate.evaluate`, two-stream camera alignment, 256×256 centre crops)
-at the model's size. For each model it prints target PSNR and SSIM, the nearest-source baseline
+at the model's size, textures mipmapped (``--point-sampled``: as drawn before session 7). For each
+model it prints target PSNR and SSIM, the nearest-source baseline
 (the closest source image shown at the target), source depth AbsRel (median-scaled), and the
 rotation and centre-direction errors of the target cameras; the same model with random weights
 (same seed) is the untrained reference. ``examples/fox`` (real photos with COLMAP poses; never
@@ -42,6 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-untrained", action="store_true", help="skip the random-weights reference")
     ap.add_argument("--no-fox", action="store_true", help="skip examples/fox")
     ap.add_argument("--no-video", action="store_true", help="skip examples/apple_video/apple.mp4")
+    ap.add_argument("--point-sampled", action="store_true",
+                    help="draw the held-out scenes with point-sampled textures (the figures before session 7)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None, help="also write the summaries here")
     args = ap.parse_args(argv)
@@ -53,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
 
     loaded = create_model(args.model, progress=False)
     model = loaded.model
-    syn = SyntheticConfig(size=tuple(model.image_size))
+    syn = SyntheticConfig(size=tuple(model.image_size), mipmap=not args.point_sampled)
     cases = cases_from_data([f"synthetic:{HELD_OUT}+{args.cases}"], gap=10, num_targets=0, synthetic=syn)
     runs = [(f"{loaded.name} (trained)", model, cases)]
     if not args.no_untrained:

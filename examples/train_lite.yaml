@@ -15,6 +15,7 @@ data:
   gap: 10
   num_targets: 4
   synthetic_frames: 24
+  synthetic_mipmap: false         # point-sampled textures, as this run was drawn (before session 7)
   seed: 0
 loss:
   mse: 1.0

@@ -17,6 +17,7 @@ data:
   gap: 10
   num_targets: 2
   synthetic_frames: 24
+  synthetic_mipmap: false         # point-sampled textures, as this run was drawn (before session 7)
   seed: 1                         # other view draws than the first stage
 loss:
   mse: 1.0

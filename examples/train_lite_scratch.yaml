@@ -19,6 +19,7 @@ data:
   gap: 10
   num_targets: 2
   synthetic_frames: 24
+  synthetic_mipmap: false         # point-sampled textures, as this run was drawn (before session 7)
   seed: 2
 loss:
   lpips: 0.0

@@ -95,6 +95,8 @@ class DataConfig:
         allow_distortion: ignore lens distortion in camera files (e.g. the fox example)
         synthetic_frames: frames on each synthetic camera path
         synthetic_supersample: rays per pixel side of the synthetic renders
+        synthetic_mipmap: mipmapped texture filtering of the synthetic renders (False: point sampling,
+            as the runs before session 7 drew them)
     """
 
     roots: list[str] = field(default_factory=list)
@@ -105,6 +107,7 @@ class DataConfig:
     allow_distortion: bool = True
     synthetic_frames: int = 24
     synthetic_supersample: int = 1
+    synthetic_mipmap: bool = True
 
 
 @dataclass

@@ -157,7 +157,7 @@ class TrainingData:
             raise ValueError("no training data: set data.roots (scene folders or folders of scenes)")
         folders = [r for r in config.roots if not str(r).startswith(SPEC_PREFIX)]
         syn_cfg = SyntheticConfig(num_frames=config.synthetic_frames, size=tuple(size),
-                                  supersample=config.synthetic_supersample)
+                                  supersample=config.synthetic_supersample, mipmap=config.synthetic_mipmap)
         synthetic = [synthetic_scenes(*parse_synthetic_spec(str(r)), syn_cfg) for r in config.roots
                      if str(r).startswith(SPEC_PREFIX)]
         return cls(find_scenes(folders, config.allow_distortion) if folders else [], config, size, synthetic,
@@ -274,7 +274,8 @@ class TrainResult:
     model: StructSplat | None = None
 
 
-def held_out_cases(eval_data: list[str], gap: int, synthetic_frames: int, size: tuple[int, int]):
+def held_out_cases(eval_data: list[str], gap: int, synthetic_frames: int, size: tuple[int, int],
+                   mipmap: bool = True):
     """The held-out evaluation cases of a run (``eval_data``, sources ``gap`` frames apart).
 
     Args:
@@ -282,10 +283,11 @@ def held_out_cases(eval_data: list[str], gap: int, synthetic_frames: int, size: 
         gap: the run's ``eval_gap``
         synthetic_frames: the run's ``data.synthetic_frames`` (procedural paths get at least gap + 1)
         size: the model (height, width)
+        mipmap: the run's ``data.synthetic_mipmap`` (held-out scenes are drawn as the training ones)
     """
     from structsplat.train.evaluate import cases_from_data
 
-    syn = SyntheticConfig(num_frames=max(synthetic_frames, gap + 1), size=size)
+    syn = SyntheticConfig(num_frames=max(synthetic_frames, gap + 1), size=size, mipmap=mipmap)
     return cases_from_data(eval_data, gap=gap, num_targets=0, synthetic=syn)
 
 
@@ -491,7 +493,8 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
     cfg = config
     eval_cases = []
     if cfg.eval_every and info.main:
-        eval_cases = held_out_cases(cfg.eval_data, cfg.eval_gap, cfg.data.synthetic_frames, tuple(model.image_size))
+        eval_cases = held_out_cases(cfg.eval_data, cfg.eval_gap, cfg.data.synthetic_frames, tuple(model.image_size),
+                                    cfg.data.synthetic_mipmap)
     views_per_step = cfg.batch_size * cfg.grad_accum * info.world_size * (cfg.data.num_sources + cfg.data.num_targets)
     last: dict[str, Any] = {}
     checkpoint = state.folder if state else None

@@ -152,3 +152,20 @@ def test_mipmapped_frames_are_close_to_a_supersampled_render_and_point_sampled_o
             errors[mip].append(float(np.abs(img - ref).mean()))
             assert np.array_equal(depth, SyntheticScene(seed, SyntheticConfig(**scene_cfg, mipmap=not mip)).render(2)[1])
     assert np.mean(errors[True]) < 0.5 * np.mean(errors[False]), errors
+
+
+def test_training_and_held_out_scenes_follow_the_runs_mipmap_setting():
+    """``data.synthetic_mipmap`` reaches the training scenes and the held-out ones; off reproduces the
+    point-sampled frames of the runs before it existed."""
+    from structsplat.train.loop import held_out_cases
+
+    cfg = dict(roots=["synthetic:100-199"], gap=6, num_targets=2, synthetic_frames=12)
+    mip = TrainingData.from_config(DataConfig(**cfg), (56, 98))
+    point = TrainingData.from_config(DataConfig(**cfg, synthetic_mipmap=False), (56, 98))
+    assert mip.synthetic[0].config.mipmap and not point.synthetic[0].config.mipmap
+    scene = SyntheticScene(mip.synthetic[0].first, SyntheticConfig(num_frames=12, size=(56, 98), mipmap=False))
+    assert np.array_equal(point.synthetic[0][0].render(0)[0], scene.render(0)[0])
+    assert not np.array_equal(mip.synthetic[0][0].render(0)[0], scene.render(0)[0])
+    for flag in (True, False):
+        case = held_out_cases(["synthetic:1000000+1"], 6, 12, (56, 98), mipmap=flag)[0]
+        assert case.scene.config.mipmap is flag
