@@ -8,10 +8,13 @@ stage, bf16 autocast on CPUs with native bf16): with ``--match 0`` on the camera
 ``--match 1`` also with the attention-matching loss (``loss.attention_match``). Every 100 steps it
 prints the rotation error of view 1 on 32 fixed held-out pairs against the no-rotation baseline, the
 spread of the predicted turn and, with matching, how often the supervised head attends to the right
-patch.
+patch. ``--content scenes`` shifts landscape frames of procedural scenes instead of noise (a pool
+rendered once, ``--pool`` frames from training seeds; held-out pairs from seeds 5 000 000 on): the
+same motion, the scenes' textures, flat walls and sky.
 
     python bench/pose_learnability.py --match 0 --steps 1500
     python bench/pose_learnability.py --match 1 --steps 1500
+    python bench/pose_learnability.py --match 1 --steps 1500 --content scenes
 
 Measured (docs/training.md, "Can the towers learn a pose at all?").
 """
@@ -48,14 +51,32 @@ def _noise(gen: torch.Generator) -> torch.Tensor:
     return x.clamp(0, 1)
 
 
-def pairs(gen: torch.Generator, n: int):
-    """n toy pairs: images [n, 2, 3, H, W], pose encodings [n, 2, 9], positions [n, 2, P, 2], visibility [n, 2, P]."""
+def scene_frames(count: int, first_seed: int) -> list[torch.Tensor]:
+    """``count`` landscape frames of procedural scenes from ``first_seed`` on, ``W + 2·MARGIN`` wide [3, H, W']."""
+    from structsplat.data.synthetic import SyntheticConfig, SyntheticScene
+
+    cfg = SyntheticConfig(num_frames=24, size=(H, W + 2 * MARGIN))
+    frames, seed = [], first_seed
+    while len(frames) < count:
+        scene = SyntheticScene(seed, cfg)
+        seed += 1
+        if not scene.portrait:
+            for f in (seed % 24, (seed + 12) % 24)[:count - len(frames)]:  # two frames 12 apart
+                frames.append(torch.from_numpy(scene.render(f)[0]).permute(2, 0, 1).contiguous())
+    return frames
+
+
+def pairs(gen: torch.Generator, n: int, pool: list[torch.Tensor] | None = None):
+    """n toy pairs: images [n, 2, 3, H, W], pose encodings [n, 2, 9], positions [n, 2, P, 2], visibility [n, 2, P].
+
+    ``pool``: frames to shift (``W + 2·MARGIN`` wide), drawn at random; None draws colour noise.
+    """
     _, _, own = patch_centres(H, W, PATCH)
     wp = W // PATCH
     cols = torch.arange(own.shape[0]) % wp
     images, poses, pos, vis = [], [], [], []
     for _ in range(n):
-        x = _noise(gen)
+        x = _noise(gen) if pool is None else pool[int(torch.randint(len(pool), (1,), generator=gen))]
         k = int(torch.randint(-3, 4, (1,), generator=gen))
         images.append(torch.stack([x[:, :, MARGIN:MARGIN + W], x[:, :, MARGIN + k * PATCH:MARGIN + k * PATCH + W]]))
         turn = math.radians(DEG_PER_PATCH * k)
@@ -85,6 +106,8 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--content", choices=("noise", "scenes"), default="noise", help="what the views show")
+    ap.add_argument("--pool", type=int, default=1500, help="procedural frames to draw from (--content scenes)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -95,20 +118,25 @@ def main() -> None:
                      geometry_only=True, attention_match=float(args.match), attention_match_layer=1)
     params = list(model.aggregator.parameters()) + list(model.camera_head.parameters())
     opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=0.0)
-    ev_im, ev_pe, _, _ = pairs(torch.Generator().manual_seed(99), 32)
+    pool = held_out = None
+    if args.content == "scenes":
+        t0 = time.perf_counter()
+        pool, held_out = scene_frames(args.pool, 0), scene_frames(32, 5_000_000)
+        print(f"{len(pool)} training frames and 32 held-out frames rendered in {time.perf_counter() - t0:.0f} s")
+    ev_im, ev_pe, _, _ = pairs(torch.Generator().manual_seed(99), 32, held_out)
     ident = ev_pe.clone()
     ident[..., 4], ident[..., 6] = 0.0, 1.0
     baseline = float(rotation_error(ident, ev_pe)[:, 1].mean())
     gen = torch.Generator().manual_seed(args.seed)
     order = torch.tensor([0, 1])
-    print(f"match {args.match}  batch {args.batch}  lr {args.lr}  autocast {amp}  no-rotation baseline {baseline:.2f} deg")
+    print(f"content {args.content}  match {args.match}  batch {args.batch}  lr {args.lr}  autocast {amp}  no-rotation baseline {baseline:.2f} deg")
     print("step   rot_err_deg  baseline  pred_turn_std_deg  attention_acc  s/step")
     t0, accs = time.perf_counter(), []
     step.train()
     for i in range(args.steps):
         for g in opt.param_groups:
             g["lr"] = args.lr * min(1.0, (i + 1) / 100)
-        im, pe, pos, vis = pairs(gen, args.batch)
+        im, pe, pos, vis = pairs(gen, args.batch, pool)
         terms = step(im[:, :1], im[:, 1:], order, pe, None, pos, vis)
         opt.zero_grad()
         terms.total.backward()

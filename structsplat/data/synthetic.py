@@ -60,6 +60,10 @@ class SyntheticConfig:
         mipmap: filter textures by each ray's footprint (trilinear mipmapping, as a GPU does), so far
             and grazing surfaces show their average colour, not aliased noise that changes with every
             sub-pixel move of the camera; False samples each texture at the hit point only
+        look_jitter_deg: each frame's camera also turns by its own random yaw and pitch, uniform in
+            ±this many degrees (roll a third of it), about its centre: image motion between two
+            frames that their position on the path does not predict (0: the path alone). Drawn from
+            a generator of its own, so the scene and its path are the same at any value.
     """
 
     num_frames: int = 24
@@ -69,6 +73,7 @@ class SyntheticConfig:
     texture_size: int = 256
     supersample: int = 1
     mipmap: bool = True
+    look_jitter_deg: float = 0.0
 
 
 # --- scene layout -------------------------------------------------------------------------------------
@@ -199,6 +204,21 @@ def _jitter(rng: np.random.Generator, n: int, amp: float, dims: int) -> np.ndarr
     return out * amp / 3.0
 
 
+def _look_jitter(seed: int, n: int, degrees: float) -> np.ndarray:
+    """Independent camera-frame turns of n frames (yaw, pitch uniform in ±degrees, roll ±degrees/3) [n, 3, 3]."""
+    rng = np.random.default_rng(zlib.crc32(f"structsplat-synthetic-look:{seed}".encode()))
+    yaw, pitch, roll = (np.radians(rng.uniform(-1, 1, n) * degrees * f) for f in (1.0, 1.0, 1 / 3))
+    out = np.zeros((n, 3, 3))
+    for i in range(n):
+        cy, sy, cp, sp, cr, sr = (math.cos(yaw[i]), math.sin(yaw[i]), math.cos(pitch[i]), math.sin(pitch[i]),
+                                  math.cos(roll[i]), math.sin(roll[i]))
+        ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])  # about the camera's y (down) axis
+        rx = np.array([[1, 0, 0], [0, cp, -sp], [0, sp, cp]])  # about its x (right) axis
+        rz = np.array([[cr, -sr, 0], [sr, cr, 0], [0, 0, 1]])  # about its optical axis
+        out[i] = rz @ rx @ ry
+    return out
+
+
 def _path(rng: np.random.Generator, layout: Layout, region: dict, n: int) -> tuple[np.ndarray, np.ndarray, str]:
     """Camera centres [n, 3] and world-to-camera rotations [n, 3, 3] along a path, and its kind."""
     kind = str(rng.choice(["walk", "pan", "orbit"], p=[0.35, 0.25, 0.4]))
@@ -285,6 +305,8 @@ class SyntheticScene:
         self.layout, region = (_room if rng.random() < cfg.room_prob else _open)(rng, cfg)
         n = cfg.num_frames
         centers, rots, self.path_kind = _path(rng, self.layout, region, n)
+        if cfg.look_jitter_deg > 0:
+            rots = _look_jitter(self.seed, n, cfg.look_jitter_deg) @ rots
         self.portrait = bool(rng.random() < cfg.portrait_prob)
         h, w = cfg.size if not self.portrait else (cfg.size[1], cfg.size[0])
         # the photo's own aspect, resized (never cropped) to this frame size: fx / fy = (w / h) / photo_aspect

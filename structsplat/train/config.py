@@ -97,6 +97,8 @@ class DataConfig:
         synthetic_supersample: rays per pixel side of the synthetic renders
         synthetic_mipmap: mipmapped texture filtering of the synthetic renders (False: point sampling,
             as the runs before session 7 drew them)
+        synthetic_look_jitter: each synthetic frame's own random turn about its centre, in degrees
+            (``SyntheticConfig.look_jitter_deg``; 0: the camera path alone)
     """
 
     roots: list[str] = field(default_factory=list)
@@ -108,6 +110,7 @@ class DataConfig:
     synthetic_frames: int = 24
     synthetic_supersample: int = 1
     synthetic_mipmap: bool = True
+    synthetic_look_jitter: float = 0.0
 
 
 @dataclass
@@ -256,7 +259,8 @@ class TrainConfig:
             ("data.gap", self.data.gap >= 1), ("data.num_sources", self.data.num_sources >= 2),
             ("data.num_targets", self.data.num_targets >= 0),
             ("data.synthetic_frames", self.data.synthetic_frames >= 2),
-            ("data.synthetic_supersample", 1 <= self.data.synthetic_supersample <= 4), ("optim.lr", self.optim.lr > 0),
+            ("data.synthetic_supersample", 1 <= self.data.synthetic_supersample <= 4),
+            ("data.synthetic_look_jitter", 0 <= self.data.synthetic_look_jitter <= 45), ("optim.lr", self.optim.lr > 0),
             ("optim.betas", len(self.optim.betas) == 2 and all(0 <= b < 1 for b in self.optim.betas)),
             ("optim.grad_clip", self.optim.grad_clip >= 0), ("schedule.warmup_steps", self.schedule.warmup_steps >= 0),
             ("schedule.stable_ratio", 0 <= self.schedule.stable_ratio <= 1),

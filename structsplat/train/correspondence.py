@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["AttentionMatch", "CorrespondenceHead", "attention_match_loss", "correspondence_loss",
+__all__ = ["AttentionMatch", "CorrespondenceHead", "attention_match_loss", "correspondence_loss", "same_place_share",
            "correspondence_targets", "patch_centres"]
 
 
@@ -220,3 +220,29 @@ def attention_match_loss(attention: nn.Module, tokens: torch.Tensor, rope, gt_po
     denom = vis.sum().clamp_min(1.0)
     hit = (logp.argmax(-1) == nearest).float()
     return (ce * vis).sum() / denom, ((hit * vis).sum() / denom).detach()
+
+
+def same_place_share(gt_positions: torch.Tensor, gt_visible: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+    """Share of visible queries (patches of every view but the reference) whose nearest reference patch
+    is the one at their own place in the grid.
+
+    What a head that attends to the same place in the reference view scores on
+    :func:`attention_match_loss`'s accuracy, with no look at the content: with small motions most
+    patches stay where they were, so the accuracy is read against this floor.
+
+    Args:
+        gt_positions: true positions in the reference view, in the order fed [B, S, P, 2]
+        gt_visible: their visibility [B, S, P]
+        grid: the patch grid (Hp, Wp), P = Hp·Wp
+
+    Returns:
+        the share [] (0 with no visible query)
+    """
+    hp, wp = grid
+    pos = gt_positions[:, 1:]
+    gx = (pos[..., 0] * wp - 0.5).clamp(0, wp - 1).round()
+    gy = (pos[..., 1] * hp - 0.5).clamp(0, hp - 1).round()
+    own = torch.arange(hp * wp, device=pos.device)
+    same = ((gx == own % wp) & (gy == torch.div(own, wp, rounding_mode="floor"))).float()
+    vis = gt_visible[:, 1:]
+    return ((same * vis).sum() / vis.sum().clamp_min(1.0)).detach()

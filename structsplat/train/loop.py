@@ -157,7 +157,8 @@ class TrainingData:
             raise ValueError("no training data: set data.roots (scene folders or folders of scenes)")
         folders = [r for r in config.roots if not str(r).startswith(SPEC_PREFIX)]
         syn_cfg = SyntheticConfig(num_frames=config.synthetic_frames, size=tuple(size),
-                                  supersample=config.synthetic_supersample, mipmap=config.synthetic_mipmap)
+                                  supersample=config.synthetic_supersample, mipmap=config.synthetic_mipmap,
+                                  look_jitter_deg=config.synthetic_look_jitter)
         synthetic = [synthetic_scenes(*parse_synthetic_spec(str(r)), syn_cfg) for r in config.roots
                      if str(r).startswith(SPEC_PREFIX)]
         return cls(find_scenes(folders, config.allow_distortion) if folders else [], config, size, synthetic,

@@ -61,6 +61,9 @@ class LossTerms:
         correspondence: the dense correspondence term of the geometry stage, when it is on []
         attention_match: the attention-matching term of the geometry stage, when it is on []
         attention_match_acc: the fraction of its queries whose most attended token is the right one []
+        attention_match_prior: the fraction of those queries whose right token is at the query's own
+            place in the grid: what attending to the same place in the reference scores, the floor
+            that ``attention_match_acc`` must clear to show matching by content []
     """
 
     total: torch.Tensor
@@ -74,12 +77,13 @@ class LossTerms:
     correspondence: torch.Tensor | None = None
     attention_match: torch.Tensor | None = None
     attention_match_acc: torch.Tensor | None = None
+    attention_match_prior: torch.Tensor | None = None
 
     def as_floats(self) -> dict[str, float]:
         """The parts as Python floats (those that are None omitted)."""
         out = {"loss": float(self.total.detach())}
         for name in ("mse", "ssim", "depth", "psnr", "lpips", "camera", "depth_gt", "correspondence",
-                     "attention_match", "attention_match_acc"):
+                     "attention_match", "attention_match_acc", "attention_match_prior"):
             value = getattr(self, name)
             if value is not None:
                 out[name] = float(value)

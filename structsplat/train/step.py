@@ -37,6 +37,7 @@ from structsplat.train.correspondence import (
     attention_match_loss,
     correspondence_loss,
     patch_centres,
+    same_place_share,
 )
 from structsplat.train.losses import GeometryLoss, LossTerms, StructSplatLoss
 
@@ -330,7 +331,7 @@ class TrainStep(nn.Module):
         assert self.geometry_loss is not None
         cam = self.geometry_loss.iterations_loss(pose_list, gt)
         total = self.geometry_loss.camera_weight * cam
-        corr = attn = attn_acc = None
+        corr = attn = attn_acc = attn_prior = None
         if head is not None or match:
             assert gt_corr is not None and gt_corr_visible is not None
             if bool((order[:, 0] != 0).any()):
@@ -347,7 +348,9 @@ class TrainStep(nn.Module):
                 attn, attn_acc = attention_match_loss(capture.attention, *capture.inputs, corr_pos, corr_vis,
                                                       views=images.shape[1], patch_start=tokens.patch_start_idx,
                                                       grid=tokens.patch_grid)
+            attn_prior = same_place_share(corr_pos, corr_vis, tokens.patch_grid)
             total = total + self.attention_match_weight * attn
         return LossTerms(total=total, mse=None, ssim=None, lpips=None, depth=None, psnr=None, camera=cam.detach(),
                          correspondence=None if corr is None else corr.detach(),
-                         attention_match=None if attn is None else attn.detach(), attention_match_acc=attn_acc)
+                         attention_match=None if attn is None else attn.detach(), attention_match_acc=attn_acc,
+                         attention_match_prior=attn_prior)

@@ -39,11 +39,13 @@ def test_same_seed_same_scene_other_seed_other_scene():
     assert not np.array_equal(img_a, c.render(3)[0])
 
 
-@pytest.mark.parametrize(("kind", "portrait"), [("room", False), ("open", False), ("room", True), ("open", True)])
-def test_depth_and_cameras_agree_across_views(kind, portrait):
+@pytest.mark.parametrize(("kind", "portrait", "jitter"), [("room", False, 0.0), ("open", False, 0.0), ("room", True, 0.0),
+                                                        ("open", True, 0.0), ("room", False, 15.0), ("open", True, 15.0)])
+def test_depth_and_cameras_agree_across_views(kind, portrait, jitter):
     """Back-project view 0 with its depth, project into view 1: where the point is visible there, the
-    depth rendered in view 1 at that pixel equals the point's z (exact geometry, no learned part)."""
-    scene = _find(kind, portrait)
+    depth rendered in view 1 at that pixel equals the point's z (exact geometry, no learned part);
+    also with each frame's own look jitter."""
+    scene = _find(kind, portrait, SyntheticConfig(**{**SMALL.__dict__, "look_jitter_deg": jitter}))
     views, depth = scene.views(ViewSample((0, 3)))
     h, w = depth.shape[-2:]
     assert views.images.shape == (2, 3, 56, 98) and depth.shape == (2, 56, 98)  # landscape either way
@@ -169,3 +171,20 @@ def test_training_and_held_out_scenes_follow_the_runs_mipmap_setting():
     for flag in (True, False):
         case = held_out_cases(["synthetic:1000000+1"], 6, 12, (56, 98), mipmap=flag)[0]
         assert case.scene.config.mipmap is flag
+
+
+def test_look_jitter_turns_each_camera_about_its_centre_and_nothing_else():
+    plain = SyntheticScene(9, SMALL)
+    turned = SyntheticScene(9, SyntheticConfig(**{**SMALL.__dict__, "look_jitter_deg": 10.0}))
+    assert turned.layout.kind == plain.layout.kind and turned.path_kind == plain.path_kind
+    torch.testing.assert_close(turned.cameras.intrinsics, plain.cameras.intrinsics)
+
+    def centres(cams):
+        r, t = cams.extrinsics[:, :, :3].double(), cams.extrinsics[:, :, 3].double()
+        return -(r.transpose(1, 2) @ t[..., None])[..., 0]
+
+    torch.testing.assert_close(centres(turned.cameras), centres(plain.cameras), atol=1e-5, rtol=0)
+    rel = turned.cameras.extrinsics[:, :, :3].double() @ plain.cameras.extrinsics[:, :, :3].double().transpose(1, 2)
+    angles = torch.rad2deg(torch.arccos(((rel.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2).clamp(-1, 1)))
+    assert float(angles.max()) <= 10.0 * 1.5 and float(angles.mean()) > 2.0  # ≤ √(1 + 1 + 1/9)·10°, and not zero
+    assert len(set(np.round(angles.numpy(), 3))) == len(angles)  # each frame its own turn

@@ -193,6 +193,21 @@ def test_attention_match_counts_a_query_right_only_when_it_attends_to_the_true_r
     assert float(worse) == pytest.approx(2 * float(loss), rel=0.01)
 
 
+def test_same_place_share_is_what_attending_to_the_same_place_scores():
+    from structsplat.train.correspondence import same_place_share
+
+    grid = (2, 2)
+    gt = torch.tensor([[0.25, 0.25], [0.75, 0.25], [0.25, 0.75], [0.75, 0.75]])  # reference patch centres 0..3
+    moved = gt.clone()
+    moved[:2] += torch.tensor([0.3, 0.0])  # patch 0 moves onto patch 1; patch 1, at the edge, stays nearest 1
+    pos = torch.stack([gt, moved])[None]
+    vis = torch.ones(1, 2, 4)
+    assert float(same_place_share(pos, vis, grid)) == pytest.approx(3 / 4)
+    vis[0, 1, 0] = 0  # the moved one hidden: every visible query stayed
+    assert float(same_place_share(pos, vis, grid)) == 1.0
+    assert float(same_place_share(pos, torch.zeros(1, 2, 4), grid)) == 0.0
+
+
 @pytest.mark.slow
 def test_a_geometry_stage_with_attention_matching_logs_its_terms(tmp_path):
     torch.manual_seed(0)
@@ -203,5 +218,6 @@ def test_a_geometry_stage_with_attention_matching_logs_its_terms(tmp_path):
     for r in rows:
         assert r["loss"] == pytest.approx(r["camera"] + r["attention_match"], rel=1e-5)
         assert 0.0 <= r["attention_match_acc"] <= 1.0 and "correspondence" not in r
+        assert 0.0 <= r["attention_match_prior"] <= 1.0
     with pytest.raises(ValueError, match="global block index"):
         train(_run(tmp_path / "bad", "loss.attention_match=1", "loss.attention_match_layer=9"), quiet=True)
