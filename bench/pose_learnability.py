@@ -15,6 +15,7 @@ same motion, the scenes' textures, flat walls and sky.
     python bench/pose_learnability.py --match 0 --steps 1500
     python bench/pose_learnability.py --match 1 --steps 1500
     python bench/pose_learnability.py --match 1 --steps 1500 --content scenes
+    python bench/pose_learnability.py --match 1 --steps 1500 --content scenes --subpatch 7
 
 Measured (docs/training.md, "Can the towers learn a pose at all?").
 """
@@ -66,29 +67,30 @@ def scene_frames(count: int, first_seed: int) -> list[torch.Tensor]:
     return frames
 
 
-def pairs(gen: torch.Generator, n: int, pool: list[torch.Tensor] | None = None):
+def pairs(gen: torch.Generator, n: int, pool: list[torch.Tensor] | None = None, subpatch: int = 0):
     """n toy pairs: images [n, 2, 3, H, W], pose encodings [n, 2, 9], positions [n, 2, P, 2], visibility [n, 2, P].
 
     ``pool``: frames to shift (``W + 2·MARGIN`` wide), drawn at random; None draws colour noise.
+    ``subpatch``: the shift also moves by a random whole number of pixels in ±subpatch (the turn and
+    the positions with it), so patches no longer line up with the reference's.
     """
     _, _, own = patch_centres(H, W, PATCH)
-    wp = W // PATCH
-    cols = torch.arange(own.shape[0]) % wp
     images, poses, pos, vis = [], [], [], []
     for _ in range(n):
         x = _noise(gen) if pool is None else pool[int(torch.randint(len(pool), (1,), generator=gen))]
         k = int(torch.randint(-3, 4, (1,), generator=gen))
-        images.append(torch.stack([x[:, :, MARGIN:MARGIN + W], x[:, :, MARGIN + k * PATCH:MARGIN + k * PATCH + W]]))
-        turn = math.radians(DEG_PER_PATCH * k)
+        px = k * PATCH + (int(torch.randint(-subpatch, subpatch + 1, (1,), generator=gen)) if subpatch else 0)
+        images.append(torch.stack([x[:, :, MARGIN:MARGIN + W], x[:, :, MARGIN + px:MARGIN + px + W]]))
+        turn = math.radians(DEG_PER_PATCH * px / PATCH)
         pe = torch.zeros(2, 9)
         pe[:, 6] = 1.0
         pe[:, 7:] = 1.0
         pe[1, 4], pe[1, 6] = math.sin(turn / 2), math.cos(turn / 2)
         poses.append(pe)
         shifted = own.clone()
-        shifted[:, 0] += k * PATCH / W  # view 1's patch at column c shows what view 0 has at column c + k
+        shifted[:, 0] += px / W  # view 1's patch at column c shows what view 0 has px pixels to the right
         pos.append(torch.stack([own, shifted]))
-        vis.append(torch.stack([torch.ones(len(own)), ((cols + k >= 0) & (cols + k < wp)).float()]))
+        vis.append(torch.stack([torch.ones(len(own)), ((shifted[:, 0] >= 0) & (shifted[:, 0] < 1)).float()]))
     return torch.stack(images), torch.stack(poses), torch.stack(pos), torch.stack(vis)
 
 
@@ -108,6 +110,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--content", choices=("noise", "scenes"), default="noise", help="what the views show")
     ap.add_argument("--pool", type=int, default=1500, help="procedural frames to draw from (--content scenes)")
+    ap.add_argument("--subpatch", type=int, default=0, help="add a random shift of up to this many pixels")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -123,20 +126,20 @@ def main() -> None:
         t0 = time.perf_counter()
         pool, held_out = scene_frames(args.pool, 0), scene_frames(32, 5_000_000)
         print(f"{len(pool)} training frames and 32 held-out frames rendered in {time.perf_counter() - t0:.0f} s")
-    ev_im, ev_pe, _, _ = pairs(torch.Generator().manual_seed(99), 32, held_out)
+    ev_im, ev_pe, _, _ = pairs(torch.Generator().manual_seed(99), 32, held_out, args.subpatch)
     ident = ev_pe.clone()
     ident[..., 4], ident[..., 6] = 0.0, 1.0
     baseline = float(rotation_error(ident, ev_pe)[:, 1].mean())
     gen = torch.Generator().manual_seed(args.seed)
     order = torch.tensor([0, 1])
-    print(f"content {args.content}  match {args.match}  batch {args.batch}  lr {args.lr}  autocast {amp}  no-rotation baseline {baseline:.2f} deg")
+    print(f"content {args.content}  subpatch {args.subpatch}  match {args.match}  batch {args.batch}  lr {args.lr}  autocast {amp}  no-rotation baseline {baseline:.2f} deg")
     print("step   rot_err_deg  baseline  pred_turn_std_deg  attention_acc  s/step")
     t0, accs = time.perf_counter(), []
     step.train()
     for i in range(args.steps):
         for g in opt.param_groups:
             g["lr"] = args.lr * min(1.0, (i + 1) / 100)
-        im, pe, pos, vis = pairs(gen, args.batch, pool)
+        im, pe, pos, vis = pairs(gen, args.batch, pool, args.subpatch)
         terms = step(im[:, :1], im[:, 1:], order, pe, None, pos, vis)
         opt.zero_grad()
         terms.total.backward()
