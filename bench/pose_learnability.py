@@ -111,6 +111,9 @@ def main() -> None:
     ap.add_argument("--content", choices=("noise", "scenes"), default="noise", help="what the views show")
     ap.add_argument("--pool", type=int, default=1500, help="procedural frames to draw from (--content scenes)")
     ap.add_argument("--subpatch", type=int, default=0, help="add a random shift of up to this many pixels")
+    ap.add_argument("--corr", type=float, default=0.0,
+                    help="weight of the dense correspondence loss (loss.correspondence: each patch's position "
+                         "in the reference regressed from the last layer)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -118,8 +121,11 @@ def main() -> None:
     set_layer_scale(model, 0.1)
     amp = torch.bfloat16 if cpu_info().bf16_native else None
     step = TrainStep(model, torch.nn.Module(), autocast_dtype=amp, geometry_loss=GeometryLoss(1.0, 0.0),
-                     geometry_only=True, attention_match=float(args.match), attention_match_layer=1)
+                     geometry_only=True, attention_match=float(args.match), attention_match_layer=1,
+                     correspondence=args.corr)
     params = list(model.aggregator.parameters()) + list(model.camera_head.parameters())
+    if step.correspondence_head is not None:
+        params += list(step.correspondence_head.parameters())
     opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=0.0)
     pool = held_out = None
     if args.content == "scenes":
@@ -132,7 +138,7 @@ def main() -> None:
     baseline = float(rotation_error(ident, ev_pe)[:, 1].mean())
     gen = torch.Generator().manual_seed(args.seed)
     order = torch.tensor([0, 1])
-    print(f"content {args.content}  subpatch {args.subpatch}  match {args.match}  batch {args.batch}  lr {args.lr}  autocast {amp}  no-rotation baseline {baseline:.2f} deg")
+    print(f"content {args.content}  subpatch {args.subpatch}  match {args.match}  corr {args.corr}  batch {args.batch}  lr {args.lr}  autocast {amp}  no-rotation baseline {baseline:.2f} deg")
     print("step   rot_err_deg  baseline  pred_turn_std_deg  attention_acc  s/step")
     t0, accs = time.perf_counter(), []
     step.train()
