@@ -11,6 +11,10 @@
 #            tools/train_lite.sh /work/runs/lite-scratch 2 examples/train_lite_scratch.yaml
 #   a third start (cross-view matching supervised; docs/training.md, session 6):
 #            tools/train_lite.sh /work/runs/lite-match 1 examples/train_lite_match.yaml
+#   its continuation with each frame's own look jitter (session 7; first start, from step 4400):
+#            .venv/bin/structsplat train examples/train_lite_look.yaml \
+#                --resume-from /work/runs/lite-match/checkpoints/step_0004400 --output_dir=/work/runs/lite-look
+#            tools/train_lite.sh /work/runs/lite-look 1 examples/train_lite_look.yaml      (to continue)
 # Resumes from RUN_DIR's latest checkpoint when there is one, else starts; never runs two at once.
 # Log: RUN_DIR.log. Stop with: pkill -f "structsplat_cli train"  (checkpoints every ckpt_every steps).
 set -euo pipefail
