@@ -170,6 +170,14 @@ class AttentionMatch:
             self._handle = None
 
 
+def _nearest_patch(positions: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+    """Index (row-major) of the patch whose centre is nearest each position [..., 2] -> [...] (long)."""
+    hp, wp = grid
+    gx = (positions[..., 0] * wp - 0.5).clamp(0, wp - 1).round()
+    gy = (positions[..., 1] * hp - 0.5).clamp(0, hp - 1).round()
+    return (gy * wp + gx).long()
+
+
 def attention_match_loss(attention: nn.Module, tokens: torch.Tensor, rope, gt_positions: torch.Tensor,
                          gt_visible: torch.Tensor, *, views: int, patch_start: int, grid: tuple[int, int],
                          head: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -215,7 +223,7 @@ def attention_match_loss(attention: nn.Module, tokens: torch.Tensor, rope, gt_po
         for dx, wx in ((0, 1 - fx), (1, fx)):
             tok = (patch_start + (y0 + dy).clamp(max=hp - 1) * wp + (x0 + dx).clamp(max=wp - 1)).long()
             ce = ce - wy * wx * logp.gather(-1, tok[..., None])[..., 0]
-    nearest = (patch_start + gy.round() * wp + gx.round()).long()
+    nearest = patch_start + _nearest_patch(pos, grid)
     vis = gt_visible[:, 1:].reshape(b, -1)
     denom = vis.sum().clamp_min(1.0)
     hit = (logp.argmax(-1) == nearest).float()
@@ -239,10 +247,7 @@ def same_place_share(gt_positions: torch.Tensor, gt_visible: torch.Tensor, grid:
         the share [] (0 with no visible query)
     """
     hp, wp = grid
-    pos = gt_positions[:, 1:]
-    gx = (pos[..., 0] * wp - 0.5).clamp(0, wp - 1).round()
-    gy = (pos[..., 1] * hp - 0.5).clamp(0, hp - 1).round()
-    own = torch.arange(hp * wp, device=pos.device)
-    same = ((gx == own % wp) & (gy == torch.div(own, wp, rounding_mode="floor"))).float()
+    own = torch.arange(hp * wp, device=gt_positions.device)
+    same = (_nearest_patch(gt_positions[:, 1:], grid) == own).float()
     vis = gt_visible[:, 1:]
     return ((same * vis).sum() / vis.sum().clamp_min(1.0)).detach()
