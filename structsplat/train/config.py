@@ -52,6 +52,9 @@ class ConfigError(StructsplatError, ValueError):
     """A training configuration that cannot be used; the message names the key."""
 
 
+RENDER_CAMERAS = ("predicted", "ground_truth")
+
+
 @dataclass
 class ModelConfig:
     """Which network to train and what of it.
@@ -64,6 +67,10 @@ class ModelConfig:
         render_backend: rasterizer backend, "auto", "torch", "cpu" or "gsplat"
         render_camera_grad: let the rendering loss reach trainable cameras (False: detach them
             before rendering, so they learn from the camera loss only)
+        render_cameras: the cameras the rendering loss places and views the Gaussians with:
+            "predicted" (the paper: the model's own) or "ground_truth" (the data's; needs procedural
+            data or poses, and trains the decoder's depth and appearance for right cameras whatever the
+            camera head does yet; docs/training.md)
         geometry_only: a geometry stage of a curriculum: only the aggregator and camera head run, on
             every view of a sample in frame order, trained by the camera loss alone (no decoder, no
             rendering: about a quarter of a full step); needs ground-truth poses (procedural data)
@@ -77,6 +84,7 @@ class ModelConfig:
     unfreeze: list[str] = field(default_factory=list)
     render_backend: str = "auto"
     render_camera_grad: bool = True
+    render_cameras: str = "predicted"
     geometry_only: bool = False
     layer_scale: float | None = None
 
@@ -269,6 +277,7 @@ class TrainConfig:
             ("schedule.decay_type", self.schedule.decay_type in DECAY_TYPES),
             ("precision", self.precision in PRECISIONS), ("strategy", self.strategy in STRATEGIES),
             ("zero_stage", self.zero_stage in (0, 1, 2, 3)),
+            ("model.render_cameras", self.model.render_cameras in RENDER_CAMERAS),
         ]
         for key, ok in checks:
             if not ok:

@@ -442,6 +442,7 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
         if config.loss.camera > 0 or config.loss.depth_gt > 0 else None
     module = TrainStep(model, loss, config.model.render_backend, amp, geometry,
                        render_camera_grad=config.model.render_camera_grad,
+                       render_cameras=config.model.render_cameras,
                        geometry_only=config.model.geometry_only, correspondence=config.loss.correspondence,
                        attention_match=config.loss.attention_match,
                        attention_match_layer=config.loss.attention_match_layer).to(device)

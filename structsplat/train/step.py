@@ -28,8 +28,10 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from structsplat.geometry.backproject import camera_gaussians_to_world
+from structsplat.geometry.pose_encoding import pose_encoding_to_cameras
 from structsplat.geometry.quaternions import matrix_to_quat, quat_multiply
-from structsplat.models.structsplat import StructSplat
+from structsplat.models.structsplat import StructSplat, _channels_last_maps
 from structsplat.render import rasterize, resolve_backend
 from structsplat.train.correspondence import (
     AttentionMatch,
@@ -187,6 +189,10 @@ class TrainStep(nn.Module):
         geometry_loss: camera and depth supervision, used when a batch carries ground truth
         render_camera_grad: let the rendering loss reach the predicted cameras (False: the cameras
             are detached before rendering; they then learn from the camera loss alone)
+        render_cameras: "predicted" (the paper) or "ground_truth": the Gaussians are placed with the
+            batch's true source cameras and rendered into its true cameras, so the decoder learns depth
+            and appearance for right cameras while the camera head is still learning (needs
+            ``gt_pose_enc``; the camera head then learns from the camera loss alone)
         geometry_only: run only the aggregator and camera head on all views and train them by the
             camera loss (a curriculum's geometry stage; see :meth:`geometry_terms`)
         correspondence: weight of the dense correspondence loss of the geometry stage (0 off; needs
@@ -199,9 +205,12 @@ class TrainStep(nn.Module):
 
     def __init__(self, model: StructSplat, loss: StructSplatLoss, render_backend: str = "auto",
                  autocast_dtype: torch.dtype | None = None, geometry_loss: GeometryLoss | None = None,
-                 render_camera_grad: bool = True, geometry_only: bool = False, correspondence: float = 0.0,
+                 render_camera_grad: bool = True, render_cameras: str = "predicted", geometry_only: bool = False,
+                 correspondence: float = 0.0,
                  attention_match: float = 0.0, attention_match_layer: int = 1) -> None:
         super().__init__()
+        if render_cameras not in ("predicted", "ground_truth"):
+            raise ValueError(f"render_cameras must be 'predicted' or 'ground_truth', got {render_cameras!r}")
         if geometry_only and (geometry_loss is None or geometry_loss.camera_weight <= 0):
             raise ValueError("geometry_only training needs the camera loss (loss.camera > 0)")
         if (correspondence > 0 or attention_match > 0) and not geometry_only:
@@ -223,6 +232,7 @@ class TrainStep(nn.Module):
         self.autocast_dtype = autocast_dtype
         self.geometry_loss = geometry_loss
         self.render_camera_grad = render_camera_grad
+        self.render_cameras = render_cameras
 
     def train(self, mode: bool = True) -> TrainStep:
         """Train mode for the trainable parts; frozen towers (and LPIPS) stay in eval mode."""
@@ -267,20 +277,33 @@ class TrainStep(nn.Module):
             with cams_ctx:
                 tc = m.predict_target_cameras(sources, targets, frame_order=frame_order,
                                               source_pose_enc=pred.pose_enc) if targets.shape[1] else None
+        assert pred.maps is not None
+        means, quats = pred.means, pred.quats
+        if self.render_cameras == "ground_truth":
+            if gt_pose_enc is None:
+                raise ValueError("model.render_cameras 'ground_truth' needs ground-truth poses: use procedural data "
+                                 "(synthetic:...)")
+            gt_ext, gt_k = pose_encoding_to_cameras(gt_pose_enc[:, :s + targets.shape[1]].float(), h, w)
+            maps = pred.maps
+            means, quats = camera_gaussians_to_world(maps.depth.float(), _channels_last_maps(maps.rotation).float(),
+                                                     gt_ext[:, :s], gt_k[:, :s])
+            means, quats = means.reshape(b, -1, 3), quats.reshape(b, -1, 4)
         renders = []
         for i in range(b):
-            ext, k = pred.extrinsics[i], pred.intrinsics[i]
-            if tc is not None:
-                ext = torch.cat([ext, tc.extrinsics[i].to(ext.dtype)])
-                k = torch.cat([k, tc.intrinsics[i].to(k.dtype)])
+            if self.render_cameras == "ground_truth":
+                ext, k = gt_ext[i], gt_k[i]
+            else:
+                ext, k = pred.extrinsics[i], pred.intrinsics[i]
+                if tc is not None:
+                    ext = torch.cat([ext, tc.extrinsics[i].to(ext.dtype)])
+                    k = torch.cat([k, tc.intrinsics[i].to(k.dtype)])
             if not self.render_camera_grad:
                 ext, k = ext.detach(), k.detach()
-            rgb, _ = render_views(pred.means[i], pred.quats[i], pred.scales[i], pred.opacities[i], pred.colors[i],
+            rgb, _ = render_views(means[i], quats[i], pred.scales[i], pred.opacities[i], pred.colors[i],
                                   ext, k, h, w, self.render_backend)
             renders.append(rgb)
         rendered = torch.cat(renders)
         truth = torch.cat([sources, targets], dim=1).reshape(-1, 3, h, w)
-        assert pred.maps is not None
         terms = self.loss(rendered, truth, pred.maps.depth)
         if self.geometry_loss is not None and (gt_pose_enc is not None or gt_depth is not None):
             joint = tc.joint_pose_enc if tc is not None else None

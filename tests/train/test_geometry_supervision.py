@@ -20,9 +20,9 @@ def _rot_y(deg: float) -> torch.Tensor:
     return torch.tensor([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
 
 
-def _enc(rot: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    k = torch.tensor([[100.0, 0, 49], [0, 100.0, 28], [0, 0, 1]])
-    return cameras_to_pose_encoding(torch.cat([rot, t[:, None]], 1)[None], k[None], 56, 98)[0]
+def _enc(rot: torch.Tensor, t: torch.Tensor, h: int = 56, w: int = 98) -> torch.Tensor:
+    k = torch.tensor([[100.0 * h / 56, 0, w / 2], [0, 100.0 * h / 56, h / 2], [0, 0, 1]])
+    return cameras_to_pose_encoding(torch.cat([rot, t[:, None]], 1)[None], k[None], h, w)[0]
 
 
 def test_camera_loss_is_zero_at_the_truth_and_blind_to_the_quaternion_sign():
@@ -184,3 +184,41 @@ def test_from_scratch_options_layer_scale_and_decay_on_matrices_only():
         _load_model(cfg, None)
     cfg = load_config(None, ["model.preset=structsplat-small", "model.weights=random", "model.layer_scale=0.1"])
     assert float(_load_model(cfg, None).aggregator.frame_blocks[0].ls1.gamma[0].detach()) == pytest.approx(0.1)
+
+
+def test_rendering_with_ground_truth_cameras_ignores_the_camera_head():
+    """``model.render_cameras: ground_truth``: the rendering loss sees the data's cameras, not the head's."""
+    from structsplat.models.presets import create_model
+    from structsplat.train.config import LossConfig
+    from structsplat.train.losses import StructSplatLoss
+    from structsplat.train.step import TrainStep
+
+    torch.manual_seed(0)
+    model = create_model("structsplat-lite", progress=False).model  # trained: its Gaussians are in view
+    loss = StructSplatLoss(LossConfig(lpips=0.0), announce=False)
+    h, w = model.image_size
+    views = torch.nn.functional.interpolate(torch.rand(4, 3, h // 14, w // 14), size=(h, w), mode="bilinear")[None]
+    poses = [(0, (0.0, 0.0, 0.0)), (12, (0.4, 0.0, 0.1)), (4, (0.1, 0.0, 0.0)), (8, (0.3, 0.0, 0.0))]
+    gt = torch.stack([_enc(_rot_y(a), torch.tensor(t), h, w) for a, t in poses])[None]
+    order = torch.tensor([[0, 2, 3, 1]])
+
+    def mse(mode: str) -> float:
+        with torch.no_grad():
+            step = TrainStep(model, loss, "cpu", render_cameras=mode).eval()
+            return float(step(views[:, :2], views[:, 2:], order, gt).mse)
+
+    before = {mode: mse(mode) for mode in ("predicted", "ground_truth")}
+    assert before["predicted"] != pytest.approx(before["ground_truth"], rel=1e-3)
+    with torch.no_grad():  # another camera head: every predicted camera moves
+        for p in model.camera_head.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    after = {mode: mse(mode) for mode in ("predicted", "ground_truth")}
+    assert after["ground_truth"] == pytest.approx(before["ground_truth"], rel=1e-5)
+    assert after["predicted"] != pytest.approx(before["predicted"], rel=1e-3)
+    step = TrainStep(model, loss, "cpu", render_cameras="ground_truth")
+    with pytest.raises(ValueError, match="ground-truth poses"):
+        step(views[:, :2], views[:, 2:], order, None)
+    with pytest.raises(ValueError, match="render_cameras"):
+        TrainStep(model, loss, "cpu", render_cameras="oracle")
+    with pytest.raises(Exception, match="model.render_cameras"):
+        load_config(None, ["model.render_cameras=oracle"])
