@@ -58,6 +58,7 @@ from structsplat.data.sampling import ViewSample, load_views, target_offsets, vi
 from structsplat.data.scenes import Scene, read_eval_annotations, read_scene
 from structsplat.data.synthetic import SPEC_PREFIX, SyntheticConfig, SyntheticScene, parse_synthetic_spec
 from structsplat.geometry.alignment import ate, umeyama_sim3
+from structsplat.geometry.matched_cameras import move_gaussians, solve_source_cameras, solve_target_cameras
 from structsplat.geometry.pose_encoding import camera_centers, pose_encoding_to_cameras
 from structsplat.geometry.quaternions import matrix_to_quat, quat_angle
 from structsplat.io.atomic import write_json_atomic
@@ -71,6 +72,7 @@ __all__ = ["ALIGNMENTS", "RESAMPLE_MODES", "CaseResult", "EvalCase", "EvalReport
            "write_report"]
 
 ALIGNMENTS = ("ours", "anysplat", "umeyama")
+CAMERA_SOURCES = ("network", "matched")
 #: how the frames are resized to the model size: the official loader's resize (default) or ours
 RESAMPLE_MODES = ("official", "area")
 #: a Sim(3) fit to fewer camera centres is exact (7 degrees of freedom), so ATE needs 3 targets
@@ -393,6 +395,21 @@ def _umeyama_targets(src_ext: torch.Tensor, tar_ext: torch.Tensor, gt: torch.Ten
     return torch.cat([r_new, t_new[..., None]], dim=-1).float()
 
 
+def _matched(pred, src: torch.Tensor, tar: torch.Tensor, tar_ext: torch.Tensor, tar_k: torch.Tensor):
+    """Gaussians and cameras re-solved from matches (:mod:`structsplat.geometry.matched_cameras`)."""
+    depth = pred.depth[0].float()
+    sources = solve_source_cameras(src, depth, pred.extrinsics[0].float(), pred.intrinsics[0].float())
+    targets = solve_target_cameras(tar, sources, depth, tar_ext.float(), tar_k.float())
+    s = src.shape[0]
+    view = torch.arange(pred.means.shape[1]) // (pred.means.shape[1] // s)
+    means, quats, scales = move_gaussians(pred.means[0], pred.quats[0], pred.scales[0], view,
+                                          pred.extrinsics[0], sources.extrinsics, sources.depth_scale,
+                                          torch.tensor(sources.focal_factor))
+    g = (means, quats, scales, pred.opacities[0], pred.colors[0])
+    counts = (sum(sources.solved[1:]) + sum(targets.solved), s - 1 + tar.shape[0])
+    return g, sources.extrinsics, targets.extrinsics, targets.intrinsics, counts
+
+
 @torch.no_grad()
 def _target_cameras(model: StructSplat, src: torch.Tensor, tar: torch.Tensor, pred, order: list[int], align: str,
                     gt: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -415,7 +432,7 @@ def _target_cameras(model: StructSplat, src: torch.Tensor, tar: torch.Tensor, pr
 
 def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "ours", refine: RefineConfig | None = None,
              lpips: LPIPS | None = None, render_backend: str = "auto", device: str | torch.device = "cpu",
-             progress=None, resample: str = "official") -> EvalReport:
+             progress=None, resample: str = "official", cameras: str = "network") -> EvalReport:
     """Evaluate a model on cases with the paper's protocol (see the module doc).
 
     Args:
@@ -430,6 +447,10 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         resample: resize of the frames to the model size: "official" (the official evaluation loader's
             bilinear, align_corners, antialias) or "area" (our preprocessing); the 256×256 metric crop is
             the official ``rescale_and_crop`` either way
+        cameras: "network" (the paper: the predicted cameras, targets by ``align``) or "matched"
+            (:mod:`structsplat.geometry.matched_cameras`: the sources' cameras and depth scales solved
+            from feature matches on the predicted depths, each target's camera from its matches to
+            the sources; views that do not solve keep the network's camera; needs ``align="ours"``)
 
     Returns:
         The :class:`EvalReport`.
@@ -440,10 +461,15 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         raise ValueError(f"resample must be one of {', '.join(RESAMPLE_MODES)}, got {resample!r}")
     if not cases:
         raise ValueError("no evaluation cases")
+    if cameras not in CAMERA_SOURCES:
+        raise ValueError(f"cameras must be one of {', '.join(CAMERA_SOURCES)}, got {cameras!r}")
+    if cameras == "matched" and align != "ours":
+        raise ValueError("cameras 'matched' solves the target cameras itself: use align 'ours'")
     device = torch.device(device)
     model = model.eval().to(device)
     summary = EvalSummary()
     results: list[CaseResult] = []
+    matched_solved = [0, 0]  # views solved from matches, views solved for (all but each case's first)
     for ci, case in enumerate(cases):
         n_src = len(case.views.sources)
         if not case.views.targets:
@@ -465,6 +491,11 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
             pred = model(src)
         ext, k = _target_cameras(model, src, tar, pred, case.views.frame_order, align, gt)
         g = (pred.means[0], pred.quats[0], pred.scales[0], pred.opacities[0], pred.colors[0])
+        src_ext = pred.extrinsics[0]
+        if cameras == "matched":
+            g, src_ext, ext, k, solve_counts = _matched(pred, src[0], tar[0], ext, k)
+            matched_solved[0] += solve_counts[0]
+            matched_solved[1] += solve_counts[1]
         refine_loss = None
         if refine is not None:
             r = refine_target_poses(*g, ext, k, tar[0], config=refine, lpips=lpips, backend=render_backend)
@@ -483,7 +514,7 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         base = target_metrics(src[0, nearest], tar[0], None).means()
         absrel = None if gt_depth is None else depth_absrel(pred.depth[0].float().cpu(), gt_depth[:n_src])
         size = None if gt_depth is None else float(gt_depth[:n_src].median())
-        geo = (None, None) if gt is None else camera_errors(torch.cat([pred.extrinsics[0], ext]), gt, n_src, size)
+        geo = (None, None) if gt is None else camera_errors(torch.cat([src_ext, ext]), gt, n_src, size)
         res = CaseResult(case.name, [names[i] for i in case.views.sources], [names[i] for i in case.views.targets],
                          means["psnr"], means["ssim"], means["lpips"], rot_err, pos_err, refine_loss,
                          geo[0], geo[1], absrel, base["psnr"], base["ssim"],
@@ -499,7 +530,9 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
     settings = {"align": align, "refine": None if refine is None else asdict(refine),
                 "model_size": list(model.image_size), "eval_size": [256, 256], "resample": resample,
                 "lpips": "vgg" if lpips is not None else "unavailable (no LPIPS weight files given)",
-                "render_backend": render_backend}
+                "render_backend": render_backend, "cameras": cameras}
+    if cameras == "matched":
+        totals["matched_solved"] = matched_solved[0] / max(matched_solved[1], 1)
     return EvalReport(results, totals, settings)
 
 

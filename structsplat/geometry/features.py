@@ -1,0 +1,101 @@
+"""Keypoints and matches between views: OpenCV's SIFT with Lowe's ratio test.
+
+Used by :mod:`structsplat.geometry.matched_cameras` to solve cameras from image evidence. OpenCV
+does the detection, description and nearest-neighbour search; this module only converts images,
+rescales coordinates and keeps the matches that pass the ratio test.
+
+Coordinates are OpenCV's: pixel ``(row i, column j)`` has its centre at ``(j, i)``. That is also the
+model's back-projection convention (integer pixel indices, :mod:`structsplat.geometry.backproject`);
+the rasterizer's is ``(j + 0.5, i + 0.5)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+__all__ = ["Features", "detect", "match"]
+
+
+@dataclass
+class Features:
+    """Keypoints of one view.
+
+    Args:
+        points: keypoint positions (x, y) in pixels of the input image [N, 2]
+        descriptors: SIFT descriptors [N, 128]
+    """
+
+    points: np.ndarray
+    descriptors: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def _gray_u8(image: torch.Tensor | np.ndarray) -> np.ndarray:
+    import cv2
+
+    arr = image.detach().float().cpu().numpy() if isinstance(image, torch.Tensor) else np.asarray(image, np.float32)
+    if arr.ndim == 3 and arr.shape[0] == 3:
+        arr = arr.transpose(1, 2, 0)
+    u8 = (arr * 255.0).round().clip(0, 255).astype(np.uint8)
+    return cv2.cvtColor(u8, cv2.COLOR_RGB2GRAY) if u8.ndim == 3 else u8
+
+
+def detect(image: torch.Tensor | np.ndarray, *, upsample: float = 2.0, max_features: int = 4000,
+           contrast_threshold: float = 0.01) -> Features:
+    """SIFT keypoints and descriptors of an RGB image.
+
+    The model's inputs are small (112×196 for ``structsplat-lite``): detecting on the image
+    upsampled (bicubic) finds several times more stable keypoints than at the native size, and a
+    lower contrast threshold than OpenCV's 0.04 keeps those of low-contrast procedural and indoor
+    textures.
+
+    Args:
+        image: RGB in [0, 1] [3, H, W] (or [H, W, 3])
+        upsample: detection scale (1: the native size)
+        max_features: most keypoints kept (strongest first)
+        contrast_threshold: SIFT's contrast threshold
+
+    Returns:
+        The keypoints, in pixels of ``image``.
+    """
+    import cv2
+
+    gray = _gray_u8(image)
+    if upsample != 1.0:
+        gray = cv2.resize(gray, None, fx=upsample, fy=upsample, interpolation=cv2.INTER_CUBIC)
+    sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=contrast_threshold)
+    keypoints, descriptors = sift.detectAndCompute(gray, None)
+    if descriptors is None or not keypoints:
+        return Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32))
+    points = np.array([k.pt for k in keypoints], np.float64)
+    # centre-at-integer in both images: x_native = (x_up + 0.5) / s - 0.5
+    points = (points + 0.5) / upsample - 0.5
+    return Features(points, descriptors.astype(np.float32))
+
+
+def match(a: Features, b: Features, *, ratio: float = 0.8) -> np.ndarray:
+    """Nearest-neighbour matches from ``a`` to ``b`` that pass Lowe's ratio test.
+
+    Args:
+        a: keypoints of the first view [Na]
+        b: keypoints of the second view [Nb]
+        ratio: the best match's distance must be under ``ratio`` times the second best's
+
+    Returns:
+        Index pairs (into ``a``, into ``b``) [M, 2]
+    """
+    import cv2
+
+    if len(a) < 1 or len(b) < 2:
+        return np.zeros((0, 2), np.int64)
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(a.descriptors, b.descriptors, k=2)
+    pairs = [(m[0].queryIdx, m[0].trainIdx) for m in knn if len(m) == 2 and m[0].distance < ratio * m[1].distance]
+    out = np.array(pairs, np.int64).reshape(-1, 2)
+    # one keypoint of b for one of a: keep the first (best-ranked by a's order) of duplicates
+    _, first = np.unique(out[:, 1], return_index=True)
+    return out[np.sort(first)]

@@ -1,0 +1,342 @@
+"""Cameras solved from feature matches and the model's depth (a refinement of the predicted cameras).
+
+The network predicts every view's depth and camera; when its camera head is weak (``structsplat-lite``,
+trained from scratch on a CPU: ``docs/training.md``) the depths are still informative, and a
+camera can be solved from them the way a visual-odometry front end does: SIFT matches between a view
+and views already placed, 3-D points from the placed views' depths, and a perspective-n-point pose
+(OpenCV's EPnP inside RANSAC, then Levenberg-Marquardt on the inliers). The same idea as VGGT's demo
+refining its predicted cameras by bundle adjustment on tracked points; this is the light version
+that runs in well under a second for a few small views.
+
+What is solved, per view:
+
+- **pose** from PnP against the 3-D points of the views placed before it;
+- **focal length**: the predicted intrinsics times one factor, searched on a log grid, then a finer
+  one, for the least truncated squared reprojection error (MSAC's cost; PnP from depth observes the focal length through the rotation; the network's fields of
+  view are often 20 % off). Source views share one factor (found on the first view pair that
+  solves); each target view gets its own;
+- **depth scale** of each source view: the median ratio of its matched points' depths in the solved
+  pose to its own predicted depths, so that every view's Gaussians agree in scale with the first's.
+
+A view with fewer than ``min_inliers`` RANSAC inliers keeps the network's camera (and depth scale 1);
+``solved`` says which did. The first view is the reference and keeps the network's camera.
+
+Source views are solved from source views only, and each target from the sources alone, never from
+other targets: the same leakage-free split as the paper's two-stream target alignment (a target's
+pixels place only its own camera).
+
+Pixel conventions (:mod:`structsplat.geometry.backproject`): the model back-projects integer pixel
+indices, so source keypoints are used as OpenCV gives them (centre at the integer); target cameras
+are used by the rasterizer, whose pixel centres are at +0.5, so target keypoints are shifted by half
+a pixel before their PnP.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .features import Features, detect, match
+from .quaternions import matrix_to_quat, quat_multiply
+
+__all__ = ["MatchConfig", "SolvedCameras", "solve_source_cameras", "solve_target_cameras", "move_gaussians"]
+
+
+@dataclass
+class MatchConfig:
+    """Settings of the camera solve.
+
+    Args:
+        upsample: scale the keypoints are detected at (:func:`structsplat.geometry.features.detect`)
+        ratio: Lowe's ratio test
+        reprojection_px: RANSAC inlier threshold, in pixels of the model's input
+        min_inliers: fewest inliers for a view to count as solved
+        focal_range: smallest and largest factor on the predicted focal length searched
+        focal_steps: grid points of that search (log-spaced; 1 disables it)
+        ransac_iterations: RANSAC iterations of each PnP
+    """
+
+    upsample: float = 2.0
+    ratio: float = 0.8
+    reprojection_px: float = 1.5
+    min_inliers: int = 15
+    focal_range: tuple[float, float] = (0.55, 1.8)
+    focal_steps: int = 25
+    ransac_iterations: int = 1000
+
+    def grid(self) -> np.ndarray:
+        if self.focal_steps <= 1:
+            return np.ones(1)
+        return np.geomspace(self.focal_range[0], self.focal_range[1], self.focal_steps)
+
+
+@dataclass
+class SolvedCameras:
+    """Cameras of a set of views after the solve.
+
+    Args:
+        extrinsics: world-to-camera [R | t] [V, 3, 4]
+        intrinsics: pixel intrinsics [V, 3, 3]
+        depth_scale: factor on each view's predicted depth (1 for targets and unsolved views) [V]
+        solved: whether each view was solved from matches (else it keeps the network's camera) [V]
+        inliers: RANSAC inliers of each view's pose (0 for the reference and unsolved views) [V]
+        focal_factor: the factor on the predicted focal lengths (sources: shared; targets: each its own) [V]
+    """
+
+    extrinsics: torch.Tensor
+    intrinsics: torch.Tensor
+    depth_scale: torch.Tensor
+    solved: list[bool]
+    inliers: list[int]
+    focal_factor: list[float]
+    features: list[Features] = field(default_factory=list, repr=False)
+
+    def summary(self) -> dict:
+        """For reports: which views solved, their inliers, focal factors and depth scales."""
+        return {"solved": list(self.solved), "inliers": list(self.inliers), "focal_factor": [round(f, 4) for f in self.focal_factor],
+                "depth_scale": [round(float(s), 4) for s in self.depth_scale]}
+
+
+@dataclass
+class _Pose:
+    rot: np.ndarray
+    trans: np.ndarray
+    inliers: np.ndarray
+    error: float
+    cost: float
+
+
+def _scaled(k: np.ndarray, c: float) -> np.ndarray:
+    out = k.copy()
+    out[0, 0] *= c
+    out[1, 1] *= c
+    return out
+
+
+def _sample(depth: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Bilinear depth at sub-pixel points (integer = pixel centre), clamped at the border."""
+    h, w = depth.shape
+    x = np.clip(points[:, 0], 0, w - 1)
+    y = np.clip(points[:, 1], 0, h - 1)
+    x0 = np.minimum(np.floor(x).astype(np.int64), w - 2) if w > 1 else np.zeros(len(x), np.int64)
+    y0 = np.minimum(np.floor(y).astype(np.int64), h - 2) if h > 1 else np.zeros(len(y), np.int64)
+    fx, fy = x - x0, y - y0
+    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+    top = depth[y0, x0] * (1 - fx) + depth[y0, x1] * fx
+    bottom = depth[y1, x0] * (1 - fx) + depth[y1, x1] * fx
+    return top * (1 - fy) + bottom * fy
+
+
+def _unproject(points: np.ndarray, z: np.ndarray, k: np.ndarray, ext: np.ndarray) -> np.ndarray:
+    cam = np.stack([(points[:, 0] - k[0, 2]) / k[0, 0] * z, (points[:, 1] - k[1, 2]) / k[1, 1] * z, z], axis=1)
+    return (cam - ext[:, 3]) @ ext[:, :3]
+
+
+def _pnp(world: np.ndarray, pixels: np.ndarray, k: np.ndarray, config: MatchConfig) -> _Pose | None:
+    import cv2
+
+    if len(world) < max(6, config.min_inliers // 2):
+        return None
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(world, pixels, k, None, iterationsCount=config.ransac_iterations,
+                                             reprojectionError=config.reprojection_px, confidence=0.999,
+                                             flags=cv2.SOLVEPNP_EPNP)
+    if not ok or inl is None or len(inl) < 6:
+        return None
+    idx = inl[:, 0]
+    rvec, tvec = cv2.solvePnPRefineLM(world[idx], pixels[idx], k, None, rvec, tvec)
+    proj, _ = cv2.projectPoints(world, rvec, tvec, k, None)
+    err = np.linalg.norm(proj[:, 0] - pixels, axis=1)
+    inliers = err < config.reprojection_px
+    rot = cv2.Rodrigues(rvec)[0]
+    in_front = (world @ rot.T + tvec[:, 0])[:, 2] > 0
+    inliers &= in_front
+    if not inliers.any():
+        return None
+    cost = float(np.minimum(err, config.reprojection_px) ** 2 @ np.ones(len(err)))  # MSAC: truncated squares
+    return _Pose(rot, tvec[:, 0].copy(), inliers, float(np.median(err[inliers])), cost)
+
+
+def _score(pose: _Pose, total: int) -> tuple[float, float]:
+    """Rank candidate poses: inliers weighted by their share (a large, mostly wrong set loses), then error."""
+    n = int(pose.inliers.sum())
+    return (n / max(total, 1) * min(n, 60), -pose.error)
+
+
+def _best_over_focal(points_for, pixels: np.ndarray, k: np.ndarray, grid: np.ndarray,
+                     config: MatchConfig) -> tuple[_Pose, float] | None:
+    """The pose and focal factor of most weight over the grid, then over a finer grid about the best."""
+    found = _best_on_grid(points_for, pixels, k, grid, config)
+    if found is None or len(grid) < 2:
+        return found
+    step = float(grid[1] / grid[0])
+    fine = found[1] * step ** np.array([-0.6, -0.3, 0.0, 0.3, 0.6])
+    return _best_on_grid(points_for, pixels, k, fine, config) or found
+
+
+def _best_on_grid(points_for, pixels: np.ndarray, k: np.ndarray, grid: np.ndarray,
+                  config: MatchConfig) -> tuple[_Pose, float] | None:
+    best = None
+    for c in grid:
+        world = points_for(c)
+        pose = _pnp(world, pixels, _scaled(k, float(c)), config)
+        if pose is None or int(pose.inliers.sum()) < config.min_inliers:
+            continue
+        score = -pose.cost  # one point set: the least truncated squared error (inliers alone are too flat)
+        if best is None or score > best[0]:
+            best = (score, pose, float(c))
+    return None if best is None else (best[1], best[2])
+
+
+def _np(t: torch.Tensor) -> np.ndarray:
+    return t.detach().double().cpu().numpy()
+
+
+def solve_source_cameras(images: torch.Tensor, depths: torch.Tensor, extrinsics: torch.Tensor,
+                         intrinsics: torch.Tensor, config: MatchConfig | None = None) -> SolvedCameras:
+    """Solve the cameras of source views in order, each against the views placed before it.
+
+    Args:
+        images: RGB in [0, 1] [S, 3, H, W]
+        depths: the model's depth of each view (first Gaussian layer) [S, H, W]
+        extrinsics: the network's world-to-camera cameras (the first is the reference; the fallback) [S, 3, 4]
+        intrinsics: the network's intrinsics [S, 3, 3]
+        config: settings
+
+    Returns:
+        The solved cameras (keypoints kept for :func:`solve_target_cameras`).
+    """
+    config = config or MatchConfig()
+    s = images.shape[0]
+    feats = [detect(images[i], upsample=config.upsample) for i in range(s)]
+    d = [_np(depths[i]) for i in range(s)]
+    ext = [_np(extrinsics[i]) for i in range(s)]
+    k = [_np(intrinsics[i]) for i in range(s)]
+    scale = [1.0] * s
+    solved, inliers, c_shared = [True] + [False] * (s - 1), [0] * s, None
+    for v in range(1, s):
+        refs = [r for r in range(v) if solved[r]]
+        pairs = [(r, match(feats[r], feats[v], ratio=config.ratio)) for r in refs]
+        pixels = np.concatenate([feats[v].points[m[:, 1]] for _, m in pairs]) if pairs else np.zeros((0, 2))
+
+        def points_for(c: float, pairs=pairs) -> np.ndarray:
+            chunks = []
+            for r, m in pairs:
+                p = feats[r].points[m[:, 0]]
+                chunks.append(_unproject(p, _sample(d[r], p) * scale[r], _scaled(k[r], c), ext[r]))
+            return np.concatenate(chunks) if chunks else np.zeros((0, 3))
+
+        grid = config.grid() if c_shared is None else np.array([c_shared])
+        found = _best_over_focal(points_for, pixels, k[v], grid, config)
+        if found is None:
+            continue
+        pose, c = found
+        c_shared = c if c_shared is None else c_shared
+        world = points_for(c)[pose.inliers]
+        z_pose = (world @ pose.rot.T + pose.trans)[:, 2]
+        z_own = _sample(d[v], pixels[pose.inliers])
+        ok = z_own > 1e-6
+        if ok.sum() < config.min_inliers:
+            continue
+        ext[v] = np.concatenate([pose.rot, pose.trans[:, None]], axis=1)
+        scale[v] = float(np.median(z_pose[ok] / z_own[ok]))
+        solved[v], inliers[v] = True, int(pose.inliers.sum())
+    factor = 1.0 if c_shared is None else c_shared
+    dtype = extrinsics.dtype
+    return SolvedCameras(
+        extrinsics=torch.tensor(np.stack(ext), dtype=dtype),
+        intrinsics=torch.tensor(np.stack([_scaled(kk, factor) for kk in k]), dtype=intrinsics.dtype),
+        depth_scale=torch.tensor(scale, dtype=dtype), solved=solved, inliers=inliers,
+        focal_factor=[factor] * s, features=feats)
+
+
+def solve_target_cameras(images: torch.Tensor, sources: SolvedCameras, source_depths: torch.Tensor,
+                         extrinsics: torch.Tensor, intrinsics: torch.Tensor,
+                         config: MatchConfig | None = None) -> SolvedCameras:
+    """Solve each target view's camera against the solved sources alone (leakage-free).
+
+    Candidates are the points of each solved source alone and of all of them together; the pose with
+    the best inlier count and share wins (a wrongly placed source then cannot drag a target along).
+
+    Args:
+        images: target RGB in [0, 1] [T, 3, H, W]
+        sources: :func:`solve_source_cameras`' result for the sources [S]
+        source_depths: the model's source depths [S, H, W]
+        extrinsics: the network's target cameras in the sources' frame (the fallback) [T, 3, 4]
+        intrinsics: the network's target intrinsics [T, 3, 3]
+        config: settings
+
+    Returns:
+        The target cameras (``depth_scale`` all 1).
+    """
+    config = config or MatchConfig()
+    src_ext = [_np(e) for e in sources.extrinsics]
+    src_k = [_np(kk) for kk in sources.intrinsics]
+    src_d = [_np(source_depths[i]) * float(sources.depth_scale[i]) for i in range(len(src_ext))]
+    placed = [i for i, ok in enumerate(sources.solved) if ok]
+    t = images.shape[0]
+    ext = [_np(extrinsics[i]) for i in range(t)]
+    k = [_np(intrinsics[i]) for i in range(t)]
+    solved, inliers, factor = [False] * t, [0] * t, [1.0] * t
+    for v in range(t):
+        feats = detect(images[v], upsample=config.upsample)
+        sets = []
+        for r in placed:
+            m = match(sources.features[r], feats, ratio=config.ratio)
+            if len(m) == 0:
+                continue
+            p = sources.features[r].points[m[:, 0]]
+            sets.append((_unproject(p, _sample(src_d[r], p), src_k[r], src_ext[r]), feats.points[m[:, 1]] + 0.5))
+        if len(sets) > 1:
+            sets.append((np.concatenate([w for w, _ in sets]), np.concatenate([p for _, p in sets])))
+        best = None
+        for world, pixels in sets:
+            found = _best_over_focal(lambda c, w=world: w, pixels, k[v], config.grid(), config)
+            if found is not None and (best is None or _score(found[0], len(world)) > best[0]):
+                best = (_score(found[0], len(world)), found[0], found[1])
+        if best is None:
+            continue
+        _, pose, c = best
+        ext[v] = np.concatenate([pose.rot, pose.trans[:, None]], axis=1)
+        k[v] = _scaled(k[v], c)
+        solved[v], inliers[v], factor[v] = True, int(pose.inliers.sum()), c
+    return SolvedCameras(torch.tensor(np.stack(ext), dtype=extrinsics.dtype),
+                         torch.tensor(np.stack(k), dtype=intrinsics.dtype),
+                         torch.ones(t, dtype=extrinsics.dtype), solved, inliers, factor)
+
+
+def move_gaussians(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, view: torch.Tensor,
+                   old_extrinsics: torch.Tensor, new_extrinsics: torch.Tensor, depth_scale: torch.Tensor,
+                   focal_factor: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Re-place pixel-aligned Gaussians with new cameras: each stays on its pixel's ray, its depth scaled.
+
+    A Gaussian of view ``i`` at world point ``p`` sits at ``p_cam = R_old p + t_old`` in its camera.
+    With the view's focal length multiplied by ``c`` the same pixel's ray is ``(x/c, y/c, z)``; with its
+    depth scale ``s`` the point moves to ``R_newᵀ(s·(x/c, y/c, z) − t_new)``, its size times ``s`` and
+    its orientation turned by ``R_newᵀ R_old`` (the anisotropy the focal change would add is left out).
+
+    Args:
+        means: world positions [N, 3]
+        quats: world rotations, w,x,y,z [N, 4]
+        scales: linear scales [N, 3]
+        view: the source view of each Gaussian [N]
+        old_extrinsics: the cameras the Gaussians were placed with [S, 3, 4]
+        new_extrinsics: the solved cameras [S, 3, 4]
+        depth_scale: factor on each view's depths [S]
+        focal_factor: factor on each view's focal length (None: 1) [S]
+
+    Returns:
+        ``(means, quats, scales)`` with the input shapes.
+    """
+    r_old, t_old = old_extrinsics[view, :, :3].to(means.dtype), old_extrinsics[view, :, 3].to(means.dtype)
+    r_new, t_new = new_extrinsics[view, :, :3].to(means.dtype), new_extrinsics[view, :, 3].to(means.dtype)
+    s = depth_scale.to(means.dtype)[view]
+    cam = torch.einsum("nij,nj->ni", r_old, means) + t_old
+    if focal_factor is not None:
+        c = focal_factor.to(means.dtype)[view]
+        cam = torch.cat([cam[:, :2] / c[:, None], cam[:, 2:]], dim=1)
+    new_means = torch.einsum("nji,nj->ni", r_new, s[:, None] * cam - t_new)
+    turn = matrix_to_quat(r_new.transpose(1, 2) @ r_old)
+    new_quats = quat_multiply(turn.to(quats.dtype), quats)
+    return new_means, new_quats, scales * s[:, None].to(scales.dtype)

@@ -1,0 +1,113 @@
+"""Cameras solved from feature matches and depth: exact procedural views, wrong guesses to start from."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from structsplat.data.synthetic import SyntheticConfig, SyntheticScene
+from structsplat.geometry.backproject import unproject_depth
+from structsplat.geometry.features import detect, match
+from structsplat.geometry.matched_cameras import (
+    MatchConfig,
+    move_gaussians,
+    solve_source_cameras,
+    solve_target_cameras,
+)
+from structsplat.geometry.quaternions import quat_to_matrix
+
+
+def _angle(a: torch.Tensor, b: torch.Tensor) -> float:
+    c = ((a.double().T @ b.double()).trace() - 1) / 2
+    return math.degrees(math.acos(float(c.clamp(-1, 1))))
+
+
+@pytest.fixture(scope="module")
+def scene():
+    views, depth = SyntheticScene(1_000_002, SyntheticConfig(size=(112, 196))).views([0, 6, 2, 4])
+    return views, depth
+
+
+def test_sift_matches_between_neighbouring_procedural_views_are_mostly_right(scene):
+    views, depth = scene
+    a, b = detect(views.images[0]), detect(views.images[2])
+    pairs = match(a, b)
+    assert len(a) > 100 and len(pairs) > 50
+    # where frame 0's matched points land in frame 2 by the exact depth and cameras
+    ext, k = views.cameras.extrinsics, views.cameras.intrinsics
+    world = unproject_depth(depth[0], ext[0], k[0])  # depth at pixel centres, back-projected at integers
+    pa = torch.from_numpy(a.points[pairs[:, 0]]).round().long().clamp(min=0)
+    p = world[pa[:, 1].clamp(max=111), pa[:, 0].clamp(max=195)]
+    cam = p @ ext[2, :, :3].T + ext[2, :, 3]
+    uv = (cam @ k[2].T)[:, :2] / cam[:, 2:]
+    err = (uv - torch.from_numpy(b.points[pairs[:, 1]]).float()).norm(dim=1)
+    assert float((err < 2.0).float().mean()) > 0.8
+
+
+def test_sources_and_targets_are_solved_from_a_wrong_start(scene):
+    views, depth = scene
+    ext, k = views.cameras.extrinsics, views.cameras.intrinsics
+    guess_ext = torch.zeros(2, 3, 4)
+    guess_ext[:, :, :3] = torch.eye(3)  # the network answers "no motion"
+    guess_k = k[:2].clone()
+    guess_k[:, 0, 0] *= 1.25  # and a focal length 25 % off
+    guess_k[:, 1, 1] *= 1.25
+    own = torch.stack([depth[0], 0.5 * depth[1]])  # the second view's depth at half the scale
+    src = solve_source_cameras(views.images[:2], own, guess_ext, guess_k)
+    assert src.solved == [True, True] and src.inliers[1] >= 30
+    assert _angle(src.extrinsics[1, :, :3], ext[1, :, :3]) < 1.0
+    assert float(src.intrinsics[0, 0, 0] / k[0, 0, 0]) == pytest.approx(1.0, abs=0.06)
+    assert float(src.depth_scale[1]) == pytest.approx(2.0, rel=0.05)
+    centre = -ext[1, :, :3].T @ ext[1, :, 3]
+    solved_centre = -src.extrinsics[1, :, :3].T @ src.extrinsics[1, :, 3]
+    assert float((solved_centre - centre).norm() / depth[0].median()) < 0.02  # this path turns more than it moves
+
+    tar = solve_target_cameras(views.images[2:], src, own, torch.cat([guess_ext[:1]] * 2), torch.cat([guess_k[:1]] * 2))
+    assert tar.solved == [True, True]
+    for i in range(2):
+        assert _angle(tar.extrinsics[i, :, :3], ext[2 + i, :, :3]) < 1.0
+        assert float(tar.intrinsics[i, 0, 0] / k[2 + i, 0, 0]) == pytest.approx(1.0, abs=0.06)
+    assert float(tar.depth_scale.sum()) == 2.0
+
+
+def test_a_view_of_something_else_keeps_the_network_camera(scene):
+    views, depth = scene
+    other, _ = SyntheticScene(5, SyntheticConfig(size=(112, 196))).views([0])
+    flat = torch.full_like(views.images[0], 0.5)
+    ext = torch.zeros(3, 3, 4)
+    ext[:, :, :3] = torch.eye(3)
+    ext[2, 0, 3] = 0.3
+    k = views.cameras.intrinsics[:3]
+    src = solve_source_cameras(torch.stack([views.images[0], flat, views.images[1]]), depth[[0, 0, 1]], ext, k)
+    assert src.solved == [True, False, True]  # the flat view is skipped; the third still solves against the first
+    assert torch.equal(src.extrinsics[1], ext[1]) and float(src.depth_scale[1]) == 1.0
+    tar = solve_target_cameras(other.images, src, depth[[0, 0, 1]], ext[2:], k[2:])
+    assert tar.solved == [False] and torch.equal(tar.extrinsics, ext[2:]) and torch.equal(tar.intrinsics, k[2:])
+    assert MatchConfig(focal_steps=1).grid().tolist() == [1.0]
+
+
+def test_moved_gaussians_are_those_back_projected_with_the_new_cameras():
+    torch.manual_seed(0)
+    h, w = 6, 8
+    depth = torch.rand(2, h, w) + 1.0
+    k = torch.tensor([[10.0, 0, 4], [0, 10.0, 3], [0, 0, 1]]).expand(2, 3, 3)
+    old = torch.zeros(2, 3, 4)
+    old[:, :, :3] = torch.eye(3)
+    new = old.clone()
+    a = math.radians(20)
+    new[1, :, :3] = torch.tensor([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+    new[1, :, 3] = torch.tensor([0.2, -0.1, 0.3])
+    scale, factor = torch.tensor([1.0, 1.7]), torch.tensor([1.0, 1.3])
+    means = unproject_depth(depth, old, k).reshape(-1, 3)
+    quats = torch.tensor([1.0, 0, 0, 0]).expand(len(means), 4)
+    view = torch.arange(2).repeat_interleave(h * w)
+    m, q, s = move_gaussians(means, quats, torch.ones(len(means), 3), view, old, new, scale, factor)
+    k_new = k.clone()
+    k_new[:, :2, :2] *= factor[:, None, None]
+    expected = unproject_depth(depth * scale[:, None, None], new, k_new).reshape(-1, 3)
+    torch.testing.assert_close(m, expected, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(s[view == 1], torch.full((h * w, 3), 1.7))
+    # identity Gaussians of view 1 now have the orientation of its new camera-to-world rotation
+    torch.testing.assert_close(quat_to_matrix(q[view == 1][0]), new[1, :, :3].T, atol=1e-6, rtol=1e-6)
