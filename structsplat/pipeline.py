@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from structsplat.allocator import active as active_allocator
+from structsplat.camera_source import CAMERA_CHOICES, choose_cameras, matched_scene
 from structsplat.cpu import bf16_slow_note, cpu_info
 from structsplat.errors import PartialOutputError, StructsplatError
 from structsplat.flythrough import FlythroughOptions, write_flythrough
@@ -187,7 +188,7 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
                 start: int | float | str | None = None, end: int | float | str | None = None, every: int = 1,
                 model: str | os.PathLike | LoadedModel | None = None, weights=None, device: str = "auto",
                 dtype: str = "auto", prune: PruneOptions | None = None, skip_bad: bool = False,
-                low_memory: bool = False,
+                low_memory: bool = False, cameras: str = "auto",
                 reporter: Reporter | None = None, prepared: tuple[list[Frame], list[np.ndarray]] | None = None,
                 prepared_seconds: float | None = None) -> Reconstruction:
     """Reconstruct a Gaussian scene from uncalibrated images or a video.
@@ -209,6 +210,9 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
         low_memory: decode one view at a time in the Gaussian head (about 3 GB less at the official size;
             outputs within about 1e-6 of the default, not bit-identical); bf16 on the CPU always does
             (see ``head_view_by_view``)
+        cameras: "auto", "network" or "matched" (:mod:`structsplat.camera_source`: auto solves the
+            cameras of ``structsplat-lite`` from feature matches on its depths, and keeps every other
+            model's own)
         reporter: progress reporter
         prepared: frames and decoded images from :func:`load_views` (decoded ahead, e.g. by ``batch``)
         prepared_seconds: how long that decoding took, for the report
@@ -217,6 +221,8 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
         The reconstruction; call ``.save(dir)`` to write the files.
     """
     reporter = reporter or Reporter()
+    if cameras not in CAMERA_CHOICES:
+        raise StructsplatError(f"cameras must be one of {', '.join(CAMERA_CHOICES)}, got {cameras!r}")
     timings: dict[str, float] = {}
     t1 = time.perf_counter()
     task = reporter.task("loading model", total=1)
@@ -254,13 +260,30 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
     gaussians = pred.gaussians(0).to(torch.float32)
     own_depth = _own_view_depths(pred, s, g_per_pixel, h, w)
     names = [f.name for f in chosen]
-    cameras = Cameras(pred.extrinsics[0].float(), pred.intrinsics[0].float(), w, h, names, ["source"] * s)
+    camera_mode, camera_reason = choose_cameras(cameras, loaded.name)
+    extrinsics, intrinsics, depths, solve = pred.extrinsics[0].float(), pred.intrinsics[0].float(), pred.depth[0], None
+    if camera_mode == "matched":
+        t3 = time.perf_counter()
+        task = reporter.task("solving cameras from matches", total=1)
+        matched = matched_scene(pred, pre.images, match_images=_match_images(images, pre))
+        reporter.done(task)
+        timings["cameras"] = time.perf_counter() - t3
+        gaussians = replace(gaussians, means=matched.means.float(), quats=matched.quats.float(),
+                            scales=matched.scales.float())
+        extrinsics, intrinsics, depths = matched.extrinsics, matched.intrinsics, matched.depth
+        own_depth = (own_depth.view(s, -1) * matched.solved.depth_scale.to(own_depth)[:, None]).reshape(-1)
+        solve = matched.solved.summary()
+        if not all(matched.solved.solved):
+            missing = [names[i] for i, ok in enumerate(matched.solved.solved) if not ok]
+            reporter.note(f"cameras: {len(missing)} of {s} views had too few feature matches and keep the "
+                          f"network's camera ({', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''})")
+    cameras = Cameras(extrinsics.float(), intrinsics.float(), w, h, names, ["source"] * s)
     _check_cameras(cameras, loaded.name)
     prune = prune or PruneOptions()
     if not prune.is_noop():
         keep = prune_mask(gaussians.opacities, own_depth, (s, g_per_pixel, h, w), prune)
         gaussians = gaussians.subset(keep)
-    depths = pred.depth[0].float()
+    depths = depths.float()
     views_t = pre.images
     if pre.transposed:
         gaussians, cameras = transpose_scene(gaussians, cameras)
@@ -272,6 +295,7 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
                 "preprocess": pre.as_dict(), "gaussians_predicted": int(pred.means.shape[1]),
                 "allocator": active_allocator(), "low_memory": low_memory,
                 "head_views_per_chunk": 1 if per_view else 8,
+                "cameras": camera_mode, "cameras_reason": camera_reason, "camera_solve": solve,
                 "cpu": cpu_info().as_dict() if dev.type == "cpu" else None}
     return Reconstruction(gaussians=gaussians, cameras=cameras, depths=depths, views=views_t, frames=chosen,
                           model=loaded.name, weights=dict(loaded.weights), transposed=pre.transposed,
@@ -310,6 +334,14 @@ def load_views(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "un
     images = load_frames(chosen, min_side=DECODE_MIN_SIDE)  # a 12000x9000 photo decodes at 1/4
     check_distinct(chosen, images)
     return chosen, images
+
+
+def _match_images(images: Sequence[np.ndarray], pre) -> torch.Tensor | None:
+    """The views preprocessed as the model's, at the largest multiple (up to 4) of its size all of them hold."""
+    h, w = pre.size
+    sides = [(w0, h0) if pre.transposed else (h0, w0) for h0, w0 in pre.original_sizes]
+    f = min(4, *(min(mh // h, mw // w) for mh, mw in sides))
+    return None if f < 2 else preprocess_images(images, (h * f, w * f)).images
 
 
 def _own_view_depths(pred, s: int, g: int, h: int, w: int) -> torch.Tensor:

@@ -23,6 +23,7 @@ def batch(
     device: str = opt.DEVICE,
     dtype: str = opt.DTYPE,
     low_memory: bool = opt.LOW_MEMORY,
+    cameras: str = opt.CAMERAS,
     workers: int = typer.Option(1, "--workers", help="Background threads decoding the next inputs."),
     no_flythrough: bool = typer.Option(False, "--no-flythrough", help="No fly-through videos."),
     no_preview: bool = typer.Option(False, "--no-preview", help="No preview.png sheets."),
@@ -48,6 +49,7 @@ def batch(
     checks.sampling(views, strategy)
     checks.at_least("--frames", frames, 1, "frame")
     checks.device_and_dtype(device, dtype)
+    checks.cameras(cameras)
     checks.backend(backend, device)
     _ray_options(ray, ray_cpus_per_worker, ray_workers, retries, gather)
     if out.exists() and not out.is_dir():
@@ -65,7 +67,8 @@ def batch(
         from structsplat.models.presets import create_model
 
         fly = None if no_flythrough else FlythroughOptions(frames=frames, backend=backend)
-        ropts = {"views": views, "strategy": strategy, "device": device, "dtype": dtype, "low_memory": low_memory}
+        ropts = {"views": views, "strategy": strategy, "device": device, "dtype": dtype, "low_memory": low_memory,
+                 "cameras": cameras}
         sopts = {"flythrough": fly, "preview": not no_preview, "viewer": not no_viewer}
         if ray is not None:
             from structsplat.batch_ray import RayOptions, run_batch_ray

@@ -158,6 +158,11 @@ def device_and_dtype(device: str, dtype: str = "auto") -> None:
         raise UsageError(f"--device {device!r}: use auto, cpu, cuda or cuda:N") from None
 
 
+def cameras(value: str) -> None:
+    """``--cameras``: auto, network or matched (``structsplat.camera_source.CAMERA_CHOICES``, not imported: torch)."""
+    choice("--cameras", value, ("auto", "network", "matched"))
+
+
 def rerun(value: str | None) -> None:
     """``--rerun``: save, spawn or connect[=ADDR] (None passes)."""
     if value is not None and not (value in ("save", "spawn", "connect")

@@ -13,6 +13,8 @@ DTYPE = typer.Option("auto", "--dtype", help="auto (bf16 on CUDA and on CPUs wit
 LOW_MEMORY = typer.Option(False, "--low-memory", help="Decode one view at a time (about 3 GB less at the "
                           "official size; outputs within about 1e-6 of the default). Always on for bf16 "
                           "on the CPU.")
+CAMERAS = typer.Option("auto", "--cameras", help="auto (structsplat-lite: solved from feature matches on its "
+                       "depths; other models: their own), network (the model's predicted cameras) or matched.")
 
 TRAJECTORY = typer.Option("interpolate", "--trajectory", help="interpolate, orbit, spiral or wander.")
 FRAMES = typer.Option(60, "--frames", help="Fly-through frames.")

@@ -26,6 +26,7 @@ def reconstruct(
     device: str = opt.DEVICE,
     dtype: str = opt.DTYPE,
     low_memory: bool = opt.LOW_MEMORY,
+    cameras: str = opt.CAMERAS,
     force: bool = typer.Option(False, "--force", help="Replace an existing output folder."),
     no_flythrough: bool = typer.Option(False, "--no-flythrough", help="Do not render the fly-through video."),
     no_depth: bool = typer.Option(False, "--no-depth", help="Do not write depth maps."),
@@ -58,6 +59,7 @@ def reconstruct(
     checks.sampling(views, strategy, start, end, every)
     checks.prune(min_opacity, border, far_percentile, max_gaussians)
     checks.device_and_dtype(device, dtype)
+    checks.cameras(cameras)
     checks.rerun(rerun)
     formats = checks.export(export)
     checks.output_folder(out, force)
@@ -76,7 +78,7 @@ def reconstruct(
         reporter.done(task)
         rec = run(input, views=views, strategy=strategy, start=start, end=end, every=every, model=model,
                   device=device, dtype=dtype, skip_bad=skip_bad, reporter=reporter, low_memory=low_memory,
-                  prune=PruneOptions(min_opacity, border, far_percentile, max_gaussians),
+                  cameras=cameras, prune=PruneOptions(min_opacity, border, far_percentile, max_gaussians),
                   prepared=prepared, prepared_seconds=time.perf_counter() - t0)
         _print_frames(rec, quiet or json_out)
         fly = None if no_flythrough else FlythroughOptions(trajectory, frames, fps, fly_size, depth_video, backend)

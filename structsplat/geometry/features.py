@@ -46,7 +46,7 @@ def _gray_u8(image: torch.Tensor | np.ndarray) -> np.ndarray:
 
 
 def detect(image: torch.Tensor | np.ndarray, *, upsample: float = 2.0, max_features: int = 4000,
-           contrast_threshold: float = 0.01) -> Features:
+           contrast_threshold: float = 0.01, scale: float = 1.0) -> Features:
     """SIFT keypoints and descriptors of an RGB image.
 
     The model's inputs are small (112×196 for ``structsplat-lite``): detecting on the image
@@ -59,13 +59,16 @@ def detect(image: torch.Tensor | np.ndarray, *, upsample: float = 2.0, max_featu
         upsample: detection scale (1: the native size)
         max_features: most keypoints kept (strongest first)
         contrast_threshold: SIFT's contrast threshold
+        scale: ``image`` is this many times the size the points are wanted at (a sharper copy of a
+            small view: detected at ``upsample / scale``, at least 1; points in the small view's pixels)
 
     Returns:
-        The keypoints, in pixels of ``image``.
+        The keypoints, in pixels of ``image`` divided by ``scale``.
     """
     import cv2
 
     gray = _gray_u8(image)
+    upsample = max(1.0, upsample / scale)
     if upsample != 1.0:
         gray = cv2.resize(gray, None, fx=upsample, fy=upsample, interpolation=cv2.INTER_CUBIC)
     sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=contrast_threshold)
@@ -73,8 +76,8 @@ def detect(image: torch.Tensor | np.ndarray, *, upsample: float = 2.0, max_featu
     if descriptors is None or not keypoints:
         return Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32))
     points = np.array([k.pt for k in keypoints], np.float64)
-    # centre-at-integer in both images: x_native = (x_up + 0.5) / s - 0.5
-    points = (points + 0.5) / upsample - 0.5
+    # centre-at-integer in both images: x_small = (x_large + 0.5) / s - 0.5
+    points = (points + 0.5) / (upsample * scale) - 0.5
     return Features(points, descriptors.astype(np.float32))
 
 

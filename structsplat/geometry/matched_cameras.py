@@ -11,10 +11,11 @@ that runs in well under a second for a few small views.
 What is solved, per view:
 
 - **pose** from PnP against the 3-D points of the views placed before it;
-- **focal length**: the predicted intrinsics times one factor, searched on a log grid, then a finer
-  one, for the least truncated squared reprojection error (MSAC's cost; PnP from depth observes the focal length through the rotation; the network's fields of
-  view are often 20 % off). Source views share one factor (found on the first view pair that
-  solves); each target view gets its own;
+- **focal length**: the predicted intrinsics times one factor in 0.7–1.4, searched on a log grid
+  and then a finer one for the least truncated squared reprojection error (MSAC's cost; PnP from
+  depth observes the focal length through the rotation; the lite network's fields of view are often
+  20 % off). Source views share one factor (found on the first view pair that solves); each target
+  view gets its own;
 - **depth scale** of each source view: the median ratio of its matched points' depths in the solved
   pose to its own predicted depths, so that every view's Gaussians agree in scale with the first's.
 
@@ -62,8 +63,8 @@ class MatchConfig:
     ratio: float = 0.8
     reprojection_px: float = 1.5
     min_inliers: int = 15
-    focal_range: tuple[float, float] = (0.55, 1.8)
-    focal_steps: int = 25
+    focal_range: tuple[float, float] = (0.7, 1.4)
+    focal_steps: int = 13
     ransac_iterations: int = 1000
 
     def grid(self) -> np.ndarray:
@@ -177,16 +178,15 @@ def _best_over_focal(points_for, pixels: np.ndarray, k: np.ndarray, grid: np.nda
 
 def _best_on_grid(points_for, pixels: np.ndarray, k: np.ndarray, grid: np.ndarray,
                   config: MatchConfig) -> tuple[_Pose, float] | None:
+    """The least-cost pose over the focal factors of ``grid``."""
     best = None
     for c in grid:
-        world = points_for(c)
-        pose = _pnp(world, pixels, _scaled(k, float(c)), config)
+        pose = _pnp(points_for(c), pixels, _scaled(k, float(c)), config)
         if pose is None or int(pose.inliers.sum()) < config.min_inliers:
             continue
-        score = -pose.cost  # one point set: the least truncated squared error (inliers alone are too flat)
-        if best is None or score > best[0]:
-            best = (score, pose, float(c))
-    return None if best is None else (best[1], best[2])
+        if best is None or pose.cost < best[0].cost:  # one point set: inlier counts alone are too flat
+            best = (pose, float(c))
+    return best
 
 
 def _np(t: torch.Tensor) -> np.ndarray:
@@ -194,7 +194,8 @@ def _np(t: torch.Tensor) -> np.ndarray:
 
 
 def solve_source_cameras(images: torch.Tensor, depths: torch.Tensor, extrinsics: torch.Tensor,
-                         intrinsics: torch.Tensor, config: MatchConfig | None = None) -> SolvedCameras:
+                         intrinsics: torch.Tensor, config: MatchConfig | None = None,
+                         match_images: torch.Tensor | None = None) -> SolvedCameras:
     """Solve the cameras of source views in order, each against the views placed before it.
 
     Args:
@@ -203,13 +204,17 @@ def solve_source_cameras(images: torch.Tensor, depths: torch.Tensor, extrinsics:
         extrinsics: the network's world-to-camera cameras (the first is the reference; the fallback) [S, 3, 4]
         intrinsics: the network's intrinsics [S, 3, 3]
         config: settings
+        match_images: the same views at an integer multiple of the model size, to detect keypoints on
+            (more detail than the model's input: wider baselines match), or None [S, 3, f·H, f·W]
 
     Returns:
         The solved cameras (keypoints kept for :func:`solve_target_cameras`).
     """
     config = config or MatchConfig()
     s = images.shape[0]
-    feats = [detect(images[i], upsample=config.upsample) for i in range(s)]
+    factor = 1.0 if match_images is None else match_images.shape[-1] / images.shape[-1]
+    detail = images if match_images is None else match_images
+    feats = [detect(detail[i], upsample=config.upsample, scale=factor) for i in range(s)]
     d = [_np(depths[i]) for i in range(s)]
     ext = [_np(extrinsics[i]) for i in range(s)]
     k = [_np(intrinsics[i]) for i in range(s)]
@@ -242,13 +247,13 @@ def solve_source_cameras(images: torch.Tensor, depths: torch.Tensor, extrinsics:
         ext[v] = np.concatenate([pose.rot, pose.trans[:, None]], axis=1)
         scale[v] = float(np.median(z_pose[ok] / z_own[ok]))
         solved[v], inliers[v] = True, int(pose.inliers.sum())
-    factor = 1.0 if c_shared is None else c_shared
+    c_shared = 1.0 if c_shared is None else c_shared
     dtype = extrinsics.dtype
     return SolvedCameras(
         extrinsics=torch.tensor(np.stack(ext), dtype=dtype),
-        intrinsics=torch.tensor(np.stack([_scaled(kk, factor) for kk in k]), dtype=intrinsics.dtype),
+        intrinsics=torch.tensor(np.stack([_scaled(kk, c_shared) for kk in k]), dtype=intrinsics.dtype),
         depth_scale=torch.tensor(scale, dtype=dtype), solved=solved, inliers=inliers,
-        focal_factor=[factor] * s, features=feats)
+        focal_factor=[c_shared] * s, features=feats)
 
 
 def solve_target_cameras(images: torch.Tensor, sources: SolvedCameras, source_depths: torch.Tensor,

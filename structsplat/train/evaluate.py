@@ -52,13 +52,14 @@ from typing import Any
 
 import torch
 
+from structsplat.camera_source import matched_scene
 from structsplat.data.eval_crop import EvalSummary, target_metrics
 from structsplat.data.posefree import PoseFreeScene, read_pose_free
 from structsplat.data.sampling import ViewSample, load_views, target_offsets, views_for_entry
 from structsplat.data.scenes import Scene, read_eval_annotations, read_scene
 from structsplat.data.synthetic import SPEC_PREFIX, SyntheticConfig, SyntheticScene, parse_synthetic_spec
 from structsplat.geometry.alignment import ate, umeyama_sim3
-from structsplat.geometry.matched_cameras import move_gaussians, solve_source_cameras, solve_target_cameras
+from structsplat.geometry.matched_cameras import solve_target_cameras
 from structsplat.geometry.pose_encoding import camera_centers, pose_encoding_to_cameras
 from structsplat.geometry.quaternions import matrix_to_quat, quat_angle
 from structsplat.io.atomic import write_json_atomic
@@ -396,18 +397,12 @@ def _umeyama_targets(src_ext: torch.Tensor, tar_ext: torch.Tensor, gt: torch.Ten
 
 
 def _matched(pred, src: torch.Tensor, tar: torch.Tensor, tar_ext: torch.Tensor, tar_k: torch.Tensor):
-    """Gaussians and cameras re-solved from matches (:mod:`structsplat.geometry.matched_cameras`)."""
-    depth = pred.depth[0].float()
-    sources = solve_source_cameras(src, depth, pred.extrinsics[0].float(), pred.intrinsics[0].float())
-    targets = solve_target_cameras(tar, sources, depth, tar_ext.float(), tar_k.float())
-    s = src.shape[0]
-    view = torch.arange(pred.means.shape[1]) // (pred.means.shape[1] // s)
-    means, quats, scales = move_gaussians(pred.means[0], pred.quats[0], pred.scales[0], view,
-                                          pred.extrinsics[0], sources.extrinsics, sources.depth_scale,
-                                          torch.tensor(sources.focal_factor))
-    g = (means, quats, scales, pred.opacities[0], pred.colors[0])
-    counts = (sum(sources.solved[1:]) + sum(targets.solved), s - 1 + tar.shape[0])
-    return g, sources.extrinsics, targets.extrinsics, targets.intrinsics, counts
+    """Gaussians and cameras re-solved from matches (:mod:`structsplat.camera_source`)."""
+    scene = matched_scene(pred, src)
+    targets = solve_target_cameras(tar, scene.solved, pred.depth[0].float(), tar_ext.float(), tar_k.float())
+    g = (scene.means, scene.quats, scene.scales, pred.opacities[0], pred.colors[0])
+    counts = (sum(scene.solved.solved[1:]) + sum(targets.solved), src.shape[0] - 1 + tar.shape[0])
+    return g, scene.extrinsics, targets.extrinsics, targets.intrinsics, counts
 
 
 @torch.no_grad()

@@ -1,0 +1,69 @@
+"""Which cameras a reconstruction uses: auto, network or matched (structsplat.camera_source)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+import structsplat
+from structsplat.camera_source import choose_cameras
+from structsplat.errors import StructsplatError
+from structsplat.models.presets import LITE_PRESET
+
+FOX = Path(__file__).resolve().parents[2] / "examples" / "fox"
+
+
+def test_auto_solves_the_lite_models_cameras_and_keeps_every_other_models_own():
+    assert choose_cameras("auto", LITE_PRESET)[0] == "matched"
+    assert choose_cameras("auto", "structsplat-dl3dv")[0] == "network"
+    assert choose_cameras("auto", "/some/checkpoint")[0] == "network"
+    assert choose_cameras("network", LITE_PRESET) == ("network", "asked for")
+    assert choose_cameras("matched", "structsplat-dl3dv") == ("matched", "asked for")
+    with pytest.raises(ValueError, match="cameras must be one of"):
+        choose_cameras("colmap", LITE_PRESET)
+
+
+def _pixels(rec) -> torch.Tensor:
+    """Where each Gaussian lands in the view it came from (view-major order) [N, 2]."""
+    s = len(rec.cameras)
+    ext, k = rec.cameras.extrinsics.double(), rec.cameras.intrinsics.double()
+    means = rec.gaussians.means.double().view(s, -1, 3)
+    cam = torch.einsum("sij,snj->sni", ext[:, :, :3], means) + ext[:, None, :, 3]
+    uv = torch.einsum("sij,snj->sni", k, cam)
+    return (uv[..., :2] / uv[..., 2:]).reshape(-1, 2)
+
+
+def test_matched_cameras_move_the_gaussians_along_their_own_pixels_rays(tmp_path):
+    net = structsplat.reconstruct(FOX, views=2, model=LITE_PRESET, cameras="network")
+    auto = structsplat.reconstruct(FOX, views=2, model=LITE_PRESET)
+    assert net.settings["cameras"] == "network" and net.settings["camera_solve"] is None
+    assert auto.settings["cameras"] == "matched" and "feature matches" in auto.settings["cameras_reason"]
+    solve = auto.settings["camera_solve"]
+    assert solve["solved"][0] and len(solve["depth_scale"]) == 2 and solve["depth_scale"][0] == 1.0
+    assert not torch.allclose(auto.cameras.extrinsics, net.cameras.extrinsics, atol=1e-3)
+    # every Gaussian still covers the pixel it was predicted for, in its own view
+    torch.testing.assert_close(_pixels(auto), _pixels(net), atol=2e-3, rtol=0)
+    # and the depth maps written are those of the moved Gaussians (the first view is the reference)
+    torch.testing.assert_close(auto.depths[0], net.depths[0])
+    ratio = float((auto.depths[1] / net.depths[1]).median())
+    assert ratio == pytest.approx(solve["depth_scale"][1], rel=1e-4)
+    auto.save(tmp_path / "out", flythrough=None, preview=False)
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["settings"]["cameras"] == "matched" and report["settings"]["camera_solve"] == solve
+    with pytest.raises(StructsplatError, match="cameras must be one of"):
+        structsplat.reconstruct(FOX, views=2, model=LITE_PRESET, cameras="colmap")
+
+
+def test_a_bad_cameras_option_is_one_line_before_anything_runs(tmp_path):
+    from typer.testing import CliRunner
+
+    from structsplat_cli.main import app
+
+    for command in (["reconstruct", str(FOX), "--out", str(tmp_path / "a")], ["batch", str(FOX), "--out", str(tmp_path / "b")]):
+        result = CliRunner().invoke(app, [*command, "--cameras", "colmap"])
+        assert result.exit_code == 2, result.output
+        assert "--cameras must be one of auto, network, matched, got 'colmap'" in result.stderr
+        assert "Traceback" not in result.output and not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
