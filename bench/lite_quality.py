@@ -8,8 +8,10 @@ Held-out cases are the procedural scenes ``synthetic:1000000+N`` (training uses 
 at the model's size, textures mipmapped (``--point-sampled``: as drawn before session 7). For each
 model it prints target PSNR and SSIM, the nearest-source baseline
 (the closest source image shown at the target), source depth AbsRel (median-scaled), and the
-rotation and centre-direction errors of the target cameras; the same model with random weights
-(same seed) is the untrained reference. ``examples/fox`` (real photos with COLMAP poses; never
+rotation and centre-direction errors of the target cameras, with the network's cameras and with
+the cameras solved from feature matches on its depths (``--cameras``; what ``reconstruct`` uses for
+structsplat-lite, :mod:`structsplat.camera_source`); the same model with random weights (same seed)
+is the untrained reference. ``examples/fox`` (real photos with COLMAP poses; never
 trained on) is evaluated the same way, without depth (it has no ground-truth depth), and the
 bundled video ``examples/apple_video/apple.mp4`` (no poses: sources at frames 0 and 10, 4 targets
 between, rendering metrics only, read as ``reconstruct`` reads it).
@@ -45,6 +47,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-video", action="store_true", help="skip examples/apple_video/apple.mp4")
     ap.add_argument("--point-sampled", action="store_true",
                     help="draw the held-out scenes with point-sampled textures (the figures before session 7)")
+    ap.add_argument("--cameras", default="both", choices=("network", "matched", "both"),
+                    help="the network's cameras, those solved from matches (what reconstruct uses for "
+                         "structsplat-lite), or both (default)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None, help="also write the summaries here")
     args = ap.parse_args(argv)
@@ -74,17 +79,25 @@ def main(argv: list[str] | None = None) -> int:
     print("| model | cases | PSNR | SSIM | nearest-source PSNR | nearest-source SSIM | depth AbsRel | "
           "target rot. err (°) | no-rotation baseline (°) | target centre err (× scene depth) |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    modes = ("network", "matched") if args.cameras == "both" else (args.cameras,)
     for label, net, cs in runs:
-        t0 = time.perf_counter()
-        report = evaluate(net, cs, align="ours", render_backend="cpu")
-        report.summary["seconds"] = round(time.perf_counter() - t0, 1)
-        results[label] = report.summary
-        print(_row(label, report.summary), flush=True)
-    s = results[runs[0][0]]
-    print(f"\ntrained vs nearest source: {s['psnr'] - s['nearest_psnr']:+.2f} dB PSNR")
-    if not args.no_untrained:
-        u = results["untrained (random init)"]
-        print(f"trained vs untrained: {s['psnr'] - u['psnr']:+.2f} dB PSNR")
+        for mode in modes:
+            t0 = time.perf_counter()
+            report = evaluate(net, cs, align="ours", render_backend="cpu", cameras=mode)
+            report.summary["seconds"] = round(time.perf_counter() - t0, 1)
+            name = f"{label}, {mode} cameras"
+            if mode == "matched":
+                name += f" ({100 * report.summary['matched_solved']:.0f} % of views solved)"
+            results[f"{label}, {mode} cameras"] = report.summary
+            print(_row(name, report.summary), flush=True)
+    print()
+    for mode in modes:
+        s = results[f"{runs[0][0]}, {mode} cameras"]
+        print(f"{mode} cameras: trained vs nearest source {s['psnr'] - s['nearest_psnr']:+.2f} dB PSNR", end="")
+        if not args.no_untrained:
+            u = results[f"untrained (random init), {mode} cameras"]
+            print(f", vs untrained {s['psnr'] - u['psnr']:+.2f} dB", end="")
+        print()
     if args.json is not None:
         args.json.write_text(json.dumps({"model": args.model, "weights": loaded.weights, "sha256": loaded.sha256,
                                          "held_out_seeds": [HELD_OUT, HELD_OUT + args.cases - 1],

@@ -33,6 +33,9 @@ def eval_command(
     resample: str = typer.Option("official", "--resample",
                                  help="Resize of the frames to the model size: official (the official evaluation "
                                       "loader: bilinear, align_corners, antialias) or area (ours, as reconstruct)."),
+    cameras: str = typer.Option("network", "--cameras", help="network (the paper: the model's cameras, targets by "
+                                "--align) or matched (sources and targets solved from feature matches on the "
+                                "model's depths; needs --align ours)."),
     refine: bool = typer.Option(False, "--refine", help="Test-time refinement of the target poses."),
     refine_steps: int = typer.Option(100, "--refine-steps", min=1, help="Refinement iterations (Adam)."),
     refine_lr: float = typer.Option(5e-3, "--refine-lr", help="Refinement learning rate."),
@@ -50,9 +53,12 @@ def eval_command(
     debug: bool = typer.Option(False, "--debug", help="Print tracebacks of errors."),
 ) -> None:
     """Evaluate novel-view synthesis on target views (PSNR, SSIM, LPIPS, ATE)."""
-    from structsplat.train.evaluate import ALIGNMENTS, RESAMPLE_MODES
+    from structsplat.train.evaluate import ALIGNMENTS, CAMERA_SOURCES, RESAMPLE_MODES
 
     checks.choice("--align", align, ALIGNMENTS)  # options before LPIPS or the model load
+    checks.choice("--cameras", cameras, CAMERA_SOURCES)
+    if cameras == "matched" and align != "ours":
+        raise UsageError(f"--cameras matched solves the target cameras itself: it needs --align ours, not {align}")
     checks.choice("--resample", resample, RESAMPLE_MODES)
     if pose_free and align != "ours":
         raise UsageError(f"--pose-free renders from the model's own cameras: it needs --align ours, not {align}")
@@ -60,7 +66,7 @@ def eval_command(
     checks.device_and_dtype(device)
     checks.backend(backend, device)
     report = _run(model, data, weights, annotations, align, refine, refine_steps, refine_lr, gap, targets,
-                  lpips_backbone, lpips_linear, backend, device, quiet, resample, pose_free)
+                  lpips_backbone, lpips_linear, backend, device, quiet, resample, pose_free, cameras)
     if out is not None:
         from structsplat.train.evaluate import write_report
 
@@ -70,7 +76,7 @@ def eval_command(
 
 
 def _run(model, data, weights, annotations, align, refine, refine_steps, refine_lr, gap, targets, lpips_backbone,
-         lpips_linear, backend, device, quiet, resample, pose_free=False):
+         lpips_linear, backend, device, quiet, resample, pose_free=False, cameras="network"):
     from structsplat.metrics import LPIPS_EVAL_NET, load_lpips, lpips_available, lpips_missing_message
     from structsplat.models.presets import PRESETS, create_model
     from structsplat.train.checkpoint import find_latest
@@ -98,7 +104,7 @@ def _run(model, data, weights, annotations, align, refine, refine_steps, refine_
     with Reporter() if quiet else RichReporter() as reporter:
         task = reporter.task(f"evaluating {len(cases)} cases", total=len(cases))
         report = evaluate(net, cases, align=align, refine=cfg, lpips=lp, render_backend=backend, device=device,
-                          progress=lambda i, res: reporter.advance(task), resample=resample)
+                          progress=lambda i, res: reporter.advance(task), resample=resample, cameras=cameras)
         reporter.done(task)
     return report
 
