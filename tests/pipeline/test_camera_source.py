@@ -67,3 +67,32 @@ def test_a_bad_cameras_option_is_one_line_before_anything_runs(tmp_path):
         assert result.exit_code == 2, result.output
         assert "--cameras must be one of auto, network, matched, got 'colmap'" in result.stderr
         assert "Traceback" not in result.output and not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_eval_takes_matched_cameras_only_with_its_own_target_solve():
+    from typer.testing import CliRunner
+
+    from structsplat_cli.main import app
+
+    result = CliRunner().invoke(app, ["eval", LITE_PRESET, str(FOX), "--cameras", "matched", "--align", "anysplat"])
+    assert result.exit_code == 2 and "needs --align ours" in result.stderr, result.output
+    result = CliRunner().invoke(app, ["eval", LITE_PRESET, str(FOX), "--cameras", "colmap"])
+    assert result.exit_code == 2 and "--cameras must be one of network, matched" in result.stderr, result.output
+
+
+def test_evaluate_with_matched_cameras_reports_how_many_views_solved():
+    from structsplat.data.synthetic import SyntheticConfig
+    from structsplat.models.presets import create_model
+    from structsplat.train.evaluate import cases_from_data, evaluate
+
+    model = create_model(LITE_PRESET).model
+    cases = cases_from_data(["synthetic:1000001+1"], gap=10, num_targets=3, synthetic=SyntheticConfig(size=(112, 196)))
+    net = evaluate(model, cases, render_backend="cpu")
+    matched = evaluate(model, cases, render_backend="cpu", cameras="matched")
+    assert matched.settings["cameras"] == "matched" and "matched_solved" not in net.summary
+    assert matched.summary["matched_solved"] == 1.0  # a textured walk: the second source and every target
+    # measured (shipped weights of session 7): target rotation error 2.2° -> 1.1°, PSNR 24.9 -> 28.3 dB
+    assert matched.summary["rot_err_deg"] < 0.6 * net.summary["rot_err_deg"]
+    assert matched.summary["psnr"] > net.summary["psnr"] + 1.0
+    with pytest.raises(ValueError, match="align 'ours'"):
+        evaluate(model, cases, render_backend="cpu", cameras="matched", align="anysplat")
