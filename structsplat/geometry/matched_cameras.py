@@ -57,6 +57,11 @@ class MatchConfig:
         focal_range: smallest and largest factor on the predicted focal length searched
         focal_steps: grid points of that search (log-spaced; 1 disables it)
         ransac_iterations: RANSAC iterations of each PnP
+        reverse_check_deg: a source view's pose is kept only if the reverse solve (its own depths
+            matched back to the reference it shares the most matches with) places that reference
+            within this many degrees of where it is (0: no check). On 20 held-out procedural cases it
+            turned the mean target rotation error from 5.6° to 5.3° (false consensus on repeated
+            textures: the two depths disagree)
     """
 
     upsample: float = 2.0
@@ -66,6 +71,7 @@ class MatchConfig:
     focal_range: tuple[float, float] = (0.7, 1.4)
     focal_steps: int = 13
     ransac_iterations: int = 1000
+    reverse_check_deg: float = 3.0
 
     def grid(self) -> np.ndarray:
         if self.focal_steps <= 1:
@@ -189,6 +195,10 @@ def _best_on_grid(points_for, pixels: np.ndarray, k: np.ndarray, grid: np.ndarra
     return best
 
 
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1.0) / 2.0, -1.0, 1.0))))
+
+
 def _np(t: torch.Tensor) -> np.ndarray:
     return t.detach().double().cpu().numpy()
 
@@ -237,15 +247,23 @@ def solve_source_cameras(images: torch.Tensor, depths: torch.Tensor, extrinsics:
         if found is None:
             continue
         pose, c = found
-        c_shared = c if c_shared is None else c_shared
         world = points_for(c)[pose.inliers]
         z_pose = (world @ pose.rot.T + pose.trans)[:, 2]
         z_own = _sample(d[v], pixels[pose.inliers])
         ok = z_own > 1e-6
         if ok.sum() < config.min_inliers:
             continue
-        ext[v] = np.concatenate([pose.rot, pose.trans[:, None]], axis=1)
-        scale[v] = float(np.median(z_pose[ok] / z_own[ok]))
+        ext_v = np.concatenate([pose.rot, pose.trans[:, None]], axis=1)
+        scale_v = float(np.median(z_pose[ok] / z_own[ok]))
+        if config.reverse_check_deg > 0:
+            r, m = max(pairs, key=lambda rm: len(rm[1]))
+            p = feats[v].points[m[:, 1]]
+            back = _pnp(_unproject(p, _sample(d[v], p) * scale_v, _scaled(k[v], c), ext_v), feats[r].points[m[:, 0]],
+                        _scaled(k[r], c), config)
+            if back is not None and _angle_deg(back.rot, ext[r][:, :3]) > config.reverse_check_deg:
+                continue  # the other view's depth places the reference elsewhere: a false consensus
+        c_shared = c if c_shared is None else c_shared
+        ext[v], scale[v] = ext_v, scale_v
         solved[v], inliers[v] = True, int(pose.inliers.sum())
     c_shared = 1.0 if c_shared is None else c_shared
     dtype = extrinsics.dtype

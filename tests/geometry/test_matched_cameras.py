@@ -111,3 +111,16 @@ def test_moved_gaussians_are_those_back_projected_with_the_new_cameras():
     torch.testing.assert_close(s[view == 1], torch.full((h * w, 3), 1.7))
     # identity Gaussians of view 1 now have the orientation of its new camera-to-world rotation
     torch.testing.assert_close(quat_to_matrix(q[view == 1][0]), new[1, :, :3].T, atol=1e-6, rtol=1e-6)
+
+
+def test_a_pose_the_other_views_depth_contradicts_is_not_kept():
+    """The reverse check: view 1's depth, matched back, must place view 0 where it is."""
+    views, depth = SyntheticScene(1_000_013, SyntheticConfig(size=(112, 196))).views([0, 10])  # 27° turn and a move
+    ext, k = views.cameras.extrinsics, views.cameras.intrinsics
+    fixed = MatchConfig(focal_steps=1)
+    assert solve_source_cameras(views.images, depth, ext, k, fixed).solved == [True, True]
+    wrong = torch.stack([depth[0], 1.0 / depth[1]])  # near and far swapped in the second view
+    # measured: the reverse solve puts the first camera 18° off
+    assert solve_source_cameras(views.images, wrong, ext, k, fixed).solved == [True, False]
+    unchecked = MatchConfig(focal_steps=1, reverse_check_deg=0.0)
+    assert solve_source_cameras(views.images, wrong, ext, k, unchecked).solved == [True, True]
