@@ -276,7 +276,7 @@ def solve_source_cameras(images: torch.Tensor, depths: torch.Tensor, extrinsics:
 
 def solve_target_cameras(images: torch.Tensor, sources: SolvedCameras, source_depths: torch.Tensor,
                          extrinsics: torch.Tensor, intrinsics: torch.Tensor,
-                         config: MatchConfig | None = None) -> SolvedCameras:
+                         config: MatchConfig | None = None, match_images: torch.Tensor | None = None) -> SolvedCameras:
     """Solve each target view's camera against the solved sources alone (leakage-free).
 
     Candidates are the points of each solved source alone and of all of them together; the pose with
@@ -289,6 +289,8 @@ def solve_target_cameras(images: torch.Tensor, sources: SolvedCameras, source_de
         extrinsics: the network's target cameras in the sources' frame (the fallback) [T, 3, 4]
         intrinsics: the network's target intrinsics [T, 3, 3]
         config: settings
+        match_images: the targets at an integer multiple of the model size, to detect keypoints on (as
+            for the sources), or None [T, 3, f·H, f·W]
 
     Returns:
         The target cameras (``depth_scale`` all 1).
@@ -302,8 +304,10 @@ def solve_target_cameras(images: torch.Tensor, sources: SolvedCameras, source_de
     ext = [_np(extrinsics[i]) for i in range(t)]
     k = [_np(intrinsics[i]) for i in range(t)]
     solved, inliers, factor = [False] * t, [0] * t, [1.0] * t
+    detail_scale = 1.0 if match_images is None else match_images.shape[-1] / images.shape[-1]
+    detail = images if match_images is None else match_images
     for v in range(t):
-        feats = detect(images[v], upsample=config.upsample)
+        feats = detect(detail[v], upsample=config.upsample, scale=detail_scale)
         sets = []
         for r in placed:
             m = match(sources.features[r], feats, ratio=config.ratio)

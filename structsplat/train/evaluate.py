@@ -46,7 +46,7 @@ import csv
 import json
 import os
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -74,6 +74,7 @@ __all__ = ["ALIGNMENTS", "RESAMPLE_MODES", "CaseResult", "EvalCase", "EvalReport
 
 ALIGNMENTS = ("ours", "anysplat", "umeyama")
 CAMERA_SOURCES = ("network", "matched")
+MATCH_DETAIL = 2  # cameras="matched": keypoints on the views at twice the model size
 #: how the frames are resized to the model size: the official loader's resize (default) or ours
 RESAMPLE_MODES = ("official", "area")
 #: a Sim(3) fit to fewer camera centres is exact (7 degrees of freedom), so ATE needs 3 targets
@@ -396,13 +397,31 @@ def _umeyama_targets(src_ext: torch.Tensor, tar_ext: torch.Tensor, gt: torch.Ten
     return torch.cat([r_new, t_new[..., None]], dim=-1).float()
 
 
-def _matched(pred, src: torch.Tensor, tar: torch.Tensor, tar_ext: torch.Tensor, tar_k: torch.Tensor):
+def _match_views(case: EvalCase, size: tuple[int, int], resample: str) -> torch.Tensor:
+    """The case's views at :data:`MATCH_DETAIL` times the model size, for the keypoints of ``cameras="matched"``.
+
+    ``reconstruct`` detects them on the photos (up to 4× the model size); here the frames are read, or
+    the procedural scene rendered, at twice the size.
+    """
+    big = (size[0] * MATCH_DETAIL, size[1] * MATCH_DETAIL)
+    if isinstance(case.scene, PoseFreeScene):
+        return case.scene.images(case.views.indices, big)
+    if isinstance(case.scene, SyntheticScene):
+        scene = SyntheticScene(case.scene.seed, replace(case.scene.config, size=big))
+        return scene.views(case.views, big)[0].images
+    return load_views(case.scene, case.views, big, resample=resample).images
+
+
+def _matched(pred, src: torch.Tensor, tar: torch.Tensor, tar_ext: torch.Tensor, tar_k: torch.Tensor,
+             detail: torch.Tensor):
     """Gaussians and cameras re-solved from matches (:mod:`structsplat.camera_source`)."""
-    scene = matched_scene(pred, src)
-    targets = solve_target_cameras(tar, scene.solved, pred.depth[0].float(), tar_ext.float(), tar_k.float())
+    s = src.shape[0]
+    scene = matched_scene(pred, src, match_images=detail[:s])
+    targets = solve_target_cameras(tar, scene.solved, pred.depth[0].float(), tar_ext.float(), tar_k.float(),
+                                   match_images=detail[s:])
     g = (scene.means, scene.quats, scene.scales, pred.opacities[0], pred.colors[0])
     counts = (sum(scene.solved.solved[1:]) + sum(targets.solved), src.shape[0] - 1 + tar.shape[0])
-    return g, scene.extrinsics, targets.extrinsics, targets.intrinsics, counts
+    return g, scene.extrinsics, targets.extrinsics, targets.intrinsics, counts, scene.depth
 
 
 @torch.no_grad()
@@ -445,7 +464,10 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         cameras: "network" (the paper: the predicted cameras, targets by ``align``) or "matched"
             (:mod:`structsplat.geometry.matched_cameras`: the sources' cameras and depth scales solved
             from feature matches on the predicted depths, each target's camera from its matches to
-            the sources; views that do not solve keep the network's camera; needs ``align="ours"``)
+            the sources; views that do not solve keep the network's camera; needs ``align="ours"``). The
+            depth AbsRel is then that of the depths the Gaussians are placed with (each source's
+            times its solved scale). Keypoints are detected on the views at twice the model size
+            (:func:`_match_views`)
 
     Returns:
         The :class:`EvalReport`.
@@ -486,9 +508,10 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
             pred = model(src)
         ext, k = _target_cameras(model, src, tar, pred, case.views.frame_order, align, gt)
         g = (pred.means[0], pred.quats[0], pred.scales[0], pred.opacities[0], pred.colors[0])
-        src_ext = pred.extrinsics[0]
+        src_ext, src_depth = pred.extrinsics[0], pred.depth[0]
         if cameras == "matched":
-            g, src_ext, ext, k, solve_counts = _matched(pred, src[0], tar[0], ext, k)
+            detail = _match_views(case, model.image_size, resample).to(src.device)
+            g, src_ext, ext, k, solve_counts, src_depth = _matched(pred, src[0], tar[0], ext, k, detail)
             matched_solved[0] += solve_counts[0]
             matched_solved[1] += solve_counts[1]
         refine_loss = None
@@ -507,7 +530,7 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         names = case.scene.names
         nearest = [min(range(n_src), key=lambda j, f=f: abs(case.views.sources[j] - f)) for f in case.views.targets]
         base = target_metrics(src[0, nearest], tar[0], None).means()
-        absrel = None if gt_depth is None else depth_absrel(pred.depth[0].float().cpu(), gt_depth[:n_src])
+        absrel = None if gt_depth is None else depth_absrel(src_depth.float().cpu(), gt_depth[:n_src])
         size = None if gt_depth is None else float(gt_depth[:n_src].median())
         geo = (None, None) if gt is None else camera_errors(torch.cat([src_ext, ext]), gt, n_src, size)
         res = CaseResult(case.name, [names[i] for i in case.views.sources], [names[i] for i in case.views.targets],
