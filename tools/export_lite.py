@@ -24,19 +24,22 @@ from structsplat.train.checkpoint import find_latest
 from structsplat.weights.sources import sha256_file
 
 
-def _cpu_hours(run_dir: Path, step: int) -> float | None:
-    """CPU-hours up to ``step`` from metrics.jsonl (2 cores × wall time between records)."""
+def _cpu_hours(run_dir: Path, step: int, start: int = 0) -> float | None:
+    """CPU-hours from ``start`` to ``step`` from metrics.jsonl (2 cores × wall time between records).
+
+    Steps redone after a stop (a resume from the last checkpoint) are counted once.
+    """
     path = run_dir / "metrics.jsonl"
     if not path.is_file():
         return None
-    seconds, last = 0.0, 0
+    seconds, last = 0.0, start
     for line in path.read_text().splitlines():
         rec = json.loads(line)
         if rec["step"] > step:
             break
-        if rec.get("steps_per_s"):
+        if rec.get("steps_per_s") and rec["step"] > last:
             seconds += (rec["step"] - last) / rec["steps_per_s"]
-        last = rec["step"]
+            last = rec["step"]
     return round(seconds * 2 / 3600, 2)
 
 
@@ -44,7 +47,16 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint", type=Path, help="the lite run folder (its latest checkpoint) or a checkpoint folder")
     ap.add_argument("--out", type=Path, default=BUNDLED_DIR, help="output folder (default: the package's)")
+    ap.add_argument("--config", default="examples/train_lite.yaml", help="the config the run trained with")
+    ap.add_argument("--after", type=Path, default=None, metavar="RUN",
+                    help="the run this one was started from (--resume-from RUN/checkpoints/step_N): its "
+                         "CPU-hours to that step are added, and the record names both stages")
+    ap.add_argument("--after-step", type=int, default=None, help="the step of --after the run started from")
+    ap.add_argument("--after-config", default="examples/train_lite.yaml", help="the config of --after")
     args = ap.parse_args(argv)
+    if (args.after is None) != (args.after_step is None):
+        print("--after and --after-step go together", file=sys.stderr)
+        return 2
     folder = args.checkpoint.resolve()
     if not (folder / "structsplat.json").is_file():
         latest = find_latest(folder)
@@ -64,18 +76,27 @@ def main(argv: list[str] | None = None) -> int:
         save_file(state, str(tmp), metadata={"format": "structsplat-bundled", "preset": LITE_PRESET})
     step = int(meta.get("training_step", 0))
     run_dir = folder.parent.parent  # RUN/checkpoints/step_N
+    command = (f"structsplat train {args.config} --output_dir=RUN (then --resume, or tools/train_lite.sh RUN "
+               f"1 {args.config}, until done); python tools/export_lite.py RUN")
+    training = {"step": step, "cpu_hours": _cpu_hours(run_dir, step), "config": args.config, "command": command}
+    if args.after is not None:
+        first = _cpu_hours(args.after, args.after_step)
+        then = _cpu_hours(run_dir, step, start=args.after_step)
+        training["cpu_hours"] = None if first is None or then is None else round(first + then, 2)
+        training["stages"] = [{"config": args.after_config, "steps": [0, args.after_step]},
+                              {"config": args.config, "steps": [args.after_step, step]}]
+        training["command"] = (f"structsplat train {args.after_config} --output_dir=RUN0 --stop_after="
+                               f"{args.after_step}; structsplat train {args.config} --resume-from "
+                               f"RUN0/checkpoints/step_{args.after_step:07d} --output_dir=RUN (then --resume until "
+                               f"done); python tools/export_lite.py RUN --config {args.config} --after RUN0 "
+                               f"--after-step {args.after_step}")
     record = {
         "preset": LITE_PRESET,
         "sha256": sha256_file(weights),
         "bytes": weights.stat().st_size,
         "storage": "float16",
         "parameters": sum(v.numel() for v in state.values()),
-        "training": {
-            "step": step, "cpu_hours": _cpu_hours(run_dir, step),
-            "config": "examples/train_lite.yaml",
-            "command": "structsplat train examples/train_lite.yaml --output_dir=RUN (then --resume, or "
-                       "tools/train_lite.sh RUN, until done); python tools/export_lite.py RUN",
-        },
+        "training": training,
         "licence": "MIT (as structsplat)",
         "training_sources": [
             {"source": "structsplat.data.synthetic procedural scenes, seeds 0-899999", "licence": "MIT (our code)"},

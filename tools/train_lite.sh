@@ -15,6 +15,10 @@
 #            .venv/bin/structsplat train examples/train_lite_look.yaml \
 #                --resume-from /work/runs/lite-match/checkpoints/step_0004400 --output_dir=/work/runs/lite-look
 #            tools/train_lite.sh /work/runs/lite-look 1 examples/train_lite_look.yaml      (to continue)
+#   the decoder for right cameras (session 8; the shipped weights since then), from stage 1's step 1600:
+#            .venv/bin/structsplat train examples/train_lite_gtcam.yaml \
+#                --resume-from /work/runs/lite/checkpoints/step_0001600 --output_dir=/work/runs/lite-gtcam
+#            tools/train_lite.sh /work/runs/lite-gtcam 1 examples/train_lite_gtcam.yaml    (to continue)
 # Resumes from RUN_DIR's latest checkpoint when there is one, else starts; never runs two at once.
 # Log: RUN_DIR.log. Stop with: pkill -f "structsplat_cli train"  (checkpoints every ckpt_every steps).
 set -euo pipefail
