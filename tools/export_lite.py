@@ -25,7 +25,7 @@ from structsplat.weights.sources import sha256_file
 
 
 def _cpu_hours(run_dir: Path, step: int, start: int = 0) -> float | None:
-    """CPU-hours from ``start`` to ``step`` from metrics.jsonl (2 cores × wall time between records).
+    """CPU-hours (unrounded) from ``start`` to ``step`` from metrics.jsonl (2 cores × wall time between records).
 
     Steps redone after a stop (a resume from the last checkpoint) are counted once.
     """
@@ -40,7 +40,7 @@ def _cpu_hours(run_dir: Path, step: int, start: int = 0) -> float | None:
         if rec.get("steps_per_s") and rec["step"] > last:
             seconds += (rec["step"] - last) / rec["steps_per_s"]
             last = rec["step"]
-    return round(seconds * 2 / 3600, 2)
+    return seconds * 2 / 3600
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -78,7 +78,9 @@ def main(argv: list[str] | None = None) -> int:
     run_dir = folder.parent.parent  # RUN/checkpoints/step_N
     command = (f"structsplat train {args.config} --output_dir=RUN (then --resume, or tools/train_lite.sh RUN "
                f"1 {args.config}, until done); python tools/export_lite.py RUN")
-    training = {"step": step, "cpu_hours": _cpu_hours(run_dir, step), "config": args.config, "command": command}
+    hours = _cpu_hours(run_dir, step)
+    training = {"step": step, "cpu_hours": None if hours is None else round(hours, 2), "config": args.config,
+                "command": command}
     if args.after is not None:
         first = _cpu_hours(args.after, args.after_step)
         then = _cpu_hours(run_dir, step, start=args.after_step)

@@ -6,7 +6,7 @@ camera can be solved from them the way a visual-odometry front end does: SIFT ma
 and views already placed, 3-D points from the placed views' depths, and a perspective-n-point pose
 (OpenCV's EPnP inside RANSAC, then Levenberg-Marquardt on the inliers). The same idea as VGGT's demo
 refining its predicted cameras by bundle adjustment on tracked points; this is the light version
-that runs in well under a second for a few small views.
+(about 1.1–1.4 s for the demo's two views on 2 cores, keypoints on 336×588 copies).
 
 What is solved, per view:
 
@@ -102,7 +102,8 @@ class SolvedCameras:
 
     def summary(self) -> dict:
         """For reports: which views solved, their inliers, focal factors and depth scales."""
-        return {"solved": list(self.solved), "inliers": list(self.inliers), "focal_factor": [round(f, 4) for f in self.focal_factor],
+        return {"solved": list(self.solved), "inliers": list(self.inliers),
+                "focal_factor": [round(f, 4) for f in self.focal_factor],
                 "depth_scale": [round(float(s), 4) for s in self.depth_scale]}
 
 
@@ -173,7 +174,7 @@ def _score(pose: _Pose, total: int) -> tuple[float, float]:
 
 def _best_over_focal(points_for, pixels: np.ndarray, k: np.ndarray, grid: np.ndarray,
                      config: MatchConfig) -> tuple[_Pose, float] | None:
-    """The pose and focal factor of most weight over the grid, then over a finer grid about the best."""
+    """The least-cost pose and its focal factor over the grid, then over a finer grid about the best."""
     found = _best_on_grid(points_for, pixels, k, grid, config)
     if found is None or len(grid) < 2:
         return found

@@ -1,0 +1,57 @@
+"""tools/export_lite.py: a lite checkpoint becomes shipped weights with a record that load_bundled accepts."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import torch
+
+from structsplat.models import presets
+from structsplat.models.presets import LITE_PRESET, create_model
+from structsplat.train.checkpoint import save_training_checkpoint
+from structsplat.weights.sources import sha256_file
+
+TOOL = Path(__file__).resolve().parents[2] / "tools" / "export_lite.py"
+
+
+def _tool():
+    spec = importlib.util.spec_from_file_location("export_lite", TOOL)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _run(folder: Path, model, steps: list[tuple[int, float]]) -> None:
+    """A run folder with metrics records (step, steps/s) and a checkpoint at the last step."""
+    folder.mkdir()
+    (folder / "metrics.jsonl").write_text("".join(json.dumps({"step": s, "steps_per_s": r}) + "\n" for s, r in steps))
+    save_training_checkpoint(folder, steps[-1][0], model, {}, {}, {}, preset=LITE_PRESET)
+
+
+def test_a_two_stage_run_is_exported_with_both_stages_and_loads_back(tmp_path, monkeypatch):
+    torch.manual_seed(0)
+    model = create_model(LITE_PRESET, random_init=True).model
+    _run(tmp_path / "first", model, [(10, 1.0), (20, 0.5)])  # 10 s + 20 s
+    # the second stage resumed at step 20; step 30 was logged twice (stopped and resumed): counted once
+    _run(tmp_path / "second", model, [(30, 1.0), (40, 0.1), (30, 1.0), (40, 0.1), (50, 0.1)])
+    out = tmp_path / "bundled"
+    assert _tool().main([str(tmp_path / "second"), "--out", str(out), "--config", "examples/train_lite_gtcam.yaml",
+                         "--after", str(tmp_path / "first"), "--after-step", "20"]) == 0
+    record = json.loads((out / f"{LITE_PRESET}.json").read_text())
+    weights = out / f"{LITE_PRESET}.safetensors"
+    assert record["sha256"] == sha256_file(weights) and record["bytes"] == weights.stat().st_size
+    training = record["training"]
+    assert training["step"] == 50 and training["config"] == "examples/train_lite_gtcam.yaml"
+    assert [s["steps"] for s in training["stages"]] == [[0, 20], [20, 50]]
+    # 2 cores × (10 + 20 s, then 10 + 100 + 100 s)
+    assert training["cpu_hours"] == round(2 * (30 + 210) / 3600, 2)
+    assert "--resume-from RUN0/checkpoints/step_0000020" in training["command"]
+    monkeypatch.setattr(presets, "BUNDLED_DIR", out)
+    loaded = create_model(LITE_PRESET)
+    assert loaded.sha256["model"] == record["sha256"]
+    for name, value in model.state_dict().items():
+        if value.is_floating_point():
+            torch.testing.assert_close(loaded.model.state_dict()[name], value.half().float(), atol=0, rtol=0)
+    assert _tool().main([str(tmp_path / "second"), "--out", str(out), "--after", str(tmp_path / "first")]) == 2
