@@ -1,6 +1,7 @@
 """Learning curves of a training run as one PNG: loss terms and held-out metrics against steps and CPU-hours.
 
     python tools/plot_training.py runs/lite --out docs/images/lite_training.png
+    python tools/plot_training.py runs/lite-gtcam --after runs/lite --after-step 1600 --out ...   # two stages
 
 Reads ``metrics.jsonl`` of the run: the training records (loss, camera and depth terms, PSNR of the
 rendered source and target views) and the held-out evaluation records (``eval_*``: target PSNR
@@ -16,11 +17,31 @@ import json
 from pathlib import Path
 
 
-def _read(run: Path, cores: int):
+def _records(run: Path, after: Path | None, after_step: int | None) -> list[dict]:
+    """The run's records, after those of the run it started from (to ``after_step``); redone steps once."""
+    lines = []
+    if after is not None:
+        lines += [r for r in map(json.loads, (after / "metrics.jsonl").read_text().splitlines())
+                  if r["step"] <= after_step]
+    lines += list(map(json.loads, (run / "metrics.jsonl").read_text().splitlines()))
+    out, last_train, last_eval = [], -1, -1
+    for rec in lines:
+        if "loss" in rec:
+            if rec["step"] <= last_train:
+                continue  # logged again after a resume from the last checkpoint
+            last_train = rec["step"]
+        elif any(k.startswith("eval_") for k in rec):
+            if rec["step"] <= last_eval:
+                continue
+            last_eval = rec["step"]
+        out.append(rec)
+    return out
+
+
+def _read(run: Path, cores: int, after: Path | None = None, after_step: int | None = None):
     train, evals = [], []
     seconds, last = 0.0, 0
-    for line in (run / "metrics.jsonl").read_text().splitlines():
-        rec = json.loads(line)
+    for rec in _records(run, after, after_step):
         if "loss" in rec:
             if rec.get("steps_per_s"):
                 seconds += (rec["step"] - last) / rec["steps_per_s"]
@@ -73,13 +94,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("run", type=Path, help="run folder with metrics.jsonl")
     ap.add_argument("--out", type=Path, required=True, help="PNG to write")
     ap.add_argument("--cores", type=int, default=2)
+    ap.add_argument("--after", type=Path, default=None, metavar="RUN0",
+                    help="the run this one started from (--resume-from RUN0/checkpoints/step_N): drawn first")
+    ap.add_argument("--after-step", type=int, default=None, help="the step of --after the run started from")
     args = ap.parse_args(argv)
+    if (args.after is None) != (args.after_step is None):
+        raise SystemExit("--after and --after-step go together")
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    train, evals = _read(args.run, args.cores)
+    train, evals = _read(args.run, args.cores, args.after, args.after_step)
     if not train:
         raise SystemExit(f"{args.run}/metrics.jsonl has no training records")
     steps = [r["step"] for r in train]
