@@ -36,13 +36,28 @@ def _pixels(rec) -> torch.Tensor:
     return (uv[..., :2] / uv[..., 2:]).reshape(-1, 2)
 
 
-def test_matched_cameras_move_the_gaussians_along_their_own_pixels_rays(tmp_path):
-    net = structsplat.reconstruct(FOX, views=2, model=LITE_PRESET, cameras="network")
-    auto = structsplat.reconstruct(FOX, views=2, model=LITE_PRESET)
+@pytest.fixture(scope="module")
+def walk(tmp_path_factory):
+    """Two photos of a textured procedural room, 6 frames apart, at twice the model size."""
+    import shutil
+
+    from structsplat.data.synthetic import SyntheticConfig, SyntheticScene, write_scene_folder
+
+    folder = write_scene_folder(SyntheticScene(1_000_001, SyntheticConfig(size=(224, 392))),
+                                tmp_path_factory.mktemp("scene"))
+    pair = tmp_path_factory.mktemp("walk")
+    for i in (0, 6):
+        shutil.copy(folder / "images" / f"frame_{i:05d}.png", pair)
+    return pair
+
+
+def test_matched_cameras_move_the_gaussians_along_their_own_pixels_rays(tmp_path, walk):
+    net = structsplat.reconstruct(walk, views=2, model=LITE_PRESET, cameras="network")
+    auto = structsplat.reconstruct(walk, views=2, model=LITE_PRESET)
     assert net.settings["cameras"] == "network" and net.settings["camera_solve"] is None
     assert auto.settings["cameras"] == "matched" and "feature matches" in auto.settings["cameras_reason"]
     solve = auto.settings["camera_solve"]
-    assert solve["solved"][0] and len(solve["depth_scale"]) == 2 and solve["depth_scale"][0] == 1.0
+    assert solve["solved"] == [True, True] and solve["inliers"][1] >= 15 and solve["depth_scale"][0] == 1.0
     assert not torch.allclose(auto.cameras.extrinsics, net.cameras.extrinsics, atol=1e-3)
     # every Gaussian still covers the pixel it was predicted for, in its own view
     torch.testing.assert_close(_pixels(auto), _pixels(net), atol=2e-3, rtol=0)
@@ -54,7 +69,24 @@ def test_matched_cameras_move_the_gaussians_along_their_own_pixels_rays(tmp_path
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert report["settings"]["cameras"] == "matched" and report["settings"]["camera_solve"] == solve
     with pytest.raises(StructsplatError, match="cameras must be one of"):
-        structsplat.reconstruct(FOX, views=2, model=LITE_PRESET, cameras="colmap")
+        structsplat.reconstruct(walk, views=2, model=LITE_PRESET, cameras="colmap")
+
+
+def test_views_without_matches_keep_the_network_camera_and_say_so():
+    """The demo's fox: two photos 80° apart on floral wallpaper."""
+    from structsplat.progress import Reporter
+
+    notes = []
+
+    class Notes(Reporter):
+        def note(self, text: str) -> None:
+            notes.append(text)
+
+    net = structsplat.reconstruct(FOX, views=2, model=LITE_PRESET, cameras="network")
+    auto = structsplat.reconstruct(FOX, views=2, model=LITE_PRESET, reporter=Notes())
+    assert auto.settings["camera_solve"]["solved"] == [True, False]
+    torch.testing.assert_close(auto.cameras.extrinsics, net.cameras.extrinsics)
+    assert any("1 of 2 views had too few feature matches" in n and "0033" in n for n in notes), notes
 
 
 def test_a_bad_cameras_option_is_one_line_before_anything_runs(tmp_path):
@@ -91,7 +123,7 @@ def test_evaluate_with_matched_cameras_reports_how_many_views_solved():
     matched = evaluate(model, cases, render_backend="cpu", cameras="matched")
     assert matched.settings["cameras"] == "matched" and "matched_solved" not in net.summary
     assert matched.summary["matched_solved"] == 1.0  # a textured walk: the second source and every target
-    # measured (shipped weights of session 7): target rotation error 2.2° -> 1.1°, PSNR 24.9 -> 28.3 dB
+    # measured (the step-3700 weights): target rotation error 2.5° -> 0.8°, PSNR 25.1 -> 32.6 dB
     assert matched.summary["rot_err_deg"] < 0.6 * net.summary["rot_err_deg"]
     assert matched.summary["psnr"] > net.summary["psnr"] + 1.0
     with pytest.raises(ValueError, match="align 'ours'"):
