@@ -167,7 +167,7 @@ class ForwardTrace:
     decoder: DecoderTrace = field(default_factory=DecoderTrace)
 
 
-def _channels_last_maps(x: torch.Tensor) -> torch.Tensor:
+def channels_last_maps(x: torch.Tensor) -> torch.Tensor:
     """[B, S, G, c, H, W] -> [B, S, G, H, W, c]."""
     return x.permute(0, 1, 2, 4, 5, 3)
 
@@ -276,14 +276,14 @@ class StructSplat(nn.Module):
             trace.tokens, trace.sem_features = tokens, tuple(sem)
             trace.sem_input = self.sem_encoder.preprocess(images)
         means, quats = camera_gaussians_to_world(
-            maps.depth, _channels_last_maps(maps.rotation), extrinsics, intrinsics,
+            maps.depth, channels_last_maps(maps.rotation), extrinsics, intrinsics,
             cam_quats=camera_quats_from_pose_encoding(pose_enc))
         return Prediction(
             means=means.reshape(b, -1, 3),
             quats=quats.reshape(b, -1, 4),
-            scales=_channels_last_maps(maps.scale).reshape(b, -1, 3),
+            scales=channels_last_maps(maps.scale).reshape(b, -1, 3),
             opacities=maps.opacity.reshape(b, -1),
-            colors=_channels_last_maps(maps.color).reshape(b, -1, 3),
+            colors=channels_last_maps(maps.color).reshape(b, -1, 3),
             extrinsics=extrinsics,
             intrinsics=intrinsics,
             pose_enc=pose_enc,

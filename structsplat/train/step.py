@@ -31,7 +31,7 @@ from torch import nn
 from structsplat.geometry.backproject import camera_gaussians_to_world
 from structsplat.geometry.pose_encoding import pose_encoding_to_cameras
 from structsplat.geometry.quaternions import matrix_to_quat, quat_multiply
-from structsplat.models.structsplat import StructSplat, _channels_last_maps
+from structsplat.models.structsplat import StructSplat, channels_last_maps
 from structsplat.render import rasterize, resolve_backend
 from structsplat.train.correspondence import (
     AttentionMatch,
@@ -285,7 +285,7 @@ class TrainStep(nn.Module):
                                  "(synthetic:...)")
             gt_ext, gt_k = pose_encoding_to_cameras(gt_pose_enc[:, :s + targets.shape[1]].float(), h, w)
             maps = pred.maps
-            means, quats = camera_gaussians_to_world(maps.depth.float(), _channels_last_maps(maps.rotation).float(),
+            means, quats = camera_gaussians_to_world(maps.depth.float(), channels_last_maps(maps.rotation).float(),
                                                      gt_ext[:, :s], gt_k[:, :s])
             means, quats = means.reshape(b, -1, 3), quats.reshape(b, -1, 4)
         renders = []
