@@ -128,3 +128,18 @@ def test_evaluate_with_matched_cameras_reports_how_many_views_solved():
     assert matched.summary["psnr"] > net.summary["psnr"] + 1.0
     with pytest.raises(ValueError, match="align 'ours'"):
         evaluate(model, cases, render_backend="cpu", cameras="matched", align="anysplat")
+
+
+def test_batch_passes_the_cameras_choice_to_each_scene(tmp_path):
+    from typer.testing import CliRunner
+
+    from structsplat_cli.main import app
+
+    out = tmp_path / "scenes"
+    result = CliRunner().invoke(app, ["batch", str(FOX), "--out", str(out), "--model", LITE_PRESET, "--cameras",
+                                      "network", "--no-flythrough", "--no-preview", "--no-viewer", "--quiet"])
+    assert result.exit_code == 0, result.output
+    reports = list(out.glob("*/report.json"))
+    assert len(reports) == 1
+    settings = json.loads(reports[0].read_text())["settings"]
+    assert settings["cameras"] == "network" and settings["cameras_reason"] == "asked for"
