@@ -85,7 +85,7 @@ def _run(model, data, weights, annotations, align, refine, refine_steps, refine_
     latest = find_latest(model) if Path(model).is_dir() else None
     if latest is not None:  # a training run folder: its latest checkpoint
         model = str(latest)
-    if model in PRESETS and weights is None:
+    if model in PRESETS and weights is None and PRESETS[model].bundled is None:
         raise fail(f"preset {model!r} needs --weights (or give a checkpoint folder)")
     cases = cases_from_data(data, annotations=annotations, gap=gap, num_targets=targets,  # the data first
                             pose_free=pose_free)

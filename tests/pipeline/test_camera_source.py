@@ -143,3 +143,15 @@ def test_batch_passes_the_cameras_choice_to_each_scene(tmp_path):
     assert len(reports) == 1
     settings = json.loads(reports[0].read_text())["settings"]
     assert settings["cameras"] == "network" and settings["cameras_reason"] == "asked for"
+
+
+def test_eval_runs_the_bundled_model_without_weights_and_with_matched_cameras(tmp_path):
+    from typer.testing import CliRunner
+
+    from structsplat_cli.main import app
+
+    result = CliRunner().invoke(app, ["eval", LITE_PRESET, str(FOX), "--cameras", "matched", "--targets", "2",
+                                      "--out", str(tmp_path / "eval"), "--quiet"])
+    assert result.exit_code == 0, result.output
+    report = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert report["settings"]["cameras"] == "matched" and "matched_solved" in report["summary"]
