@@ -124,7 +124,10 @@ def _scaled(k: np.ndarray, c: float) -> np.ndarray:
 
 
 def _sample(depth: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Bilinear depth at sub-pixel points (integer = pixel centre), clamped at the border."""
+    """Bilinear depth at sub-pixel points (integer = pixel centre), clamped at the border.
+
+    Written out rather than ``cv2.remap``, which quantises the bilinear weights to 1/32 of a pixel.
+    """
     h, w = depth.shape
     x = np.clip(points[:, 0], 0, w - 1)
     y = np.clip(points[:, 1], 0, h - 1)

@@ -33,6 +33,7 @@ from structsplat.geometry.pose_encoding import pose_encoding_to_cameras
 from structsplat.geometry.quaternions import matrix_to_quat, quat_multiply
 from structsplat.models.structsplat import StructSplat, channels_last_maps
 from structsplat.render import rasterize, resolve_backend
+from structsplat.train.config import RENDER_CAMERAS
 from structsplat.train.correspondence import (
     AttentionMatch,
     CorrespondenceHead,
@@ -209,8 +210,8 @@ class TrainStep(nn.Module):
                  correspondence: float = 0.0,
                  attention_match: float = 0.0, attention_match_layer: int = 1) -> None:
         super().__init__()
-        if render_cameras not in ("predicted", "ground_truth"):
-            raise ValueError(f"render_cameras must be 'predicted' or 'ground_truth', got {render_cameras!r}")
+        if render_cameras not in RENDER_CAMERAS:
+            raise ValueError(f"render_cameras must be one of {', '.join(RENDER_CAMERAS)}, got {render_cameras!r}")
         if geometry_only and (geometry_loss is None or geometry_loss.camera_weight <= 0):
             raise ValueError("geometry_only training needs the camera loss (loss.camera > 0)")
         if (correspondence > 0 or attention_match > 0) and not geometry_only:
