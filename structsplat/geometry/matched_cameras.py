@@ -62,8 +62,6 @@ class MatchConfig:
             within this many degrees of where it is (0: no check). On 20 held-out procedural cases it
             turned the mean target rotation error from 5.6° to 5.3° (false consensus on repeated
             textures: the two depths disagree)
-        affine_tilt: keypoints by affine-simulated SIFT up to this tilt (``detect``'s ``max_tilt``;
-            0: plain SIFT)
     """
 
     upsample: float = 2.0
@@ -74,7 +72,6 @@ class MatchConfig:
     focal_steps: int = 13
     ransac_iterations: int = 1000
     reverse_check_deg: float = 3.0
-    affine_tilt: int = 3
 
     def grid(self) -> np.ndarray:
         if self.focal_steps <= 1:
@@ -231,7 +228,7 @@ def solve_source_cameras(images: torch.Tensor, depths: torch.Tensor, extrinsics:
     s = images.shape[0]
     factor = 1.0 if match_images is None else match_images.shape[-1] / images.shape[-1]
     detail = images if match_images is None else match_images
-    feats = [detect(detail[i], upsample=config.upsample, scale=factor, max_tilt=config.affine_tilt) for i in range(s)]
+    feats = [detect(detail[i], upsample=config.upsample, scale=factor) for i in range(s)]
     d = [_np(depths[i]) for i in range(s)]
     ext = [_np(extrinsics[i]) for i in range(s)]
     k = [_np(intrinsics[i]) for i in range(s)]
@@ -314,8 +311,7 @@ def solve_target_cameras(images: torch.Tensor, sources: SolvedCameras, source_de
     detail_scale = 1.0 if match_images is None else match_images.shape[-1] / images.shape[-1]
     detail = images if match_images is None else match_images
     for v in range(t):
-        feats = detect(detail[v], upsample=config.upsample, scale=detail_scale,
-                       max_tilt=config.affine_tilt)
+        feats = detect(detail[v], upsample=config.upsample, scale=detail_scale)
         sets = []
         for r in placed:
             m = match(sources.features[r], feats, ratio=config.ratio)

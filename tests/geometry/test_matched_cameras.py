@@ -124,17 +124,3 @@ def test_a_pose_the_other_views_depth_contradicts_is_not_kept():
     assert solve_source_cameras(views.images, wrong, ext, k, fixed).solved == [True, False]
     unchecked = MatchConfig(focal_steps=1, reverse_check_deg=0.0)
     assert solve_source_cameras(views.images, wrong, ext, k, unchecked).solved == [True, True]
-
-
-def test_affine_simulated_keypoints_place_a_source_33_degrees_away():
-    # a procedural pair (not a held-out seed) that plain SIFT cannot place
-    views, depth = SyntheticScene(2_000_000, SyntheticConfig(size=(112, 196))).views([0, 10])
-    ext, k = views.cameras.extrinsics, views.cameras.intrinsics
-    assert _angle(ext[0, :, :3], ext[1, :, :3]) > 30.0
-    guess = torch.zeros(2, 3, 4)
-    guess[:, :, :3] = torch.eye(3)
-    plain = solve_source_cameras(views.images, depth, guess, k, MatchConfig(affine_tilt=0, focal_steps=1))
-    assert plain.solved == [True, False]
-    affine = solve_source_cameras(views.images, depth, guess, k, MatchConfig(focal_steps=1))
-    assert affine.solved == [True, True] and affine.inliers[1] >= 60
-    assert _angle(affine.extrinsics[1, :, :3], ext[1, :, :3]) < 1.0
