@@ -48,14 +48,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("checkpoint", type=Path, help="the lite run folder (its latest checkpoint) or a checkpoint folder")
     ap.add_argument("--out", type=Path, default=BUNDLED_DIR, help="output folder (default: the package's)")
     ap.add_argument("--config", default="examples/train_lite.yaml", help="the config the run trained with")
-    ap.add_argument("--after", type=Path, default=None, metavar="RUN",
-                    help="the run this one was started from (--resume-from RUN/checkpoints/step_N): its "
-                         "CPU-hours to that step are added, and the record names both stages")
-    ap.add_argument("--after-step", type=int, default=None, help="the step of --after the run started from")
-    ap.add_argument("--after-config", default="examples/train_lite.yaml", help="the config of --after")
+    ap.add_argument("--after", type=Path, action="append", default=[], metavar="RUN",
+                    help="a run this one descends from (--resume-from RUN/checkpoints/step_N), oldest first; "
+                         "repeat for a chain: their CPU-hours to those steps are added, and the record names "
+                         "every stage")
+    ap.add_argument("--after-step", type=int, action="append", default=[],
+                    help="the step of each --after the next stage started from")
+    ap.add_argument("--after-config", action="append", default=[],
+                    help="the config of each --after (default examples/train_lite.yaml for all)")
+    ap.add_argument("--overrides", default="",
+                    help="the command-line overrides of this last stage, for the record (--overrides=\"--steps=6400 ...\")")
     args = ap.parse_args(argv)
-    if (args.after is None) != (args.after_step is None):
-        print("--after and --after-step go together", file=sys.stderr)
+    if len(args.after) != len(args.after_step):
+        print("--after and --after-step go together, one --after-step for each --after", file=sys.stderr)
+        return 2
+    configs = args.after_config or ["examples/train_lite.yaml"] * len(args.after)
+    if len(configs) != len(args.after):
+        print("give --after-config for every --after, or for none", file=sys.stderr)
         return 2
     folder = args.checkpoint.resolve()
     if not (folder / "structsplat.json").is_file():
@@ -81,17 +90,30 @@ def main(argv: list[str] | None = None) -> int:
     hours = _cpu_hours(run_dir, step)
     training = {"step": step, "cpu_hours": None if hours is None else round(hours, 2), "config": args.config,
                 "command": command}
-    if args.after is not None:
-        first = _cpu_hours(args.after, args.after_step)
-        then = _cpu_hours(run_dir, step, start=args.after_step)
-        training["cpu_hours"] = None if first is None or then is None else round(first + then, 2)
-        training["stages"] = [{"config": args.after_config, "steps": [0, args.after_step]},
-                              {"config": args.config, "steps": [args.after_step, step]}]
-        training["command"] = (f"structsplat train {args.after_config} --output_dir=RUN0 --stop_after="
-                               f"{args.after_step}; structsplat train {args.config} --resume-from "
-                               f"RUN0/checkpoints/step_{args.after_step:07d} --output_dir=RUN (then --resume until "
-                               f"done); python tools/export_lite.py RUN --config {args.config} --after RUN0 "
-                               f"--after-step {args.after_step}")
+    if args.after:
+        starts = [0, *args.after_step]
+        hours = [_cpu_hours(run, end, start=start) for run, start, end in
+                 zip(args.after, starts[:-1], args.after_step, strict=True)]
+        hours.append(_cpu_hours(run_dir, step, start=args.after_step[-1]))
+        training["cpu_hours"] = None if any(h is None for h in hours) else round(sum(hours), 2)
+        training["stages"] = [{"config": c, "steps": [a, b]} for c, a, b in
+                              zip(configs, starts[:-1], args.after_step, strict=True)]
+        training["stages"].append({"config": args.config, "steps": [args.after_step[-1], step]})
+        parts = [f"structsplat train {configs[0]} --output_dir=RUN0 --stop_after={args.after_step[0]}"]
+        for i in range(1, len(configs)):
+            parts.append(f"structsplat train {configs[i]} --resume-from RUN{i - 1}/checkpoints/step_"
+                         f"{args.after_step[i - 1]:07d} --output_dir=RUN{i} --stop_after={args.after_step[i]}")
+        last = len(configs) - 1
+        extra = f" {args.overrides}" if args.overrides else ""
+        parts.append(f"structsplat train {args.config} --resume-from RUN{last}/checkpoints/step_"
+                     f"{args.after_step[-1]:07d}{extra} --output_dir=RUN (then --resume until done)")
+        chain = "".join(f" --after RUN{i} --after-step {n} --after-config {c}"
+                        for i, (n, c) in enumerate(zip(args.after_step, configs, strict=True)))
+        parts.append(f"python tools/export_lite.py RUN --config {args.config}{chain}"
+                     + (f" --overrides='{args.overrides}'" if args.overrides else ""))
+        training["command"] = "; ".join(parts)
+        if args.overrides:
+            training["stages"][-1]["overrides"] = args.overrides
     record = {
         "preset": LITE_PRESET,
         "sha256": sha256_file(weights),

@@ -19,12 +19,16 @@
 #            .venv/bin/structsplat train examples/train_lite_gtcam.yaml \
 #                --resume-from /work/runs/lite/checkpoints/step_0001600 --output_dir=/work/runs/lite-gtcam
 #            tools/train_lite.sh /work/runs/lite-gtcam 1 examples/train_lite_gtcam.yaml    (to continue)
-#   its continuation past the decayed step 3700 (session 8, a new schedule to step 9000):
+#   its continuation past the decayed step 3700 (sessions 8-9): 2e-4 again from step 3700 to 5900, then
+#   a cosine decay to 0 at step 6400 (begun with --steps=9000 --schedule.stable_ratio=0.85
+#   --schedule.decay_ratio=0.14 and resumed at steps 3900 and 5800 with shorter schedules; the learning
+#   rate is the constant 2e-4 to step 5900 under all three, and the data are a function of seed and
+#   step, so this command describes the run):
 #            .venv/bin/structsplat train examples/train_lite_gtcam.yaml \
-#                --resume-from /work/runs/lite-gtcam/checkpoints/step_0003700 --steps=9000 \
-#                --schedule.stable_ratio=0.85 --schedule.decay_ratio=0.14 --output_dir=/work/runs/lite-gtcam2
-#            tools/train_lite.sh /work/runs/lite-gtcam2 1 examples/train_lite_gtcam.yaml --steps=9000 \
-#                --schedule.stable_ratio=0.85 --schedule.decay_ratio=0.14                  (to continue)
+#                --resume-from /work/runs/lite-gtcam/checkpoints/step_0003700 --steps=6400 \
+#                --schedule.stable_ratio=0.875 --schedule.decay_ratio=0.078125 --output_dir=/work/runs/lite-gtcam2
+#            tools/train_lite.sh /work/runs/lite-gtcam2 1 examples/train_lite_gtcam.yaml --steps=6400 \
+#                --schedule.stable_ratio=0.875 --schedule.decay_ratio=0.078125             (to continue)
 # Resumes from RUN_DIR's latest checkpoint when there is one, else starts; never runs two at once.
 # Log: RUN_DIR.log. Stop with: pkill -f "structsplat_cli train"  (checkpoints every ckpt_every steps).
 set -euo pipefail

@@ -55,3 +55,28 @@ def test_a_two_stage_run_is_exported_with_both_stages_and_loads_back(tmp_path, m
         if value.is_floating_point():
             torch.testing.assert_close(loaded.model.state_dict()[name], value.half().float(), atol=0, rtol=0)
     assert _tool().main([str(tmp_path / "second"), "--out", str(out), "--after", str(tmp_path / "first")]) == 2
+
+
+def test_a_chain_of_three_stages_records_each_with_the_last_ones_overrides(tmp_path):
+    torch.manual_seed(1)
+    model = create_model(LITE_PRESET, random_init=True).model
+    _run(tmp_path / "first", model, [(10, 1.0)])  # 10 s
+    _run(tmp_path / "second", model, [(20, 0.5)])  # steps 10-20: 20 s
+    _run(tmp_path / "third", model, [(25, 0.5), (40, 0.25)])  # steps 20-25, 25-40: 10 + 60 s
+    out = tmp_path / "bundled"
+    args = [str(tmp_path / "third"), "--out", str(out), "--config", "examples/train_lite_gtcam.yaml",
+            "--after", str(tmp_path / "first"), "--after-step", "10",
+            "--after", str(tmp_path / "second"), "--after-step", "20", "--after-config", "examples/train_lite.yaml",
+            "--after-config", "examples/train_lite_gtcam.yaml", "--overrides=--steps=40"]
+    assert _tool().main(args) == 0
+    training = json.loads((out / f"{LITE_PRESET}.json").read_text())["training"]
+    assert [(s["config"], s["steps"]) for s in training["stages"]] == [
+        ("examples/train_lite.yaml", [0, 10]), ("examples/train_lite_gtcam.yaml", [10, 20]),
+        ("examples/train_lite_gtcam.yaml", [20, 40])]
+    assert training["stages"][-1]["overrides"] == "--steps=40"
+    assert training["cpu_hours"] == round(2 * (10 + 20 + 70) / 3600, 2)
+    command = training["command"]
+    assert "--resume-from RUN0/checkpoints/step_0000010 --output_dir=RUN1 --stop_after=20" in command
+    assert "--resume-from RUN1/checkpoints/step_0000020 --steps=40 --output_dir=RUN" in command
+    # a config for one --after of two is refused
+    assert _tool().main(args[:-5] + ["--after-config", "examples/train_lite.yaml"]) == 2
