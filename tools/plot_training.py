@@ -2,6 +2,7 @@
 
     python tools/plot_training.py runs/lite --out docs/images/lite_training.png
     python tools/plot_training.py runs/lite-gtcam --after runs/lite --after-step 1600 --out ...   # two stages
+    python tools/plot_training.py runs/c --after runs/a --after-step 1600 --after runs/b --after-step 3700 ...
 
 Reads ``metrics.jsonl`` of the run: the training records (loss, camera and depth terms, PSNR of the
 rendered source and target views) and the held-out evaluation records (``eval_*``: target PSNR
@@ -14,15 +15,16 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 
-def _records(run: Path, after: Path | None, after_step: int | None) -> list[dict]:
-    """The run's records, after those of the run it started from (to ``after_step``); redone steps once."""
+def _records(run: Path, after: Sequence[Path], after_step: Sequence[int]) -> list[dict]:
+    """The run's records, after those of the runs it descends from (each to its step); redone steps once."""
     lines = []
-    if after is not None:
-        lines += [r for r in map(json.loads, (after / "metrics.jsonl").read_text().splitlines())
-                  if r["step"] <= after_step]
+    for stage, step in zip(after, after_step, strict=True):
+        lines += [r for r in map(json.loads, (stage / "metrics.jsonl").read_text().splitlines())
+                  if r["step"] <= step]
     lines += list(map(json.loads, (run / "metrics.jsonl").read_text().splitlines()))
     out, last_train, last_eval = [], -1, -1
     for rec in lines:
@@ -38,7 +40,7 @@ def _records(run: Path, after: Path | None, after_step: int | None) -> list[dict
     return out
 
 
-def _read(run: Path, cores: int, after: Path | None = None, after_step: int | None = None):
+def _read(run: Path, cores: int, after: Sequence[Path] = (), after_step: Sequence[int] = ()):
     train, evals = [], []
     seconds, last = 0.0, 0
     for rec in _records(run, after, after_step):
@@ -94,12 +96,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("run", type=Path, help="run folder with metrics.jsonl")
     ap.add_argument("--out", type=Path, required=True, help="PNG to write")
     ap.add_argument("--cores", type=int, default=2)
-    ap.add_argument("--after", type=Path, default=None, metavar="RUN0",
-                    help="the run this one started from (--resume-from RUN0/checkpoints/step_N): drawn first")
-    ap.add_argument("--after-step", type=int, default=None, help="the step of --after the run started from")
+    ap.add_argument("--after", type=Path, action="append", default=[], metavar="RUN0",
+                    help="a run this one descends from (--resume-from RUN0/checkpoints/step_N), drawn first; "
+                         "repeat for a chain, oldest first")
+    ap.add_argument("--after-step", type=int, action="append", default=[],
+                    help="the step of each --after the next stage started from")
     args = ap.parse_args(argv)
-    if (args.after is None) != (args.after_step is None):
-        raise SystemExit("--after and --after-step go together")
+    if len(args.after) != len(args.after_step):
+        raise SystemExit("--after and --after-step go together, one --after-step for each --after")
     import matplotlib
 
     matplotlib.use("Agg")
