@@ -1,7 +1,28 @@
-"""Suite-wide guards: no test may leave global torch state changed for the tests after it."""
+"""Suite-wide guards: no test may leave global torch state changed for the tests after it.
+
+Also the ``tool`` fixture: a script of ``tools/`` loaded as a module by its name.
+"""
+
+import importlib.util
+from pathlib import Path
 
 import pytest
 import torch
+
+TOOLS = Path(__file__).resolve().parents[1] / "tools"
+
+
+@pytest.fixture
+def tool():
+    """``tool("export_lite")``: ``tools/export_lite.py`` loaded as a module (the scripts are not a package)."""
+
+    def load(name: str):
+        spec = importlib.util.spec_from_file_location(name, TOOLS / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+
+    return load
 
 
 @pytest.fixture(autouse=True)

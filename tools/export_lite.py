@@ -21,6 +21,7 @@ from structsplat.data.textures import PHOTO_SOURCES
 from structsplat.io.atomic import atomic_path, write_json_atomic
 from structsplat.models.presets import BUNDLED_DIR, LITE_PRESET, load_checkpoint
 from structsplat.train.checkpoint import find_latest
+from structsplat.train.runtime import read_metrics
 from structsplat.weights.sources import sha256_file
 
 
@@ -29,12 +30,10 @@ def _cpu_hours(run_dir: Path, step: int, start: int = 0) -> float | None:
 
     Steps redone after a stop (a resume from the last checkpoint) are counted once.
     """
-    path = run_dir / "metrics.jsonl"
-    if not path.is_file():
+    if not (run_dir / "metrics.jsonl").is_file():
         return None
     seconds, last = 0.0, start
-    for line in path.read_text().splitlines():
-        rec = json.loads(line)
+    for rec in read_metrics(run_dir):
         if rec["step"] > step:
             break
         if rec.get("steps_per_s") and rec["step"] > last:

@@ -18,14 +18,15 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
+from structsplat.train.runtime import read_metrics
+
 
 def _records(run: Path, after: Sequence[Path], after_step: Sequence[int]) -> list[dict]:
     """The run's records, after those of the runs it descends from (each to its step); redone steps once."""
     lines = []
     for stage, step in zip(after, after_step, strict=True):
-        lines += [r for r in map(json.loads, (stage / "metrics.jsonl").read_text().splitlines())
-                  if r["step"] <= step]
-    lines += list(map(json.loads, (run / "metrics.jsonl").read_text().splitlines()))
+        lines += [r for r in read_metrics(stage) if r["step"] <= step]
+    lines += read_metrics(run)
     out, last_train, last_eval = [], -1, -1
     for rec in lines:
         if "loss" in rec:

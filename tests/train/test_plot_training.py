@@ -2,20 +2,10 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
-
-TOOL = Path(__file__).resolve().parents[2] / "tools" / "plot_training.py"
-
-
-def _tool():
-    spec = importlib.util.spec_from_file_location("plot_training", TOOL)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _metrics(folder: Path, steps: list[int], evals: list[int]) -> Path:
@@ -26,13 +16,13 @@ def _metrics(folder: Path, steps: list[int], evals: list[int]) -> Path:
     return folder
 
 
-def test_a_chain_of_three_stages_reads_each_to_its_step_and_redone_steps_once(tmp_path):
+def test_a_chain_of_three_stages_reads_each_to_its_step_and_redone_steps_once(tmp_path, tool):
     a = _metrics(tmp_path / "a", [10, 20, 30], [20, 30])  # the next stage started from step 20
     b = _metrics(tmp_path / "b", [30, 40, 30, 40, 50], [40])  # stopped and resumed once; continued from 40
     c = _metrics(tmp_path / "c", [50, 60], [60])
-    train, evals = _tool()._read(c, cores=2, after=[a, b], after_step=[20, 40])
+    train, evals = tool("plot_training")._read(c, cores=2, after=[a, b], after_step=[20, 40])
     assert [r["step"] for r in train] == [10, 20, 30, 40, 50, 60]
     assert [r["step"] for r in evals] == [20, 40, 60]
     assert train[-1]["cpu_hours"] == 2 * 60 / 3600  # 1 step/s from 0 to 60, 2 cores
     with pytest.raises(SystemExit, match="one --after-step for each --after"):
-        _tool().main([str(c), "--out", str(tmp_path / "x.png"), "--after", str(a)])
+        tool("plot_training").main([str(c), "--out", str(tmp_path / "x.png"), "--after", str(a)])

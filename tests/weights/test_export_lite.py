@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -13,15 +12,6 @@ from structsplat.models.presets import LITE_PRESET, create_model
 from structsplat.train.checkpoint import save_training_checkpoint
 from structsplat.weights.sources import sha256_file
 
-TOOL = Path(__file__).resolve().parents[2] / "tools" / "export_lite.py"
-
-
-def _tool():
-    spec = importlib.util.spec_from_file_location("export_lite", TOOL)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
 
 def _run(folder: Path, model, steps: list[tuple[int, float]]) -> None:
     """A run folder with metrics records (step, steps/s) and a checkpoint at the last step."""
@@ -30,14 +20,14 @@ def _run(folder: Path, model, steps: list[tuple[int, float]]) -> None:
     save_training_checkpoint(folder, steps[-1][0], model, {}, {}, {}, preset=LITE_PRESET)
 
 
-def test_a_two_stage_run_is_exported_with_both_stages_and_loads_back(tmp_path, monkeypatch):
+def test_a_two_stage_run_is_exported_with_both_stages_and_loads_back(tmp_path, monkeypatch, tool):
     torch.manual_seed(0)
     model = create_model(LITE_PRESET, random_init=True).model
     _run(tmp_path / "first", model, [(10, 1.0), (20, 0.5)])  # 10 s + 20 s
     # the second stage resumed at step 20; step 30 was logged twice (stopped and resumed): counted once
     _run(tmp_path / "second", model, [(30, 1.0), (40, 0.1), (30, 1.0), (40, 0.1), (50, 0.1)])
     out = tmp_path / "bundled"
-    assert _tool().main([str(tmp_path / "second"), "--out", str(out), "--config", "examples/train_lite_gtcam.yaml",
+    assert tool("export_lite").main([str(tmp_path / "second"), "--out", str(out), "--config", "examples/train_lite_gtcam.yaml",
                          "--after", str(tmp_path / "first"), "--after-step", "20"]) == 0
     record = json.loads((out / f"{LITE_PRESET}.json").read_text())
     weights = out / f"{LITE_PRESET}.safetensors"
@@ -54,10 +44,10 @@ def test_a_two_stage_run_is_exported_with_both_stages_and_loads_back(tmp_path, m
     for name, value in model.state_dict().items():
         if value.is_floating_point():
             torch.testing.assert_close(loaded.model.state_dict()[name], value.half().float(), atol=0, rtol=0)
-    assert _tool().main([str(tmp_path / "second"), "--out", str(out), "--after", str(tmp_path / "first")]) == 2
+    assert tool("export_lite").main([str(tmp_path / "second"), "--out", str(out), "--after", str(tmp_path / "first")]) == 2
 
 
-def test_a_chain_of_three_stages_records_each_with_the_last_ones_overrides(tmp_path):
+def test_a_chain_of_three_stages_records_each_with_the_last_ones_overrides(tmp_path, tool):
     torch.manual_seed(1)
     model = create_model(LITE_PRESET, random_init=True).model
     _run(tmp_path / "first", model, [(10, 1.0)])  # 10 s
@@ -68,7 +58,7 @@ def test_a_chain_of_three_stages_records_each_with_the_last_ones_overrides(tmp_p
             "--after", str(tmp_path / "first"), "--after-step", "10",
             "--after", str(tmp_path / "second"), "--after-step", "20", "--after-config", "examples/train_lite.yaml",
             "--after-config", "examples/train_lite_gtcam.yaml", "--overrides=--steps=40"]
-    assert _tool().main(args) == 0
+    assert tool("export_lite").main(args) == 0
     training = json.loads((out / f"{LITE_PRESET}.json").read_text())["training"]
     assert [(s["config"], s["steps"]) for s in training["stages"]] == [
         ("examples/train_lite.yaml", [0, 10]), ("examples/train_lite_gtcam.yaml", [10, 20]),
@@ -79,4 +69,4 @@ def test_a_chain_of_three_stages_records_each_with_the_last_ones_overrides(tmp_p
     assert "--resume-from RUN0/checkpoints/step_0000010 --output_dir=RUN1 --stop_after=20" in command
     assert "--resume-from RUN1/checkpoints/step_0000020 --steps=40 --output_dir=RUN" in command
     # a config for one --after of two is refused
-    assert _tool().main(args[:-5] + ["--after-config", "examples/train_lite.yaml"]) == 2
+    assert tool("export_lite").main(args[:-5] + ["--after-config", "examples/train_lite.yaml"]) == 2
