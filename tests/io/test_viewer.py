@@ -5,8 +5,9 @@ with SwiftShader's WebGL2 (tests/io/headless_chromium.py), wait for ``window.str
 screenshot of a known size and compare it with :func:`structsplat.flythrough.render_frames` (the ``cpu``
 backend) of the same camera and size, from the Gaussians decoded from the same SPZ bytes.
 
-Thresholds (docs/viewer.md has the measurements): PSNR >= 35 dB for the right image (measured 47.98 and
-48.13 dB on the hand-made scene's two cameras, 41.05 dB on the demo's reconstruction of examples/fox);
+Thresholds (docs/viewer.md has the measurements): PSNR >= 35 dB for the right image (measured 47.58 and
+47.71 dB on the hand-made scene's two cameras, 44.48 dB on sub-pixel Gaussians, 48.81 dB on the demo's
+reconstruction of examples/fox);
 the screenshot mirrored left-right, flipped upside down, or a black page all stay below 25 dB (measured
 at most 15.05 dB), so a page that mirrors or flips the view, or shows nothing, fails.
 
@@ -224,6 +225,40 @@ def test_served_page_fetches_the_scene_and_matches(scene, chromium, tmp_path) ->
         server.shutdown()
         server.server_close()
     check_against(shot, cpu_render(gaussians, cameras, 0), "served page, camera 0")
+
+
+def sub_pixel_scene() -> tuple[Gaussians, Cameras]:
+    """40,000 Gaussians of 0.1-0.4 px (scales about 1e-3 at depth 3-4.5, f = 300), as a trained model's
+    fine detail is: their image is set by the 0.3 px² low-pass alone, at full opacity in gsplat's
+    classic mode (an antialiased renderer would scale their opacities down by about half)."""
+    gaussians, cameras = handmade_scene()
+    g = torch.Generator().manual_seed(1)
+    n = 40_000
+    xy = torch.rand(n, 2, generator=g) * 2 - 1
+    z = 3.0 + torch.rand(n, generator=g) * 1.5
+    means = torch.stack([xy[:, 0] * 1.8 * z / 3, xy[:, 1] * 1.4 * z / 3, z], 1)
+    colors = torch.stack([(xy[:, 0] + 1) / 2, (1 - xy[:, 1]) / 2 * 0.8 + 0.1, torch.rand(n, generator=g)], 1)
+    tiny = Gaussians(means=means, quats=quat_normalize(torch.randn(n, 4, generator=g)),
+                     scales=torch.exp(torch.randn(n, 3, generator=g) * 0.3 - 7.0),
+                     opacities=torch.rand(n, generator=g) * 0.4 + 0.6, colors=colors)
+    return tiny, cameras
+
+
+def test_sub_pixel_gaussians_match_the_cpu_render(chromium, tmp_path) -> None:
+    """Classic mode for splats smaller than a pixel. Measured at cameras 0 and 1: 44.48 and 45.91 dB; with
+    Spark's default ``blurAmount`` (a second 0.3 px² blur with its opacity compensation, on top of the page's
+    0.3 px² pre-blur: Mip-Splatting's antialiased mode) 22.81 and 24.50 dB."""
+    from structsplat.io.cameras import ViewMeta, write_cameras_json
+
+    gaussians, cameras = sub_pixel_scene()
+    write_spz(tmp_path / "scene.spz", gaussians)
+    write_cameras_json(tmp_path / "cameras.json", cameras,
+                       [ViewMeta(name=n, source_file=f"{n}.png") for n in cameras.names])
+    write_viewer(tmp_path / "viewer.html", tmp_path / "scene.spz", cameras)
+    with HeadlessPage(W, H, executable=chromium) as page:
+        page.open((tmp_path / "viewer.html").as_uri() + "#ui=0")
+        shot = png_rgb(page.screenshot())
+    check_against(shot, cpu_render(read_spz(tmp_path / "scene.spz"), cameras, 0), "sub-pixel Gaussians, camera 0")
 
 
 @pytest.fixture(scope="module")

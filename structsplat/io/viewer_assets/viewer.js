@@ -44,7 +44,7 @@
   // preBlurAmount 0.3: the 0.3 px² low-pass of classic 3DGS (gsplat's eps2d); z-sorted, as our rasteriser;
   // extended splats (float32 centres, float16 colours and log scales) rather than Spark's 16-byte packing
   // (8-bit log scales, 16-bit centres): 1-2 dB closer to our CPU render (docs/viewer.md)
-  const spark = new L.SparkRenderer({ renderer, preBlurAmount: 0.3, sortRadial: false, accumExtSplats: true, onDirty: () => { needsRender = true; } });
+  const spark = new L.SparkRenderer({ renderer, preBlurAmount: 0.3, blurAmount: 0, sortRadial: false, accumExtSplats: true, onDirty: () => { needsRender = true; } });
   scene.add(spark);
 
   const camera = new L.PerspectiveCamera(50, 1, config.near, config.far);
