@@ -42,6 +42,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="structsplat-lite", help="preset (bundled weights) or checkpoint folder")
     ap.add_argument("--cases", type=int, default=50, help="held-out procedural scenes")
+    ap.add_argument("--first-seed", type=int, default=HELD_OUT,
+                    help=f"first procedural seed (default {HELD_OUT}, the held-out set; 3000000: the development "
+                         "seeds, used neither in training nor held-out, to tune on)")
     ap.add_argument("--no-untrained", action="store_true", help="skip the random-weights reference")
     ap.add_argument("--no-fox", action="store_true", help="skip examples/fox")
     ap.add_argument("--no-video", action="store_true", help="skip examples/apple_video/apple.mp4")
@@ -62,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     loaded = create_model(args.model, progress=False)
     model = loaded.model
     syn = SyntheticConfig(size=tuple(model.image_size), mipmap=not args.point_sampled)
-    cases = cases_from_data([f"synthetic:{HELD_OUT}+{args.cases}"], gap=10, num_targets=0, synthetic=syn)
+    cases = cases_from_data([f"synthetic:{args.first_seed}+{args.cases}"], gap=10, num_targets=0, synthetic=syn)
     runs = [(f"{loaded.name} (trained)", model, cases)]
     if not args.no_untrained:
         torch.manual_seed(0)
@@ -100,7 +103,8 @@ def main(argv: list[str] | None = None) -> int:
         print()
     if args.json is not None:
         args.json.write_text(json.dumps({"model": args.model, "weights": loaded.weights, "sha256": loaded.sha256,
-                                         "held_out_seeds": [HELD_OUT, HELD_OUT + args.cases - 1],
+                                         "seeds": [args.first_seed, args.first_seed + args.cases - 1],
+                                         "held_out": args.first_seed == HELD_OUT,
                                          "machine": platform.processor() or platform.machine(),
                                          "results": results}, indent=2))
     return 0

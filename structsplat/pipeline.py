@@ -275,8 +275,8 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
         solve = matched.solved.summary()
         if not all(matched.solved.solved):
             missing = [names[i] for i, ok in enumerate(matched.solved.solved) if not ok]
-            reporter.note(f"cameras: {len(missing)} of {s} views had too few feature matches and keep the "
-                          f"network's camera ({', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''})")
+            reporter.note(f"cameras: {len(missing)} of {s} views could not be placed from feature matches and "
+                          f"keep the network's camera ({', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''})")
     cameras = Cameras(extrinsics.float(), intrinsics.float(), w, h, names, ["source"] * s)
     _check_cameras(cameras, loaded.name)
     prune = prune or PruneOptions()

@@ -19,8 +19,20 @@ What is solved, per view:
 - **depth scale** of each source view: the median ratio of its matched points' depths in the solved
   pose to its own predicted depths, so that every view's Gaussians agree in scale with the first's.
 
-A view with fewer than ``min_inliers`` RANSAC inliers keeps the network's camera (and depth scale 1);
-``solved`` says which did. The first view is the reference and keeps the network's camera.
+A source view PnP does not place (too few inliers, a depth scale beyond ``max_depth_scale``, or the
+reverse check) is tried once more from the **essential matrix** of its matches with the placed view it
+shares the most with (OpenCV's five-point RANSAC and ``recoverPose``): its rotation and the direction of
+its move come from the matches alone, the length of the move from the placed view's depths at the
+triangulated points (the median ratio), and the pose is kept only when those depths agree with the
+triangulation up to that one factor (``essential_max_spread``). It needs the depth right in scale
+only, not in shape. On 50 development scenes (seeds 3 000 000+, neither training nor held-out; the
+step-6400 weights) PnP left 24 second sources unplaced; the fallback placed 8 of them, 2.2–7.4° off
+(one 22.6°) where the network's camera was the whole turn (10–46°) off. With it the development
+cases' target PSNR rose from 22.82 to 23.69 dB, and on the held-out cases from 24.23 to 24.81 dB
+(rotation 6.20° either way: the targets were already placed against the first source).
+
+A view that neither places keeps the network's camera (and depth scale 1); ``solved`` says which did
+and ``method`` how. The first view is the reference and keeps the network's camera.
 
 Source views are solved from source views only, and each target from the sources alone, never from
 other targets: the same leakage-free split as the paper's two-stream target alignment (a target's
@@ -62,6 +74,15 @@ class MatchConfig:
             within this many degrees of where it is (0: no check). On 20 held-out procedural cases it
             turned the mean target rotation error from 5.6° to 5.3° (false consensus on repeated
             textures: the two depths disagree)
+        max_depth_scale: a source view's pose is kept only if its depth scale is within
+            ``[1 / max_depth_scale, max_depth_scale]`` (0: no bound). The network predicts the source
+            depths together, in one frame: on 50 development scenes every solved source's scale was
+            0.79–1.10, while a false consensus on the fox's repeated wallpaper asked for 0.49
+        essential_min_inliers: fewest inliers (in front of both cameras) for the essential-matrix
+            fallback of a source view PnP did not place (0: no fallback)
+        essential_max_spread: the fallback's pose is kept only if the median absolute deviation of
+            ``log(depth / triangulated depth)`` over its inliers is at most this (the depths must agree
+            with the triangulation up to one factor; measured 0.03–0.2 where the pose was right)
     """
 
     upsample: float = 2.0
@@ -72,6 +93,9 @@ class MatchConfig:
     focal_steps: int = 13
     ransac_iterations: int = 1000
     reverse_check_deg: float = 3.0
+    max_depth_scale: float = 1.5
+    essential_min_inliers: int = 20
+    essential_max_spread: float = 0.25
 
     def grid(self) -> np.ndarray:
         if self.focal_steps <= 1:
@@ -90,6 +114,7 @@ class SolvedCameras:
         solved: whether each view was solved from matches (else it keeps the network's camera) [V]
         inliers: RANSAC inliers of each view's pose (0 for the reference and unsolved views) [V]
         focal_factor: the factor on the predicted focal lengths (sources: shared; targets: each its own) [V]
+        method: how each view was placed: "reference", "pnp", "essential" or "network" (not solved) [V]
     """
 
     extrinsics: torch.Tensor
@@ -98,11 +123,12 @@ class SolvedCameras:
     solved: list[bool]
     inliers: list[int]
     focal_factor: list[float]
+    method: list[str] = field(default_factory=list)
     features: list[Features] = field(default_factory=list, repr=False)
 
     def summary(self) -> dict:
         """For reports: which views solved, their inliers, focal factors and depth scales."""
-        return {"solved": list(self.solved), "inliers": list(self.inliers),
+        return {"solved": list(self.solved), "method": list(self.method), "inliers": list(self.inliers),
                 "focal_factor": [round(f, 4) for f in self.focal_factor],
                 "depth_scale": [round(float(s), 4) for s in self.depth_scale]}
 
@@ -199,12 +225,101 @@ def _best_on_grid(points_for, pixels: np.ndarray, k: np.ndarray, grid: np.ndarra
     return best
 
 
+def _essential_pose(p_ref: np.ndarray, p_v: np.ndarray, k_ref: np.ndarray, k_v: np.ndarray, ext_ref: np.ndarray,
+                    d_ref: np.ndarray, d_v: np.ndarray, config: MatchConfig) -> tuple[np.ndarray, float, int] | None:
+    """A view's camera from the essential matrix of its matches with a placed view, scaled by that view's depth.
+
+    Args:
+        p_ref: matched keypoints in the placed view [M, 2]
+        p_v: the same matches in the view to place [M, 2]
+        k_ref: the placed view's intrinsics [3, 3]
+        k_v: the view's intrinsics [3, 3]
+        ext_ref: the placed view's world-to-camera [3, 4]
+        d_ref: the placed view's depth, in the world's scale [H, W]
+        d_v: the view's own predicted depth [H, W]
+        config: settings
+
+    Returns:
+        ``(world-to-camera [3, 4], depth scale, inliers)``, or None where it does not hold.
+    """
+    import cv2
+
+    if len(p_ref) < max(config.essential_min_inliers, 8):
+        return None
+    n_ref = (p_ref - k_ref[:2, 2]) / np.diag(k_ref)[:2]
+    n_v = (p_v - k_v[:2, 2]) / np.diag(k_v)[:2]
+    e, mask = cv2.findEssentialMat(n_ref, n_v, np.eye(3), method=cv2.RANSAC, prob=0.999,
+                                   threshold=config.reprojection_px / float(k_v[0, 0]))
+    if e is None or e.shape[0] < 3:
+        return None
+    inl = mask[:, 0] > 0
+    # the one of the four decompositions with the most points in front of both cameras (written out
+    # rather than cv2.recoverPose, whose default drops points beyond 50 baselines: most of a view that
+    # turns more than it moves)
+    rot_a, rot_b, t_unit = cv2.decomposeEssentialMat(e[:3])
+    best = None
+    for rot, t in ((rot_a, t_unit), (rot_a, -t_unit), (rot_b, t_unit), (rot_b, -t_unit)):
+        x = cv2.triangulatePoints(np.eye(3, 4), np.concatenate([rot, t], axis=1), n_ref[inl].T, n_v[inl].T)
+        x = x[:3] / x[3]
+        z_ref, z_v = x[2], (rot @ x + t)[2]
+        front = (z_ref > 0) & (z_v > 0)
+        if best is None or front.sum() > best[0].sum():
+            best = (front, rot, t, z_ref, z_v)
+    front, rot, t, z_ref, z_v = best
+    own_ref, own_v = _sample(d_ref, p_ref[inl]), _sample(d_v, p_v[inl])
+    good = front & (own_ref > 1e-6) & (own_v > 1e-6)
+    if good.sum() < config.essential_min_inliers:
+        return None
+    log_ratio = np.log(own_ref[good] / z_ref[good])
+    centre = float(np.median(log_ratio))
+    if float(np.median(np.abs(log_ratio - centre))) > config.essential_max_spread:
+        return None  # the depths disagree with the triangulation: no single scale, no pose
+    s = float(np.exp(centre))
+    scale_v = float(np.median(z_v[good] * s / own_v[good]))
+    # x_v = rot · x_ref + s·t with x_ref = R_ref · X + t_ref
+    ext_v = np.concatenate([rot @ ext_ref[:, :3], (rot @ ext_ref[:, 3] + s * t[:, 0])[:, None]], axis=1)
+    return ext_v, scale_v, int(good.sum())
+
+
+def _scale_ok(scale: float, config: MatchConfig) -> bool:
+    return config.max_depth_scale <= 0 or 1.0 / config.max_depth_scale <= scale <= config.max_depth_scale
+
+
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 def _np(t: torch.Tensor) -> np.ndarray:
     return t.detach().double().cpu().numpy()
+
+
+def _place_by_pnp(points_for, pairs: list, pixels: np.ndarray, feats: list[Features], d: list[np.ndarray],
+                  k: list[np.ndarray], ext: list[np.ndarray], v: int, grid: np.ndarray,
+                  config: MatchConfig) -> tuple[np.ndarray, float, int, float] | None:
+    """Source view ``v`` by PnP against the placed views' points: ``(world-to-camera, depth scale, inliers,
+    focal factor)``, or None when it has too few inliers, a depth scale out of bounds or fails the reverse check."""
+    found = _best_over_focal(points_for, pixels, k[v], grid, config)
+    if found is None:
+        return None
+    pose, c = found
+    world = points_for(c)[pose.inliers]
+    z_pose = (world @ pose.rot.T + pose.trans)[:, 2]
+    z_own = _sample(d[v], pixels[pose.inliers])
+    ok = z_own > 1e-6
+    if ok.sum() < config.min_inliers:
+        return None
+    ext_v = np.concatenate([pose.rot, pose.trans[:, None]], axis=1)
+    scale_v = float(np.median(z_pose[ok] / z_own[ok]))
+    if not _scale_ok(scale_v, config):
+        return None  # its depths would have to change by more than jointly predicted depths do
+    if config.reverse_check_deg > 0:
+        r, m = max(pairs, key=lambda rm: len(rm[1]))
+        p = feats[v].points[m[:, 1]]
+        back = _pnp(_unproject(p, _sample(d[v], p) * scale_v, _scaled(k[v], c), ext_v), feats[r].points[m[:, 0]],
+                    _scaled(k[r], c), config)
+        if back is not None and _angle_deg(back.rot, ext[r][:, :3]) > config.reverse_check_deg:
+            return None  # the other view's depth places the reference elsewhere: a false consensus
+    return ext_v, scale_v, int(pose.inliers.sum()), c
 
 
 def solve_source_cameras(images: torch.Tensor, depths: torch.Tensor, extrinsics: torch.Tensor,
@@ -234,6 +349,7 @@ def solve_source_cameras(images: torch.Tensor, depths: torch.Tensor, extrinsics:
     k = [_np(intrinsics[i]) for i in range(s)]
     scale = [1.0] * s
     solved, inliers, c_shared = [True] + [False] * (s - 1), [0] * s, None
+    method = ["reference"] + ["network"] * (s - 1)
     for v in range(1, s):
         refs = [r for r in range(v) if solved[r]]
         pairs = [(r, match(feats[r], feats[v], ratio=config.ratio)) for r in refs]
@@ -247,35 +363,29 @@ def solve_source_cameras(images: torch.Tensor, depths: torch.Tensor, extrinsics:
             return np.concatenate(chunks) if chunks else np.zeros((0, 3))
 
         grid = config.grid() if c_shared is None else np.array([c_shared])
-        found = _best_over_focal(points_for, pixels, k[v], grid, config)
-        if found is None:
-            continue
-        pose, c = found
-        world = points_for(c)[pose.inliers]
-        z_pose = (world @ pose.rot.T + pose.trans)[:, 2]
-        z_own = _sample(d[v], pixels[pose.inliers])
-        ok = z_own > 1e-6
-        if ok.sum() < config.min_inliers:
-            continue
-        ext_v = np.concatenate([pose.rot, pose.trans[:, None]], axis=1)
-        scale_v = float(np.median(z_pose[ok] / z_own[ok]))
-        if config.reverse_check_deg > 0:
+        placed = _place_by_pnp(points_for, pairs, pixels, feats, d, k, ext, v, grid, config)
+        how = "pnp"
+        if placed is None and config.essential_min_inliers > 0 and pairs:
             r, m = max(pairs, key=lambda rm: len(rm[1]))
-            p = feats[v].points[m[:, 1]]
-            back = _pnp(_unproject(p, _sample(d[v], p) * scale_v, _scaled(k[v], c), ext_v), feats[r].points[m[:, 0]],
-                        _scaled(k[r], c), config)
-            if back is not None and _angle_deg(back.rot, ext[r][:, :3]) > config.reverse_check_deg:
-                continue  # the other view's depth places the reference elsewhere: a false consensus
-        c_shared = c if c_shared is None else c_shared
+            c = 1.0 if c_shared is None else c_shared
+            found_e = _essential_pose(feats[r].points[m[:, 0]], feats[v].points[m[:, 1]], _scaled(k[r], c),
+                                      _scaled(k[v], c), ext[r], d[r] * scale[r], d[v], config)
+            if found_e is not None and _scale_ok(found_e[1], config):
+                placed, how = (*found_e, None), "essential"
+        if placed is None:
+            continue
+        ext_v, scale_v, n_inliers, c = placed
+        if c is not None and c_shared is None:
+            c_shared = c
         ext[v], scale[v] = ext_v, scale_v
-        solved[v], inliers[v] = True, int(pose.inliers.sum())
+        solved[v], inliers[v], method[v] = True, n_inliers, how
     c_shared = 1.0 if c_shared is None else c_shared
     dtype = extrinsics.dtype
     return SolvedCameras(
         extrinsics=torch.tensor(np.stack(ext), dtype=dtype),
         intrinsics=torch.tensor(np.stack([_scaled(kk, c_shared) for kk in k]), dtype=intrinsics.dtype),
         depth_scale=torch.tensor(scale, dtype=dtype), solved=solved, inliers=inliers,
-        focal_factor=[c_shared] * s, features=feats)
+        focal_factor=[c_shared] * s, method=method, features=feats)
 
 
 def solve_target_cameras(images: torch.Tensor, sources: SolvedCameras, source_depths: torch.Tensor,
@@ -334,7 +444,8 @@ def solve_target_cameras(images: torch.Tensor, sources: SolvedCameras, source_de
         solved[v], inliers[v], factor[v] = True, int(pose.inliers.sum()), c
     return SolvedCameras(torch.tensor(np.stack(ext), dtype=extrinsics.dtype),
                          torch.tensor(np.stack(k), dtype=intrinsics.dtype),
-                         torch.ones(t, dtype=extrinsics.dtype), solved, inliers, factor)
+                         torch.ones(t, dtype=extrinsics.dtype), solved, inliers, factor,
+                         method=["pnp" if ok else "network" for ok in solved])
 
 
 def move_gaussians(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, view: torch.Tensor,

@@ -54,18 +54,18 @@ def test_sources_and_targets_are_solved_from_a_wrong_start(scene):
     guess_k = k[:2].clone()
     guess_k[:, 0, 0] *= 1.25  # and a focal length 25 % off
     guess_k[:, 1, 1] *= 1.25
-    own = torch.stack([depth[0], 0.5 * depth[1]])  # the second view's depth at half the scale
+    own = torch.stack([depth[0], 0.75 * depth[1]])  # the second view's depth at 3/4 of the scale
     src = solve_source_cameras(views.images[:2], own, guess_ext, guess_k)
-    assert src.solved == [True, True] and src.inliers[1] >= 30
+    assert src.solved == [True, True] and src.inliers[1] >= 30 and src.method == ["reference", "pnp"]
     assert _angle(src.extrinsics[1, :, :3], ext[1, :, :3]) < 1.0
     assert float(src.intrinsics[0, 0, 0] / k[0, 0, 0]) == pytest.approx(1.0, abs=0.06)
-    assert float(src.depth_scale[1]) == pytest.approx(2.0, rel=0.05)
+    assert float(src.depth_scale[1]) == pytest.approx(4 / 3, rel=0.05)
     centre = -ext[1, :, :3].T @ ext[1, :, 3]
     solved_centre = -src.extrinsics[1, :, :3].T @ src.extrinsics[1, :, 3]
     assert float((solved_centre - centre).norm() / depth[0].median()) < 0.02  # this path turns more than it moves
 
     tar = solve_target_cameras(views.images[2:], src, own, torch.cat([guess_ext[:1]] * 2), torch.cat([guess_k[:1]] * 2))
-    assert tar.solved == [True, True]
+    assert tar.solved == [True, True] and tar.method == ["pnp", "pnp"]
     for i in range(2):
         assert _angle(tar.extrinsics[i, :, :3], ext[2 + i, :, :3]) < 1.0
         assert float(tar.intrinsics[i, 0, 0] / k[2 + i, 0, 0]) == pytest.approx(1.0, abs=0.06)
@@ -82,6 +82,7 @@ def test_a_view_of_something_else_keeps_the_network_camera(scene):
     k = views.cameras.intrinsics[:3]
     src = solve_source_cameras(torch.stack([views.images[0], flat, views.images[1]]), depth[[0, 0, 1]], ext, k)
     assert src.solved == [True, False, True]  # the flat view is skipped; the third still solves against the first
+    assert src.method == ["reference", "network", "pnp"]
     assert torch.equal(src.extrinsics[1], ext[1]) and float(src.depth_scale[1]) == 1.0
     tar = solve_target_cameras(other.images, src, depth[[0, 0, 1]], ext[2:], k[2:])
     assert tar.solved == [False] and torch.equal(tar.extrinsics, ext[2:]) and torch.equal(tar.intrinsics, k[2:])
@@ -122,5 +123,47 @@ def test_a_pose_the_other_views_depth_contradicts_is_not_kept():
     wrong = torch.stack([depth[0], 1.0 / depth[1]])  # near and far swapped in the second view
     # measured: the reverse solve puts the first camera 18° off
     assert solve_source_cameras(views.images, wrong, ext, k, fixed).solved == [True, False]
-    unchecked = MatchConfig(focal_steps=1, reverse_check_deg=0.0)
+    unchecked = MatchConfig(focal_steps=1, reverse_check_deg=0.0, max_depth_scale=0.0, essential_min_inliers=0)
     assert solve_source_cameras(views.images, wrong, ext, k, unchecked).solved == [True, True]
+    # the depth-scale bound alone refuses it as well (it asks for a scale of about median(d)² = 5)
+    bounded = MatchConfig(focal_steps=1, reverse_check_deg=0.0, essential_min_inliers=0)
+    assert solve_source_cameras(views.images, wrong, ext, k, bounded).solved == [True, False]
+
+
+def test_a_view_whose_depth_is_twice_off_in_scale_is_not_kept(scene):
+    """Source depths are predicted together, in one frame: a pose that asks the second view's depth to
+    double (a false consensus, as on the fox's repeated wallpaper: 0.49) is refused unless unbounded."""
+    views, depth = scene
+    ext, k = views.cameras.extrinsics[:2], views.cameras.intrinsics[:2]
+    own = torch.stack([depth[0], 0.5 * depth[1]])
+    fixed = MatchConfig(focal_steps=1)
+    assert solve_source_cameras(views.images[:2], own, ext, k, fixed).solved == [True, False]
+    unbounded = solve_source_cameras(views.images[:2], own, ext, k, MatchConfig(focal_steps=1, max_depth_scale=0))
+    assert unbounded.solved == [True, True] and float(unbounded.depth_scale[1]) == pytest.approx(2.0, rel=0.05)
+
+
+def test_a_view_pnp_cannot_place_is_placed_from_the_essential_matrix():
+    """The reference's depth bent by a smooth bump (up to e^±0.5): PnP at the network's focal length finds
+    no consensus on this 35° turn; the essential matrix of the same matches places the view, and the
+    bent depth still gives its scale. Measured: 89 inliers, 1.80° off, depth scale 0.964."""
+    views, depth = SyntheticScene(1_000_006, SyntheticConfig(size=(112, 196))).views([0, 10])
+    ext, k = views.cameras.extrinsics, views.cameras.intrinsics
+    u = torch.linspace(-0.5, 0.5, 196)
+    v = torch.linspace(-0.5, 0.5, 112)[:, None]
+    bent = torch.stack([depth[0] * torch.exp(0.5 * torch.cos(6 * u) * torch.cos(6 * v)), depth[1]])
+    start = ext.clone()
+    start[1] = ext[0]  # the network's "no motion"
+    assert _angle(start[1, :, :3], ext[1, :, :3]) > 30
+    without = solve_source_cameras(views.images, bent, start, k, MatchConfig(focal_steps=1, essential_min_inliers=0))
+    assert without.solved == [True, False] and without.method == ["reference", "network"]
+    src = solve_source_cameras(views.images, bent, start, k, MatchConfig(focal_steps=1))
+    assert src.solved == [True, True] and src.method == ["reference", "essential"] and src.inliers[1] >= 50
+    assert _angle(src.extrinsics[1, :, :3], ext[1, :, :3]) < 3.0
+    assert float(src.depth_scale[1]) == pytest.approx(1.0, abs=0.1)
+    centre = -ext[1, :, :3].T @ ext[1, :, 3]
+    solved_centre = -src.extrinsics[1, :, :3].T @ src.extrinsics[1, :, 3]
+    assert float((solved_centre - centre).norm() / depth[0].median()) < 0.05
+    # a depth that disagrees with the triangulation beyond one factor gives no pose
+    noisy = torch.stack([bent[0] * torch.exp(torch.randn(112, 196, generator=torch.Generator().manual_seed(0))),
+                         depth[1]])
+    assert solve_source_cameras(views.images, noisy, start, k, MatchConfig(focal_steps=1)).solved == [True, False]

@@ -58,6 +58,7 @@ def test_matched_cameras_move_the_gaussians_along_their_own_pixels_rays(tmp_path
     assert auto.settings["cameras"] == "matched" and "feature matches" in auto.settings["cameras_reason"]
     solve = auto.settings["camera_solve"]
     assert solve["solved"] == [True, True] and solve["inliers"][1] >= 15 and solve["depth_scale"][0] == 1.0
+    assert solve["method"][0] == "reference" and solve["method"][1] in ("pnp", "essential")
     assert not torch.allclose(auto.cameras.extrinsics, net.cameras.extrinsics, atol=1e-3)
     # every Gaussian still covers the pixel it was predicted for, in its own view
     torch.testing.assert_close(_pixels(auto), _pixels(net), atol=2e-3, rtol=0)
@@ -86,7 +87,8 @@ def test_views_without_matches_keep_the_network_camera_and_say_so():
     auto = structsplat.reconstruct(FOX, views=2, model=LITE_PRESET, reporter=Notes())
     assert auto.settings["camera_solve"]["solved"] == [True, False]
     torch.testing.assert_close(auto.cameras.extrinsics, net.cameras.extrinsics)
-    assert any("1 of 2 views had too few feature matches" in n and "0033" in n for n in notes), notes
+    assert auto.settings["camera_solve"]["method"] == ["reference", "network"]
+    assert any("1 of 2 views could not be placed from feature matches" in n and "0033" in n for n in notes), notes
 
 
 def test_a_bad_cameras_option_is_one_line_before_anything_runs(tmp_path):
