@@ -21,7 +21,8 @@ What is solved, per view:
 
 A source view PnP does not place (too few inliers, a depth scale beyond ``max_depth_scale``, or the
 reverse check) is tried once more from the **essential matrix** of its matches with the placed view it
-shares the most with (OpenCV's five-point RANSAC and ``recoverPose``): its rotation and the direction of
+shares the most with (OpenCV's five-point RANSAC; of its four decompositions, the one with the most
+points in front of both cameras): its rotation and the direction of
 its move come from the matches alone, the length of the move from the placed view's depths at the
 triangulated points (the median ratio), and the pose is kept only when those depths agree with the
 triangulation up to that one factor (``essential_max_spread``). It needs the depth right in scale
