@@ -135,6 +135,8 @@ class LossConfig:
         lpips_linear: lpips v0.1 linear-layer file
         camera: weight of the camera supervision (needs ground-truth poses: synthetic data)
         depth_gt: weight of the depth supervision (needs ground-truth depths: synthetic data)
+        depth_spread: weight of the scale-invariant log-depth term on the same depths
+            (:func:`structsplat.train.losses.log_depth_spread`)
         camera_gamma: weight decay over the camera head's refinement iterations
         correspondence: weight of the dense correspondence supervision of the geometry stage
             (needs ``model.geometry_only`` and procedural data; :mod:`structsplat.train.correspondence`)
@@ -151,6 +153,7 @@ class LossConfig:
     lpips_linear: str | None = None
     camera: float = 0.0
     depth_gt: float = 0.0
+    depth_spread: float = 0.0
     camera_gamma: float = 0.6
     correspondence: float = 0.0
     attention_match: float = 0.0
@@ -282,7 +285,7 @@ class TrainConfig:
         for key, ok in checks:
             if not ok:
                 raise ConfigError(f"config key {key!r} has an invalid value {_get(self, key)!r}")
-        for name in ("mse", "ssim", "lpips", "depth", "camera", "depth_gt", "camera_gamma"):
+        for name in ("mse", "ssim", "lpips", "depth", "camera", "depth_gt", "depth_spread", "camera_gamma"):
             if getattr(self.loss, name) < 0:
                 raise ConfigError(f"config key 'loss.{name}' must be >= 0")
         bad = [u for u in self.model.unfreeze if u not in UNFREEZABLE]

@@ -438,8 +438,9 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
     frozen = freeze(model, config.model.unfreeze)
     loss = StructSplatLoss(config.loss, announce=False)
     amp = autocast_dtype(config.precision, device)
-    geometry = GeometryLoss(config.loss.camera, config.loss.depth_gt, config.loss.camera_gamma) \
-        if config.loss.camera > 0 or config.loss.depth_gt > 0 else None
+    geometry = GeometryLoss(config.loss.camera, config.loss.depth_gt, config.loss.camera_gamma,
+                            config.loss.depth_spread) \
+        if config.loss.camera > 0 or config.loss.depth_gt > 0 or config.loss.depth_spread > 0 else None
     module = TrainStep(model, loss, config.model.render_backend, amp, geometry,
                        render_camera_grad=config.model.render_camera_grad,
                        render_cameras=config.model.render_cameras,

@@ -27,7 +27,8 @@ import torch
 from structsplat.metrics import LPIPS_TRAIN_NET, load_lpips, lpips_available, lpips_missing_message, ssim
 from structsplat.train.config import LossConfig, ScheduleConfig
 
-__all__ = ["GeometryLoss", "LossTerms", "StructSplatLoss", "camera_loss", "depth_penalty", "depth_loss", "wsd_factor"]
+__all__ = ["GeometryLoss", "LossTerms", "StructSplatLoss", "camera_loss", "depth_penalty", "depth_loss",
+           "log_depth_spread", "wsd_factor"]
 
 log = logging.getLogger("structsplat.train")
 
@@ -58,6 +59,7 @@ class LossTerms:
         psnr: PSNR of the mean squared error, for logs, or None likewise []
         camera: the camera supervision term, when the batch had ground-truth poses []
         depth_gt: the depth supervision term (mean relative error), when it had depths []
+        depth_spread: the scale-invariant log-depth term (:func:`log_depth_spread`), when it is on []
         correspondence: the dense correspondence term of the geometry stage, when it is on []
         attention_match: the attention-matching term of the geometry stage, when it is on []
         attention_match_acc: the fraction of its queries whose most attended token is the right one []
@@ -74,6 +76,7 @@ class LossTerms:
     psnr: torch.Tensor | None
     camera: torch.Tensor | None = None
     depth_gt: torch.Tensor | None = None
+    depth_spread: torch.Tensor | None = None
     correspondence: torch.Tensor | None = None
     attention_match: torch.Tensor | None = None
     attention_match_acc: torch.Tensor | None = None
@@ -82,7 +85,7 @@ class LossTerms:
     def as_floats(self) -> dict[str, float]:
         """The parts as Python floats (those that are None omitted)."""
         out = {"loss": float(self.total.detach())}
-        for name in ("mse", "ssim", "depth", "psnr", "lpips", "camera", "depth_gt", "correspondence",
+        for name in ("mse", "ssim", "depth", "psnr", "lpips", "camera", "depth_gt", "depth_spread", "correspondence",
                      "attention_match", "attention_match_acc", "attention_match_prior"):
             value = getattr(self, name)
             if value is not None:
@@ -191,22 +194,43 @@ def depth_loss(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     return rel + grad
 
 
+def log_depth_spread(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """Scale-invariant log-depth error: the variance over each view's pixels of ``log d − log d*``.
+
+    Zero for any depth map that is the truth times one factor; a map with too little depth contrast
+    (the lite model's rooms, ``docs/training.md``) pays the variance of what it misses. Eigen et
+    al.'s scale-invariant loss with λ = 1, per view, then the mean over views.
+
+    Args:
+        pred: predicted depths [..., H, W]
+        gt: ground-truth depths (> 0) [..., H, W]
+
+    Returns:
+        The scalar loss.
+    """
+    diff = torch.log(pred.float().clamp_min(1e-4)) - torch.log(gt.float())
+    return diff.flatten(-2).var(dim=-1, unbiased=False).mean()
+
+
 class GeometryLoss(torch.nn.Module):
     """Camera and depth supervision from ground truth, for training the geometry towers from scratch.
 
     Camera: :func:`camera_loss` on each refinement iteration of the source-only run, weighted
     ``gamma^(n-1-i)`` (the last iteration weighs 1, as VGGT), plus the joint run's last-iteration
-    encodings of sources and targets. Depth: :func:`depth_loss` on the decoder's first-layer depth.
+    encodings of sources and targets. Depth: :func:`depth_loss` on the decoder's first-layer depth,
+    and :func:`log_depth_spread` on the same when ``spread`` > 0.
 
     Args:
         camera: weight of the camera term (0 off)
         depth: weight of the depth term (0 off)
         gamma: decay over refinement iterations
+        spread: weight of the scale-invariant log-depth term (0 off)
     """
 
-    def __init__(self, camera: float = 1.0, depth: float = 1.0, gamma: float = 0.6) -> None:
+    def __init__(self, camera: float = 1.0, depth: float = 1.0, gamma: float = 0.6, spread: float = 0.0) -> None:
         super().__init__()
         self.camera_weight, self.depth_weight, self.gamma = float(camera), float(depth), float(gamma)
+        self.spread_weight = float(spread)
 
     def iterations_loss(self, pose_list: list[torch.Tensor], gt: torch.Tensor) -> torch.Tensor:
         """:func:`camera_loss` of every refinement iteration, weighted ``gamma^(n-1-i)`` (the last weighs 1).
@@ -240,9 +264,14 @@ class GeometryLoss(torch.nn.Module):
         if gt_depth is not None and self.depth_weight > 0:
             dep = depth_loss(depth, gt_depth)
             total = total + self.depth_weight * dep
+        spread = None
+        if gt_depth is not None and self.spread_weight > 0:
+            spread = log_depth_spread(depth, gt_depth)
+            total = total + self.spread_weight * spread
         return LossTerms(total=total, mse=terms.mse, ssim=terms.ssim, lpips=terms.lpips, depth=terms.depth,
                          psnr=terms.psnr, camera=None if cam is None else cam.detach(),
-                         depth_gt=None if dep is None else dep.detach())
+                         depth_gt=None if dep is None else dep.detach(),
+                         depth_spread=None if spread is None else spread.detach())
 
 
 def wsd_factor(step: int, total_steps: int, config: ScheduleConfig) -> float:

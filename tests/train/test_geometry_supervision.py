@@ -11,7 +11,7 @@ from structsplat.geometry.pose_encoding import cameras_to_pose_encoding
 from structsplat.train.config import load_config
 from structsplat.train.evaluate import camera_errors, depth_absrel, identity_rotation_error
 from structsplat.train.loop import train
-from structsplat.train.losses import GeometryLoss, LossTerms, camera_loss, depth_loss
+from structsplat.train.losses import GeometryLoss, LossTerms, camera_loss, depth_loss, log_depth_spread
 from structsplat.train.runtime import read_metrics
 
 
@@ -44,6 +44,32 @@ def test_depth_loss_measures_relative_error_and_ignores_nothing():
     bumpy = gt.clone()
     bumpy[:, ::2] *= 1.1
     assert float(depth_loss(bumpy, gt)) > float(depth_loss(gt * 1.05, gt))
+
+
+def test_log_depth_spread_ignores_scale_and_charges_missing_contrast():
+    gt = torch.rand(2, 3, 8, 10) + 0.5
+    assert float(log_depth_spread(gt, gt)) == pytest.approx(0.0, abs=1e-7)
+    # one factor per view costs nothing, whatever it is
+    factors = torch.tensor([0.3, 2.0, 7.0])[None, :, None, None]
+    assert float(log_depth_spread(gt * factors, gt)) == pytest.approx(0.0, abs=1e-6)
+    # a flattened map (log contrast times 0.6, as the lite model's rooms) pays 0.4² of the log variance
+    lg = gt.log()
+    flat = torch.exp(lg.mean(dim=(-2, -1), keepdim=True) + 0.6 * (lg - lg.mean(dim=(-2, -1), keepdim=True)))
+    expected = (0.4**2 * lg.flatten(-2).var(dim=-1, unbiased=False)).mean()
+    torch.testing.assert_close(log_depth_spread(flat, gt), expected, rtol=1e-4, atol=1e-6)
+
+
+def test_the_spread_term_joins_the_total_with_its_weight():
+    zero = torch.zeros(())
+    terms = LossTerms(total=torch.tensor(1.0), mse=zero, ssim=zero, lpips=None, depth=zero, psnr=zero)
+    gt = torch.rand(1, 2, 4, 4) + 1.0
+    pred = gt * torch.exp(0.2 * torch.randn(1, 2, 4, 4, generator=torch.Generator().manual_seed(0)))
+    off = GeometryLoss(camera=0.0, depth=1.0).add_to(terms, [], None, pred, None, gt)
+    on = GeometryLoss(camera=0.0, depth=1.0, spread=5.0).add_to(terms, [], None, pred, None, gt)
+    assert off.depth_spread is None and "depth_spread" not in off.as_floats()
+    torch.testing.assert_close(on.depth_spread, log_depth_spread(pred, gt))
+    torch.testing.assert_close(on.total, off.total + 5.0 * on.depth_spread)
+    assert on.as_floats()["depth_spread"] > 0
 
 
 def test_geometry_loss_adds_its_terms_to_the_total():
