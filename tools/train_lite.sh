@@ -29,6 +29,15 @@
 #                --schedule.stable_ratio=0.875 --schedule.decay_ratio=0.078125 --output_dir=/work/runs/lite-gtcam2
 #            tools/train_lite.sh /work/runs/lite-gtcam2 1 examples/train_lite_gtcam.yaml --steps=6400 \
 #                --schedule.stable_ratio=0.875 --schedule.decay_ratio=0.078125             (to continue)
+#   session 10, two runs from the shipped step 6400, side by side (1 thread each; the same data, step for step):
+#   the same recipe on, constant 2e-4 to step 8400, then a cosine decay to 0 at step 8800:
+#            .venv/bin/structsplat train examples/train_lite_gtcam.yaml \
+#                --resume-from /work/runs/lite-gtcam2/checkpoints/step_0006400 --steps=8800 \
+#                --schedule.stable_ratio=0.9204545454545454 --schedule.decay_ratio=0.045454545454545456 \
+#                --output_dir=/work/runs/lite-gtcam3
+#   and the trial of the scale-invariant log-depth term (its schedule is in the config):
+#            .venv/bin/structsplat train examples/train_lite_depth.yaml \
+#                --resume-from /work/runs/lite-gtcam2/checkpoints/step_0006400 --output_dir=/work/runs/lite-depth
 # Resumes from RUN_DIR's latest checkpoint when there is one, else starts; never runs two at once.
 # Log: RUN_DIR.log. Stop with: pkill -f "structsplat_cli train"  (checkpoints every ckpt_every steps).
 set -euo pipefail
