@@ -55,6 +55,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="the step of each --after the next stage started from")
     ap.add_argument("--after-config", action="append", default=[],
                     help="the config of each --after (default examples/train_lite.yaml for all)")
+    ap.add_argument("--after-overrides", action="append", default=[],
+                    help="the command-line overrides of each --after stage (--after-overrides=\"--steps=6400 ...\"; empty for none; default none for all)")
     ap.add_argument("--overrides", default="",
                     help="the command-line overrides of this last stage, for the record (--overrides=\"--steps=6400 ...\")")
     args = ap.parse_args(argv)
@@ -64,6 +66,10 @@ def main(argv: list[str] | None = None) -> int:
     configs = args.after_config or ["examples/train_lite.yaml"] * len(args.after)
     if len(configs) != len(args.after):
         print("give --after-config for every --after, or for none", file=sys.stderr)
+        return 2
+    after_overrides = args.after_overrides or [""] * len(args.after)
+    if len(after_overrides) != len(args.after):
+        print("give --after-overrides for every --after, or for none", file=sys.stderr)
         return 2
     folder = args.checkpoint.resolve()
     if not (folder / "structsplat.json").is_file():
@@ -95,19 +101,21 @@ def main(argv: list[str] | None = None) -> int:
                  zip(args.after, starts[:-1], args.after_step, strict=True)]
         hours.append(_cpu_hours(run_dir, step, start=args.after_step[-1]))
         training["cpu_hours"] = None if any(h is None for h in hours) else round(sum(hours), 2)
-        training["stages"] = [{"config": c, "steps": [a, b]} for c, a, b in
-                              zip(configs, starts[:-1], args.after_step, strict=True)]
+        training["stages"] = [{"config": c, "steps": [a, b], **({"overrides": o} if o else {})} for c, a, b, o in
+                              zip(configs, starts[:-1], args.after_step, after_overrides, strict=True)]
         training["stages"].append({"config": args.config, "steps": [args.after_step[-1], step]})
-        parts = [f"structsplat train {configs[0]} --output_dir=RUN0 --stop_after={args.after_step[0]}"]
+        pre = [f" {o}" if o else "" for o in after_overrides]
+        parts = [f"structsplat train {configs[0]}{pre[0]} --output_dir=RUN0 --stop_after={args.after_step[0]}"]
         for i in range(1, len(configs)):
             parts.append(f"structsplat train {configs[i]} --resume-from RUN{i - 1}/checkpoints/step_"
-                         f"{args.after_step[i - 1]:07d} --output_dir=RUN{i} --stop_after={args.after_step[i]}")
+                         f"{args.after_step[i - 1]:07d}{pre[i]} --output_dir=RUN{i} --stop_after={args.after_step[i]}")
         last = len(configs) - 1
         extra = f" {args.overrides}" if args.overrides else ""
         parts.append(f"structsplat train {args.config} --resume-from RUN{last}/checkpoints/step_"
                      f"{args.after_step[-1]:07d}{extra} --output_dir=RUN (then --resume until done)")
         chain = "".join(f" --after RUN{i} --after-step {n} --after-config {c}"
-                        for i, (n, c) in enumerate(zip(args.after_step, configs, strict=True)))
+                        + (f" --after-overrides='{o}'" if any(after_overrides) else "")
+                        for i, (n, c, o) in enumerate(zip(args.after_step, configs, after_overrides, strict=True)))
         parts.append(f"python tools/export_lite.py RUN --config {args.config}{chain}"
                      + (f" --overrides='{args.overrides}'" if args.overrides else ""))
         training["command"] = "; ".join(parts)

@@ -70,3 +70,29 @@ def test_a_chain_of_three_stages_records_each_with_the_last_ones_overrides(tmp_p
     assert "--resume-from RUN1/checkpoints/step_0000020 --steps=40 --output_dir=RUN" in command
     # a config for one --after of two is refused
     assert tool("export_lite").main(args[:-5] + ["--after-config", "examples/train_lite.yaml"]) == 2
+
+
+def test_an_earlier_stages_overrides_are_recorded_in_its_stage_and_its_command(tmp_path, tool):
+    torch.manual_seed(2)
+    model = create_model(LITE_PRESET, random_init=True).model
+    _run(tmp_path / "first", model, [(10, 1.0)])
+    _run(tmp_path / "second", model, [(20, 0.5)])
+    _run(tmp_path / "third", model, [(30, 0.5)])
+    out = tmp_path / "bundled"
+    base = [str(tmp_path / "third"), "--out", str(out), "--config", "examples/train_lite_gtcam.yaml",
+            "--after", str(tmp_path / "first"), "--after-step", "10",
+            "--after", str(tmp_path / "second"), "--after-step", "20"]
+    args = base + ["--after-overrides=", "--after-overrides=--steps=20 --schedule.decay_ratio=0.1",
+                   "--overrides=--steps=30"]
+    assert tool("export_lite").main(args) == 0
+    training = json.loads((out / f"{LITE_PRESET}.json").read_text())["training"]
+    assert "overrides" not in training["stages"][0]
+    assert training["stages"][1]["overrides"] == "--steps=20 --schedule.decay_ratio=0.1"
+    assert training["stages"][2]["overrides"] == "--steps=30"
+    command = training["command"]
+    assert ("--resume-from RUN0/checkpoints/step_0000010 --steps=20 --schedule.decay_ratio=0.1 "
+            "--output_dir=RUN1 --stop_after=20") in command
+    assert "--after RUN1 --after-step 20 --after-config examples/train_lite.yaml " \
+           "--after-overrides='--steps=20 --schedule.decay_ratio=0.1'" in command
+    # overrides for one --after of two are refused
+    assert tool("export_lite").main(base + ["--after-overrides=--steps=20"]) == 2
