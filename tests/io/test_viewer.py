@@ -6,7 +6,7 @@ screenshot of a known size and compare it with :func:`structsplat.flythrough.ren
 backend) of the same camera and size, from the Gaussians decoded from the same SPZ bytes.
 
 Thresholds (docs/viewer.md has the measurements): PSNR >= 35 dB for the right image (measured 47.58 and
-47.71 dB on the hand-made scene's two cameras, 44.48 dB on sub-pixel Gaussians, 48.81 dB on the demo's
+47.71 dB on the hand-made scene's two cameras, 44.48 dB on sub-pixel Gaussians, 48.58 dB on the demo's
 reconstruction of examples/fox);
 the screenshot mirrored left-right, flipped upside down, or a black page all stay below 25 dB (measured
 at most 15.05 dB), so a page that mirrors or flips the view, or shows nothing, fails.
