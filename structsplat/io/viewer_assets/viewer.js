@@ -41,7 +41,9 @@
   renderer.setClearColor(0x000000, 1); // black background, as our rasteriser
   const scene = new L.Scene();
   let needsRender = true;
-  // preBlurAmount 0.3: the 0.3 px² low-pass of classic 3DGS (gsplat's eps2d); z-sorted, as our rasteriser;
+  // preBlurAmount 0.3: the 0.3 px² low-pass of classic 3DGS (gsplat's eps2d); blurAmount 0: no second blur with
+  // its opacity compensation (Spark's default 0.3 is gsplat's antialiased mode, which fades splats under a
+  // pixel; the model is trained in classic mode: docs/viewer.md); z-sorted, as our rasteriser;
   // extended splats (float32 centres, float16 colours and log scales) rather than Spark's 16-byte packing
   // (8-bit log scales, 16-bit centres): 1-2 dB closer to our CPU render (docs/viewer.md)
   const spark = new L.SparkRenderer({ renderer, preBlurAmount: 0.3, blurAmount: 0, sortRadial: false, accumExtSplats: true, onDirty: () => { needsRender = true; } });
