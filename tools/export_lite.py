@@ -95,32 +95,26 @@ def main(argv: list[str] | None = None) -> int:
     hours = _cpu_hours(run_dir, step)
     training = {"step": step, "cpu_hours": None if hours is None else round(hours, 2), "config": args.config,
                 "command": command}
-    if args.after:
-        starts = [0, *args.after_step]
-        hours = [_cpu_hours(run, end, start=start) for run, start, end in
-                 zip(args.after, starts[:-1], args.after_step, strict=True)]
-        hours.append(_cpu_hours(run_dir, step, start=args.after_step[-1]))
+    if args.after:  # a chain of stages: each --after, then this run (named RUN0, RUN1, ..., RUN)
+        runs, names = [*args.after, run_dir], [f"RUN{i}" for i in range(len(args.after))] + ["RUN"]
+        starts, ends = [0, *args.after_step], [*args.after_step, step]
+        stage_configs, stage_overrides = [*configs, args.config], [*after_overrides, args.overrides]
+        stages = list(zip(runs, names, stage_configs, starts, ends, stage_overrides, strict=True))
+        hours = [_cpu_hours(run, end, start=start) for run, _, _, start, end, _ in stages]
         training["cpu_hours"] = None if any(h is None for h in hours) else round(sum(hours), 2)
-        training["stages"] = [{"config": c, "steps": [a, b], **({"overrides": o} if o else {})} for c, a, b, o in
-                              zip(configs, starts[:-1], args.after_step, after_overrides, strict=True)]
-        training["stages"].append({"config": args.config, "steps": [args.after_step[-1], step]})
-        pre = [f" {o}" if o else "" for o in after_overrides]
-        parts = [f"structsplat train {configs[0]}{pre[0]} --output_dir=RUN0 --stop_after={args.after_step[0]}"]
-        for i in range(1, len(configs)):
-            parts.append(f"structsplat train {configs[i]} --resume-from RUN{i - 1}/checkpoints/step_"
-                         f"{args.after_step[i - 1]:07d}{pre[i]} --output_dir=RUN{i} --stop_after={args.after_step[i]}")
-        last = len(configs) - 1
-        extra = f" {args.overrides}" if args.overrides else ""
-        parts.append(f"structsplat train {args.config} --resume-from RUN{last}/checkpoints/step_"
-                     f"{args.after_step[-1]:07d}{extra} --output_dir=RUN (then --resume until done)")
-        chain = "".join(f" --after RUN{i} --after-step {n} --after-config {c}"
+        training["stages"] = [{"config": c, "steps": [a, b], **({"overrides": o} if o else {})}
+                              for _, _, c, a, b, o in stages]
+        parts = []
+        for i, (_, name, c, a, b, o) in enumerate(stages):
+            resume = f" --resume-from {names[i - 1]}/checkpoints/step_{a:07d}" if i else ""
+            until = "(then --resume until done)" if i == len(stages) - 1 else f"--stop_after={b}"
+            parts.append(f"structsplat train {c}{resume}{f' {o}' if o else ''} --output_dir={name} {until}")
+        chain = "".join(f" --after {name} --after-step {b} --after-config {c}"
                         + (f" --after-overrides='{o}'" if any(after_overrides) else "")
-                        for i, (n, c, o) in enumerate(zip(args.after_step, configs, after_overrides, strict=True)))
+                        for _, name, c, _, b, o in stages[:-1])
         parts.append(f"python tools/export_lite.py RUN --config {args.config}{chain}"
                      + (f" --overrides='{args.overrides}'" if args.overrides else ""))
         training["command"] = "; ".join(parts)
-        if args.overrides:
-            training["stages"][-1]["overrides"] = args.overrides
     record = {
         "preset": LITE_PRESET,
         "sha256": sha256_file(weights),
