@@ -1,8 +1,9 @@
-"""Keypoints and matches between views: OpenCV's SIFT with Lowe's ratio test.
+"""Keypoints and matches between views: OpenCV's SIFT (or affine-simulated SIFT) with Lowe's ratio test.
 
 Used by :mod:`structsplat.geometry.matched_cameras` to solve cameras from image evidence. OpenCV
-does the detection, description and nearest-neighbour search; this module only converts images,
-rescales coordinates and keeps the matches that pass the ratio test.
+does the detection (``SIFT``, and ``AffineFeature`` for ASIFT's simulated tilts), description and
+nearest-neighbour search; this module only converts images, rescales coordinates and keeps the
+matches that pass the ratio test.
 
 Coordinates are OpenCV's: pixel ``(row i, column j)`` has its centre at ``(j, i)``. That is also the
 model's back-projection convention (integer pixel indices, :mod:`structsplat.geometry.backproject`);
@@ -46,7 +47,8 @@ def _gray_u8(image: torch.Tensor | np.ndarray) -> np.ndarray:
 
 
 def detect(image: torch.Tensor | np.ndarray, *, upsample: float = 2.0, max_features: int = 4000,
-           contrast_threshold: float = 0.01, scale: float = 1.0) -> Features:
+           contrast_threshold: float = 0.01, scale: float = 1.0, max_tilt: int = 0,
+           features_per_view: int = 800) -> Features:
     """SIFT keypoints and descriptors of an RGB image.
 
     The model's inputs are small (112×196 for ``structsplat-lite``): detecting on the image
@@ -61,6 +63,12 @@ def detect(image: torch.Tensor | np.ndarray, *, upsample: float = 2.0, max_featu
         contrast_threshold: SIFT's contrast threshold
         scale: ``image`` is this many times the size the points are wanted at (a sharper copy of a
             small view: detected at ``upsample / scale``, at least 1; points in the small view's pixels)
+        max_tilt: above 1, affine-simulated SIFT (ASIFT, OpenCV's ``AffineFeature``): the image is also
+            seen tilted by √2, 2, … up to this factor at several in-plane angles, so that surfaces seen
+            from directions 40–60° apart still match (on ten procedural source pairs 17–120° apart,
+            tilt 3 found 1,417 right matches where plain SIFT found 144; 3–10× the detection time).
+            Match such keypoints with ``match(..., distinct_px=1)``. 0 or 1: plain SIFT
+        features_per_view: with ``max_tilt``, the most keypoints of each simulated view
 
     Returns:
         The keypoints, in pixels of ``image`` divided by ``scale``.
@@ -71,8 +79,12 @@ def detect(image: torch.Tensor | np.ndarray, *, upsample: float = 2.0, max_featu
     upsample = max(1.0, upsample / scale)
     if upsample != 1.0:
         gray = cv2.resize(gray, None, fx=upsample, fy=upsample, interpolation=cv2.INTER_CUBIC)
-    sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=contrast_threshold)
-    keypoints, descriptors = sift.detectAndCompute(gray, None)
+    if max_tilt > 1:
+        sift = cv2.SIFT_create(nfeatures=features_per_view, contrastThreshold=contrast_threshold)
+        detector = cv2.AffineFeature_create(sift, maxTilt=int(max_tilt), minTilt=0)
+    else:
+        detector = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=contrast_threshold)
+    keypoints, descriptors = detector.detectAndCompute(gray, None)
     if descriptors is None or not keypoints:
         return Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32))
     points = np.array([k.pt for k in keypoints], np.float64)
@@ -81,13 +93,20 @@ def detect(image: torch.Tensor | np.ndarray, *, upsample: float = 2.0, max_featu
     return Features(points, descriptors.astype(np.float32))
 
 
-def match(a: Features, b: Features, *, ratio: float = 0.8) -> np.ndarray:
+def match(a: Features, b: Features, *, ratio: float = 0.8, distinct_px: float = 0.0) -> np.ndarray:
     """Nearest-neighbour matches from ``a`` to ``b`` that pass Lowe's ratio test.
+
+    With ``distinct_px`` above 0 the second neighbour of the test is the nearest one at another place
+    of ``b`` (more than ``distinct_px`` from the best), and a pair of places is kept once: affine
+    simulation finds one point in several simulated views, so the literal second neighbour is often
+    the same point again and the plain test would reject the surest matches.
 
     Args:
         a: keypoints of the first view [Na]
         b: keypoints of the second view [Nb]
         ratio: the best match's distance must be under ``ratio`` times the second best's
+        distinct_px: how far (pixels of ``b``) a neighbour must lie from the best to count as the
+            second; 0: the literal second neighbour (plain SIFT)
 
     Returns:
         Index pairs (into ``a``, into ``b``) [M, 2]
@@ -96,9 +115,23 @@ def match(a: Features, b: Features, *, ratio: float = 0.8) -> np.ndarray:
 
     if len(a) < 1 or len(b) < 2:
         return np.zeros((0, 2), np.int64)
-    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(a.descriptors, b.descriptors, k=2)
-    pairs = [(m[0].queryIdx, m[0].trainIdx) for m in knn if len(m) == 2 and m[0].distance < ratio * m[1].distance]
+    if distinct_px <= 0:
+        knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(a.descriptors, b.descriptors, k=2)
+        pairs = [(m[0].queryIdx, m[0].trainIdx) for m in knn
+                 if len(m) == 2 and m[0].distance < ratio * m[1].distance]
+    else:
+        pairs = []
+        for m in cv2.BFMatcher(cv2.NORM_L2).knnMatch(a.descriptors, b.descriptors, k=min(8, len(b))):
+            best = b.points[m[0].trainIdx]
+            second = next((n for n in m[1:] if np.abs(b.points[n.trainIdx] - best).max() > distinct_px), None)
+            if second is None or m[0].distance < ratio * second.distance:
+                pairs.append((m[0].queryIdx, m[0].trainIdx))
     out = np.array(pairs, np.int64).reshape(-1, 2)
     # one keypoint of b for one of a: keep the first (best-ranked by a's order) of duplicates
     _, first = np.unique(out[:, 1], return_index=True)
-    return out[np.sort(first)]
+    out = out[np.sort(first)]
+    if distinct_px > 0:  # and one pair of places once (a point found in several simulated views)
+        key = np.round(np.concatenate([a.points[out[:, 0]], b.points[out[:, 1]]], axis=1) / distinct_px)
+        _, first = np.unique(key, axis=0, return_index=True)
+        out = out[np.sort(first)]
+    return out

@@ -84,6 +84,11 @@ class MatchConfig:
         essential_max_spread: the fallback's pose is kept only if the median absolute deviation of
             ``log(depth / triangulated depth)`` over its inliers is at most this (the depths must agree
             with the triangulation up to one factor; measured 0.03–0.2 where the pose was right)
+        affine_tilt: views that neither places are tried again with affine-simulated SIFT keypoints
+            (ASIFT up to this tilt: :func:`structsplat.geometry.features.detect`), sources and targets
+            alike (0 or 1: no second try)
+        affine_detail: those keypoints are detected on copies at most this many times the model size
+            (ASIFT costs 3–10× SIFT's time: 0.5 s a view at 224×392, 1.9 s at 448×784)
     """
 
     upsample: float = 2.0
@@ -97,6 +102,8 @@ class MatchConfig:
     max_depth_scale: float = 1.5
     essential_min_inliers: int = 20
     essential_max_spread: float = 0.25
+    affine_tilt: int = 3
+    affine_detail: float = 2.0
 
     def grid(self) -> np.ndarray:
         if self.focal_steps <= 1:
@@ -116,6 +123,7 @@ class SolvedCameras:
         inliers: RANSAC inliers of each view's pose (0 for the reference and unsolved views) [V]
         focal_factor: the factor on the predicted focal lengths (sources: shared; targets: each its own) [V]
         method: how each view was placed: "reference", "pnp", "essential" or "network" (not solved) [V]
+        keypoints: "asift" for a view placed by the second try with ASIFT keypoints, else "sift" [V]
     """
 
     extrinsics: torch.Tensor
@@ -125,11 +133,14 @@ class SolvedCameras:
     inliers: list[int]
     focal_factor: list[float]
     method: list[str] = field(default_factory=list)
+    keypoints: list[str] = field(default_factory=list)
     features: list[Features] = field(default_factory=list, repr=False)
+    affine_features: list[Features] = field(default_factory=list, repr=False)
 
     def summary(self) -> dict:
         """For reports: which views solved, their inliers, focal factors and depth scales."""
-        return {"solved": list(self.solved), "method": list(self.method), "inliers": list(self.inliers),
+        return {"solved": list(self.solved), "method": list(self.method), "keypoints": list(self.keypoints),
+                "inliers": list(self.inliers),
                 "focal_factor": [round(f, 4) for f in self.focal_factor],
                 "depth_scale": [round(float(s), 4) for s in self.depth_scale]}
 
@@ -349,53 +360,83 @@ def solve_source_cameras(images: torch.Tensor, depths: torch.Tensor, extrinsics:
     ext = [_np(extrinsics[i]) for i in range(s)]
     k = [_np(intrinsics[i]) for i in range(s)]
     scale = [1.0] * s
-    solved, inliers, c_shared = [True] + [False] * (s - 1), [0] * s, None
-    method = ["reference"] + ["network"] * (s - 1)
-    for v in range(1, s):
-        refs = [r for r in range(v) if solved[r]]
-        pairs = [(r, match(feats[r], feats[v], ratio=config.ratio)) for r in refs]
+    solved, inliers, shared = [True] + [False] * (s - 1), [0] * s, [None]
+    method, keypoints = ["reference"] + ["network"] * (s - 1), ["sift"] * s
+
+    def place(v: int, feats: list[Features], refs: list[int], distinct_px: float) -> bool:
+        pairs = [(r, match(feats[r], feats[v], ratio=config.ratio, distinct_px=distinct_px)) for r in refs]
         pixels = np.concatenate([feats[v].points[m[:, 1]] for _, m in pairs]) if pairs else np.zeros((0, 2))
 
-        def points_for(c: float, pairs=pairs) -> np.ndarray:
+        def points_for(c: float) -> np.ndarray:
             chunks = []
             for r, m in pairs:
                 p = feats[r].points[m[:, 0]]
                 chunks.append(_unproject(p, _sample(d[r], p) * scale[r], _scaled(k[r], c), ext[r]))
             return np.concatenate(chunks) if chunks else np.zeros((0, 3))
 
-        grid = config.grid() if c_shared is None else np.array([c_shared])
+        grid = config.grid() if shared[0] is None else np.array([shared[0]])
         placed = _place_by_pnp(points_for, pairs, pixels, feats, d, k, ext, v, grid, config)
         how = "pnp"
         if placed is None and config.essential_min_inliers > 0 and pairs:
             r, m = max(pairs, key=lambda rm: len(rm[1]))
-            c = 1.0 if c_shared is None else c_shared
+            c = 1.0 if shared[0] is None else shared[0]
             found_e = _essential_pose(feats[r].points[m[:, 0]], feats[v].points[m[:, 1]], _scaled(k[r], c),
                                       _scaled(k[v], c), ext[r], d[r] * scale[r], d[v], config)
             if found_e is not None and _scale_ok(found_e[1], config):
                 placed, how = (*found_e, None), "essential"
         if placed is None:
-            continue
+            return False
         ext_v, scale_v, n_inliers, c = placed
-        if c is not None and c_shared is None:
-            c_shared = c
+        if c is not None and shared[0] is None:
+            shared[0] = c
         ext[v], scale[v] = ext_v, scale_v
         solved[v], inliers[v], method[v] = True, n_inliers, how
-    c_shared = 1.0 if c_shared is None else c_shared
+        return True
+
+    for v in range(1, s):
+        place(v, feats, [r for r in range(v) if solved[r]], 0.0)
+    affine: list[Features] = []
+    if config.affine_tilt > 1 and not all(solved):
+        affine = _affine_features(detail, images.shape[-2:], config)
+        for v in range(1, s):
+            if not solved[v] and place(v, affine, [r for r in range(s) if solved[r]], 1.0):
+                keypoints[v] = "asift"
+    c_shared = 1.0 if shared[0] is None else shared[0]
     dtype = extrinsics.dtype
     return SolvedCameras(
         extrinsics=torch.tensor(np.stack(ext), dtype=dtype),
         intrinsics=torch.tensor(np.stack([_scaled(kk, c_shared) for kk in k]), dtype=intrinsics.dtype),
         depth_scale=torch.tensor(scale, dtype=dtype), solved=solved, inliers=inliers,
-        focal_factor=[c_shared] * s, method=method, features=feats)
+        focal_factor=[c_shared] * s, method=method, keypoints=keypoints, features=feats, affine_features=affine)
+
+
+def _affine_features(detail: torch.Tensor, size: tuple[int, int], config: MatchConfig) -> list[Features]:
+    """ASIFT keypoints of each view, detected on copies at most ``config.affine_detail`` times ``size``.
+
+    Args:
+        detail: the views at an integer multiple of the model size (or at it) [V, 3, f·H, f·W]
+        size: the model size (H, W)
+        config: settings
+    """
+    h, w = int(size[0]), int(size[1])
+    f = detail.shape[-1] / w
+    if f > config.affine_detail:
+        f = max(1, int(config.affine_detail))
+        detail = torch.nn.functional.interpolate(detail.float(), size=(h * f, w * f), mode="area")
+    return [detect(detail[i], upsample=config.upsample, scale=detail.shape[-1] / w, max_tilt=config.affine_tilt)
+            for i in range(detail.shape[0])]
 
 
 def solve_target_cameras(images: torch.Tensor, sources: SolvedCameras, source_depths: torch.Tensor,
                          extrinsics: torch.Tensor, intrinsics: torch.Tensor,
-                         config: MatchConfig | None = None, match_images: torch.Tensor | None = None) -> SolvedCameras:
+                         config: MatchConfig | None = None, match_images: torch.Tensor | None = None,
+                         source_images: torch.Tensor | None = None) -> SolvedCameras:
     """Solve each target view's camera against the solved sources alone (leakage-free).
 
     Candidates are the points of each solved source alone and of all of them together; the pose with
     the best inlier count and share wins (a wrongly placed source then cannot drag a target along).
+    A target SIFT does not place is tried again with ASIFT keypoints (``config.affine_tilt``), for
+    which the sources' own are needed: those of their solve, else detected on ``source_images``.
 
     Args:
         images: target RGB in [0, 1] [T, 3, H, W]
@@ -406,6 +447,9 @@ def solve_target_cameras(images: torch.Tensor, sources: SolvedCameras, source_de
         config: settings
         match_images: the targets at an integer multiple of the model size, to detect keypoints on (as
             for the sources), or None [T, 3, f·H, f·W]
+        source_images: the sources as the sources' solve detected on (its ``match_images``, else its
+            images), for the ASIFT fallback; None: no fallback unless that solve detected ASIFT
+            keypoints itself [S, 3, f·H, f·W]
 
     Returns:
         The target cameras (``depth_scale`` all 1).
@@ -418,17 +462,17 @@ def solve_target_cameras(images: torch.Tensor, sources: SolvedCameras, source_de
     t = images.shape[0]
     ext = [_np(extrinsics[i]) for i in range(t)]
     k = [_np(intrinsics[i]) for i in range(t)]
-    solved, inliers, factor = [False] * t, [0] * t, [1.0] * t
+    solved, inliers, factor, keypoints = [False] * t, [0] * t, [1.0] * t, ["sift"] * t
     detail_scale = 1.0 if match_images is None else match_images.shape[-1] / images.shape[-1]
     detail = images if match_images is None else match_images
-    for v in range(t):
-        feats = detect(detail[v], upsample=config.upsample, scale=detail_scale)
+
+    def place(v: int, feats: Features, src_feats: list[Features], distinct_px: float) -> bool:
         sets = []
         for r in placed:
-            m = match(sources.features[r], feats, ratio=config.ratio)
+            m = match(src_feats[r], feats, ratio=config.ratio, distinct_px=distinct_px)
             if len(m) == 0:
                 continue
-            p = sources.features[r].points[m[:, 0]]
+            p = src_feats[r].points[m[:, 0]]
             sets.append((_unproject(p, _sample(src_d[r], p), src_k[r], src_ext[r]), feats.points[m[:, 1]] + 0.5))
         if len(sets) > 1:
             sets.append((np.concatenate([w for w, _ in sets]), np.concatenate([p for _, p in sets])))
@@ -438,15 +482,28 @@ def solve_target_cameras(images: torch.Tensor, sources: SolvedCameras, source_de
             if found is not None and (best is None or _score(found[0], len(world)) > best[0]):
                 best = (_score(found[0], len(world)), found[0], found[1])
         if best is None:
-            continue
+            return False
         _, pose, c = best
         ext[v] = np.concatenate([pose.rot, pose.trans[:, None]], axis=1)
         k[v] = _scaled(k[v], c)
         solved[v], inliers[v], factor[v] = True, int(pose.inliers.sum()), c
+        return True
+
+    for v in range(t):
+        place(v, detect(detail[v], upsample=config.upsample, scale=detail_scale), sources.features, 0.0)
+    left = [v for v in range(t) if not solved[v]]
+    if config.affine_tilt > 1 and left and placed:
+        src_affine = sources.affine_features
+        if not src_affine and source_images is not None:
+            src_affine = _affine_features(source_images, images.shape[-2:], config)
+        if src_affine:
+            for v, feats in zip(left, _affine_features(detail[left], images.shape[-2:], config), strict=True):
+                if place(v, feats, src_affine, 1.0):
+                    keypoints[v] = "asift"
     return SolvedCameras(torch.tensor(np.stack(ext), dtype=extrinsics.dtype),
                          torch.tensor(np.stack(k), dtype=intrinsics.dtype),
                          torch.ones(t, dtype=extrinsics.dtype), solved, inliers, factor,
-                         method=["pnp" if ok else "network" for ok in solved])
+                         method=["pnp" if ok else "network" for ok in solved], keypoints=keypoints)
 
 
 def move_gaussians(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, view: torch.Tensor,

@@ -418,7 +418,7 @@ def _matched(pred, src: torch.Tensor, tar: torch.Tensor, tar_ext: torch.Tensor, 
     s = src.shape[0]
     scene = matched_scene(pred, src, match_images=detail[:s])
     targets = solve_target_cameras(tar, scene.solved, pred.depth[0].float(), tar_ext.float(), tar_k.float(),
-                                   match_images=detail[s:])
+                                   match_images=detail[s:], source_images=detail[:s])
     g = (scene.means, scene.quats, scene.scales, pred.opacities[0], pred.colors[0])
     counts = (sum(scene.solved.solved[1:]) + sum(targets.solved), src.shape[0] - 1 + tar.shape[0])
     return g, scene.extrinsics, targets.extrinsics, targets.intrinsics, counts, scene.depth

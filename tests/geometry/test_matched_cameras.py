@@ -154,7 +154,8 @@ def test_a_view_pnp_cannot_place_is_placed_from_the_essential_matrix():
     start = ext.clone()
     start[1] = ext[0]  # the network's "no motion"
     assert _angle(start[1, :, :3], ext[1, :, :3]) > 30
-    without = solve_source_cameras(views.images, bent, start, k, MatchConfig(focal_steps=1, essential_min_inliers=0))
+    first_try = MatchConfig(focal_steps=1, essential_min_inliers=0, affine_tilt=0)
+    without = solve_source_cameras(views.images, bent, start, k, first_try)
     assert without.solved == [True, False] and without.method == ["reference", "network"]
     src = solve_source_cameras(views.images, bent, start, k, MatchConfig(focal_steps=1))
     assert src.solved == [True, True] and src.method == ["reference", "essential"] and src.inliers[1] >= 50
@@ -166,4 +167,40 @@ def test_a_view_pnp_cannot_place_is_placed_from_the_essential_matrix():
     # a depth that disagrees with the triangulation beyond one factor gives no pose
     noisy = torch.stack([bent[0] * torch.exp(torch.randn(112, 196, generator=torch.Generator().manual_seed(0))),
                          depth[1]])
-    assert solve_source_cameras(views.images, noisy, start, k, MatchConfig(focal_steps=1)).solved == [True, False]
+    sift_only = MatchConfig(focal_steps=1, affine_tilt=0)
+    assert solve_source_cameras(views.images, noisy, start, k, sift_only).solved == [True, False]
+
+
+def test_a_source_neither_sift_try_places_is_placed_with_asift_keypoints():
+    """The bent-depth view above with the essential matrix off: ASIFT's many more matches on this 35° turn
+    give PnP its consensus. Measured: 588 inliers, 0.19° off, depth scale 0.965."""
+    views, depth = SyntheticScene(1_000_006, SyntheticConfig(size=(112, 196))).views([0, 10])
+    ext, k = views.cameras.extrinsics, views.cameras.intrinsics
+    u = torch.linspace(-0.5, 0.5, 196)
+    v = torch.linspace(-0.5, 0.5, 112)[:, None]
+    bent = torch.stack([depth[0] * torch.exp(0.5 * torch.cos(6 * u) * torch.cos(6 * v)), depth[1]])
+    start = ext.clone()
+    start[1] = ext[0]
+    src = solve_source_cameras(views.images, bent, start, k, MatchConfig(focal_steps=1, essential_min_inliers=0))
+    assert src.solved == [True, True] and src.method == ["reference", "pnp"]
+    assert src.keypoints == ["sift", "asift"] and src.inliers[1] >= 200
+    assert _angle(src.extrinsics[1, :, :3], ext[1, :, :3]) < 1.0
+    assert float(src.depth_scale[1]) == pytest.approx(1.0, abs=0.1)
+    assert src.summary()["keypoints"] == ["sift", "asift"] and len(src.affine_features) == 2
+
+
+def test_a_target_sift_cannot_place_is_placed_with_asift_keypoints():
+    """A target 59° from its source, with a ratio test strict enough (0.6) that SIFT's matches give no pose:
+    the second try with ASIFT keypoints (the sources' detected on ``source_images``) places it. Without
+    those images there is no second try. Measured: 919 inliers, 0.33° off."""
+    views, depth = SyntheticScene(1_000_013, SyntheticConfig(size=(112, 196))).views([0, 22])
+    ext, k = views.cameras.extrinsics, views.cameras.intrinsics
+    config = MatchConfig(focal_steps=1, ratio=0.6)
+    src = solve_source_cameras(views.images[:1], depth[:1], ext[:1], k[:1], config)
+    assert src.affine_features == []  # every source placed: no ASIFT keypoints detected
+    plain = solve_target_cameras(views.images[1:], src, depth[:1], ext[:1], k[1:], config)
+    assert plain.solved == [False] and plain.method == ["network"]
+    torch.testing.assert_close(plain.extrinsics, ext[:1])  # the network's camera kept (here: the source's)
+    t = solve_target_cameras(views.images[1:], src, depth[:1], ext[:1], k[1:], config, source_images=views.images[:1])
+    assert t.solved == [True] and t.keypoints == ["asift"] and t.inliers[0] >= 200
+    assert _angle(t.extrinsics[0, :, :3], ext[1, :, :3]) < 1.0
