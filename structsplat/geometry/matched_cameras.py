@@ -6,7 +6,8 @@ camera can be solved from them the way a visual-odometry front end does: SIFT ma
 and views already placed, 3-D points from the placed views' depths, and a perspective-n-point pose
 (OpenCV's EPnP inside RANSAC, then Levenberg-Marquardt on the inliers). The same idea as VGGT's demo
 refining its predicted cameras by bundle adjustment on tracked points; this is the light version
-(about 1.1–1.4 s for the demo's two views on 2 cores, keypoints on 336×588 copies).
+(about 1.1–1.4 s for the demo's two views on 2 cores, keypoints on 336×588 copies; 3.7 s with the
+ASIFT second try that its unplaced second view gets).
 
 What is solved, per view:
 
@@ -32,8 +33,19 @@ step-6400 weights) PnP left 24 second sources unplaced; the fallback placed 8 of
 cases' target PSNR rose from 22.82 to 23.69 dB, and on the held-out cases from 24.23 to 24.81 dB
 (rotation 6.20° either way: the targets were already placed against the first source).
 
-A view that neither places keeps the network's camera (and depth scale 1); ``solved`` says which did
-and ``method`` how. The first view is the reference and keeps the network's camera.
+A view that SIFT leaves unplaced (sources after both tries, targets after PnP) gets a **second try with
+ASIFT keypoints** (affine-simulated SIFT, OpenCV's ``AffineFeature``; ``affine_tilt``): surfaces seen
+from directions 40–60° apart match there where plain SIFT finds a few dozen matches, at 3–10× its
+detection time, so it runs only for the views that need it, on copies at most twice the model size
+(0.5 s a view at 224×392). Views SIFT places are never touched. On 30 development scenes it cut the
+targets left to the network's camera from 12 to 4 of 90 and their mean rotation error from 7.57° to
+5.59°; on the 50 held-out cases the views solved rose from 86 to 97 %, the target PSNR from 24.87 to
+25.52 dB and the rotation error fell from 6.08° to 5.75° (step-8800 weights; ``docs/benchmarks.md``,
+session 11). Used for every view (session 9), ASIFT had made the held-out rotation worse.
+
+A view that none of this places keeps the network's camera (and depth scale 1); ``solved`` says which
+did, ``method`` how and ``keypoints`` with which. The first view is the reference and keeps the
+network's camera.
 
 Source views are solved from source views only, and each target from the sources alone, never from
 other targets: the same leakage-free split as the paper's two-stream target alignment (a target's
