@@ -38,14 +38,16 @@
 #   and the trial of the scale-invariant log-depth term (its schedule is in the config):
 #            .venv/bin/structsplat train examples/train_lite_depth.yaml \
 #                --resume-from /work/runs/lite-gtcam2/checkpoints/step_0006400 --output_dir=/work/runs/lite-depth
-#   begun at the end of session 10, not measured: the same recipe on from the shipped step 8800, 2e-4 to
-#   step 11500, then a cosine decay to 0 at step 12000:
+#   the same recipe on from the shipped step 8800, 2e-4 to step 10800, then a cosine decay to 0 at step
+#   11200 (begun at the end of session 10 with --steps=12000 --schedule.stable_ratio=0.9333333333333333
+#   --schedule.decay_ratio=0.041666666666666664 and resumed at step 9500 with the schedule below; the
+#   learning rate is the constant 2e-4 to step 10800 under both):
 #            .venv/bin/structsplat train examples/train_lite_gtcam.yaml \
-#                --resume-from /work/runs/lite-gtcam3/checkpoints/step_0008800 --steps=12000 \
-#                --schedule.stable_ratio=0.9333333333333333 --schedule.decay_ratio=0.041666666666666664 \
+#                --resume-from /work/runs/lite-gtcam3/checkpoints/step_0008800 --steps=11200 \
+#                --schedule.stable_ratio=0.9375 --schedule.decay_ratio=0.03571428571428571 \
 #                --output_dir=/work/runs/lite-gtcam4
-#            tools/train_lite.sh /work/runs/lite-gtcam4 1 examples/train_lite_gtcam.yaml --steps=12000 \
-#                --schedule.stable_ratio=0.9333333333333333 --schedule.decay_ratio=0.041666666666666664  (to continue)
+#            tools/train_lite.sh /work/runs/lite-gtcam4 1 examples/train_lite_gtcam.yaml --steps=11200 \
+#                --schedule.stable_ratio=0.9375 --schedule.decay_ratio=0.03571428571428571   (to continue)
 # Resumes from RUN_DIR's latest checkpoint when there is one, else starts; never runs two at once.
 # Log: RUN_DIR.log. Stop with: pkill -f "structsplat_cli train"  (checkpoints every ckpt_every steps).
 set -euo pipefail
