@@ -372,10 +372,11 @@ def solve_source_cameras(images: torch.Tensor, depths: torch.Tensor, extrinsics:
     ext = [_np(extrinsics[i]) for i in range(s)]
     k = [_np(intrinsics[i]) for i in range(s)]
     scale = [1.0] * s
-    solved, inliers, shared = [True] + [False] * (s - 1), [0] * s, [None]
+    solved, inliers, c_shared = [True] + [False] * (s - 1), [0] * s, None
     method, keypoints = ["reference"] + ["network"] * (s - 1), ["sift"] * s
 
     def place(v: int, feats: list[Features], refs: list[int], distinct_px: float) -> bool:
+        nonlocal c_shared
         pairs = [(r, match(feats[r], feats[v], ratio=config.ratio, distinct_px=distinct_px)) for r in refs]
         pixels = np.concatenate([feats[v].points[m[:, 1]] for _, m in pairs]) if pairs else np.zeros((0, 2))
 
@@ -386,12 +387,12 @@ def solve_source_cameras(images: torch.Tensor, depths: torch.Tensor, extrinsics:
                 chunks.append(_unproject(p, _sample(d[r], p) * scale[r], _scaled(k[r], c), ext[r]))
             return np.concatenate(chunks) if chunks else np.zeros((0, 3))
 
-        grid = config.grid() if shared[0] is None else np.array([shared[0]])
+        grid = config.grid() if c_shared is None else np.array([c_shared])
         placed = _place_by_pnp(points_for, pairs, pixels, feats, d, k, ext, v, grid, config)
         how = "pnp"
         if placed is None and config.essential_min_inliers > 0 and pairs:
             r, m = max(pairs, key=lambda rm: len(rm[1]))
-            c = 1.0 if shared[0] is None else shared[0]
+            c = 1.0 if c_shared is None else c_shared
             found_e = _essential_pose(feats[r].points[m[:, 0]], feats[v].points[m[:, 1]], _scaled(k[r], c),
                                       _scaled(k[v], c), ext[r], d[r] * scale[r], d[v], config)
             if found_e is not None and _scale_ok(found_e[1], config):
@@ -399,8 +400,8 @@ def solve_source_cameras(images: torch.Tensor, depths: torch.Tensor, extrinsics:
         if placed is None:
             return False
         ext_v, scale_v, n_inliers, c = placed
-        if c is not None and shared[0] is None:
-            shared[0] = c
+        if c is not None and c_shared is None:
+            c_shared = c
         ext[v], scale[v] = ext_v, scale_v
         solved[v], inliers[v], method[v] = True, n_inliers, how
         return True
@@ -413,7 +414,7 @@ def solve_source_cameras(images: torch.Tensor, depths: torch.Tensor, extrinsics:
         for v in range(1, s):
             if not solved[v] and place(v, affine, [r for r in range(s) if solved[r]], 1.0):
                 keypoints[v] = "asift"
-    c_shared = 1.0 if shared[0] is None else shared[0]
+    c_shared = 1.0 if c_shared is None else c_shared
     dtype = extrinsics.dtype
     return SolvedCameras(
         extrinsics=torch.tensor(np.stack(ext), dtype=dtype),
