@@ -49,6 +49,8 @@
 #            tools/train_lite.sh /work/runs/lite-gtcam4 1 examples/train_lite_gtcam.yaml --steps=11200 \
 #                --schedule.stable_ratio=0.9375 --schedule.decay_ratio=0.03571428571428571   (to continue)
 # Resumes from RUN_DIR's latest checkpoint when there is one, else starts; never runs two at once.
+# With THREADS below the machine's cores the next batch is drawn ahead in a thread (data.prefetch);
+# runs started by hand beside this one should pass --data.prefetch=false.
 # Log: RUN_DIR.log. Stop with: pkill -f "structsplat_cli train"  (checkpoints every ckpt_every steps).
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -55,11 +55,13 @@ from structsplat.train.correspondence import correspondence_targets
 from structsplat.train.engines import make_engine, require_strategy
 from structsplat.train.losses import GeometryLoss, StructSplatLoss, wsd_factor
 from structsplat.train.runtime import (
+    BatchPrefetch,
     DistInfo,
     MetricsLog,
     autocast_dtype,
     init_distributed,
     pick_device,
+    prefetch_wanted,
     shutdown_distributed,
 )
 from structsplat.train.step import Batch, TrainStep, freeze, trainable_parameters
@@ -375,7 +377,7 @@ def train(config: TrainConfig, *, resume: bool | str | os.PathLike[str] = False,
 
 #: keys that may differ between a run and its resumption without changing what is trained
 _RESUME_FREE = {"stop_after", "output_dir", "log_every", "ckpt_every", "keep_checkpoints", "tensorboard",
-                "eval_every", "eval_data", "eval_gap"}
+                "eval_every", "eval_data", "eval_gap", "data.prefetch"}
 
 #: summary keys of a held-out evaluation, as logged (``eval_`` + key)
 _EVAL_KEYS = ("psnr", "ssim", "nearest_psnr", "depth_absrel", "rot_err_deg", "rot_identity_deg", "trans_err_rel")
@@ -503,6 +505,17 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
     checkpoint = state.folder if state else None
     t_log, steps_since = time.perf_counter(), 0
     end = cfg.steps if cfg.stop_after is None else min(cfg.steps, cfg.stop_after)
+
+    def index(step: int, micro: int) -> int:
+        return example_index(step, micro, info.rank, 0, grad_accum=cfg.grad_accum, world_size=info.world_size,
+                             batch_size=cfg.batch_size)
+
+    def following(step: int, micro: int) -> int | None:
+        if micro + 1 < cfg.grad_accum:
+            return index(step, micro + 1)
+        return index(step + 1, 0) if step + 1 < end else None
+
+    batches = BatchPrefetch(lambda i: data.batch(i, cfg.batch_size), enabled=prefetch_wanted(cfg.data.prefetch))
     try:
         for step in range(start, end):
             lr = cfg.optim.lr * wsd_factor(step, cfg.steps, cfg.schedule)
@@ -510,9 +523,8 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
             engine.zero_grad()
             sums: dict[str, float] = {}
             for micro in range(cfg.grad_accum):
-                first = example_index(step, micro, info.rank, 0, grad_accum=cfg.grad_accum,
-                                      world_size=info.world_size, batch_size=cfg.batch_size)
-                terms = engine.micro_step(data.batch(first, cfg.batch_size).to(device), micro)
+                batch = batches.get(index(step, micro), following(step, micro))
+                terms = engine.micro_step(batch.to(device), micro)
                 for k, v in terms.as_floats().items():
                     sums[k] = sums.get(k, 0.0) + v / cfg.grad_accum
             grad_norm = engine.finish()
@@ -549,6 +561,7 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
                 if info.main:
                     prune_checkpoints(run_dir, cfg.keep_checkpoints)
     finally:
+        batches.close()
         bar.close()
         logs.close()
     return TrainResult(run_dir, max(end, start), checkpoint, last, notes, model)

@@ -8,20 +8,27 @@
   Rendering and the loss are always float32.
 - Logs (rank 0 only): ``metrics.jsonl`` (one JSON object per logged step), TensorBoard scalars
   when ``torch.utils.tensorboard`` is importable (otherwise one note says it is skipped).
+- Data: the next batch is drawn in one background thread while a step computes, by default where
+  torch's threads leave a core free (:class:`BatchPrefetch`, ``data.prefetch``).
 """
 
 from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 import torch
 import torch.distributed as dist
 
-__all__ = ["DistInfo", "MetricsLog", "autocast_dtype", "init_distributed", "pick_device", "shutdown_distributed"]
+__all__ = ["BatchPrefetch", "DistInfo", "MetricsLog", "autocast_dtype", "init_distributed", "pick_device",
+           "prefetch_wanted", "shutdown_distributed"]
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -163,3 +170,53 @@ def read_metrics(run_dir: str | os.PathLike[str]) -> list[dict[str, Any]]:
     """The records of a run's ``metrics.jsonl``, in order."""
     path = Path(run_dir) / "metrics.jsonl"
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def prefetch_wanted(setting: bool | None) -> bool:
+    """Whether to draw batches ahead: ``setting``, or where None, whether torch's threads leave a core free."""
+    if setting is not None:
+        return setting
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return torch.get_num_threads() < cores
+
+
+class BatchPrefetch(Generic[T]):
+    """Draws the batch of the next index in one background thread while the current step computes.
+
+    Procedural scenes are ray-cast on the CPU: a batch of ``structsplat-lite``'s recipe (2 sources +
+    4 targets at 112×196) takes 0.38 s to draw against a 2.9 s step at one thread, so drawn in line it
+    adds 13 % to every step, while the second core of a 2-core machine waits. A batch is a function of
+    its index alone (:meth:`structsplat.train.loop.TrainingData.batch`), so drawing it ahead changes
+    when it is drawn, nothing else; at most one draw runs at a time. Written here rather than with
+    torch's ``DataLoader``, whose workers are processes fed from a sampler: the loop's indices are its
+    own (:func:`~structsplat.train.loop.example_index`) and one thread is all this needs.
+
+    Args:
+        draw: the batch of an index
+        enabled: False draws every batch in line, when it is asked for
+    """
+
+    def __init__(self, draw: Callable[[int], T], enabled: bool = True) -> None:
+        self._draw = draw
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="structsplat-data") if enabled else None
+        self._ahead: tuple[int, Future[T]] | None = None
+
+    def get(self, index: int, next_index: int | None = None) -> T:
+        """The batch of ``index`` (drawn ahead if it was the one announced), then start on ``next_index``."""
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None and ahead[0] == index:
+            item = ahead[1].result()
+        else:
+            if ahead is not None:
+                ahead[1].result()  # a draw announced but not asked for: let it end before the next one
+            item = self._draw(index)
+        if self._pool is not None and next_index is not None:
+            self._ahead = (next_index, self._pool.submit(self._draw, next_index))
+        return item
+
+    def close(self) -> None:
+        """Wait for a draw under way and stop the thread."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        self._ahead = None
