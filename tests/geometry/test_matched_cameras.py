@@ -142,17 +142,25 @@ def test_a_view_whose_depth_is_twice_off_in_scale_is_not_kept(scene):
     assert unbounded.solved == [True, True] and float(unbounded.depth_scale[1]) == pytest.approx(2.0, rel=0.05)
 
 
-def test_a_view_pnp_cannot_place_is_placed_from_the_essential_matrix():
-    """The reference's depth bent by a smooth bump (up to e^±0.5): PnP at the network's focal length finds
-    no consensus on this 35° turn; the essential matrix of the same matches places the view, and the
-    bent depth still gives its scale. Measured: 89 inliers, 1.80° off, depth scale 0.964."""
+@pytest.fixture(scope="module")
+def bent_reference():
+    """A 35° turn whose reference depth is bent by a smooth bump (up to e^±0.5), the second view starting
+    at the network's "no motion": (views, true depth, true cameras, intrinsics, bent depth, start)."""
     views, depth = SyntheticScene(1_000_006, SyntheticConfig(size=(112, 196))).views([0, 10])
     ext, k = views.cameras.extrinsics, views.cameras.intrinsics
     u = torch.linspace(-0.5, 0.5, 196)
     v = torch.linspace(-0.5, 0.5, 112)[:, None]
     bent = torch.stack([depth[0] * torch.exp(0.5 * torch.cos(6 * u) * torch.cos(6 * v)), depth[1]])
     start = ext.clone()
-    start[1] = ext[0]  # the network's "no motion"
+    start[1] = ext[0]
+    return views, depth, ext, k, bent, start
+
+
+def test_a_view_pnp_cannot_place_is_placed_from_the_essential_matrix(bent_reference):
+    """With the bent reference depth PnP at the network's focal length finds no consensus; the essential
+    matrix of the same matches places the view, and the bent depth still gives its scale. Measured: 89
+    inliers, 1.80° off, depth scale 0.964."""
+    views, depth, ext, k, bent, start = bent_reference
     assert _angle(start[1, :, :3], ext[1, :, :3]) > 30
     first_try = MatchConfig(focal_steps=1, essential_min_inliers=0, affine_tilt=0)
     without = solve_source_cameras(views.images, bent, start, k, first_try)
@@ -171,16 +179,10 @@ def test_a_view_pnp_cannot_place_is_placed_from_the_essential_matrix():
     assert solve_source_cameras(views.images, noisy, start, k, sift_only).solved == [True, False]
 
 
-def test_a_source_neither_sift_try_places_is_placed_with_asift_keypoints():
-    """The bent-depth view above with the essential matrix off: ASIFT's many more matches on this 35° turn
-    give PnP its consensus. Measured: 588 inliers, 0.19° off, depth scale 0.965."""
-    views, depth = SyntheticScene(1_000_006, SyntheticConfig(size=(112, 196))).views([0, 10])
-    ext, k = views.cameras.extrinsics, views.cameras.intrinsics
-    u = torch.linspace(-0.5, 0.5, 196)
-    v = torch.linspace(-0.5, 0.5, 112)[:, None]
-    bent = torch.stack([depth[0] * torch.exp(0.5 * torch.cos(6 * u) * torch.cos(6 * v)), depth[1]])
-    start = ext.clone()
-    start[1] = ext[0]
+def test_a_source_neither_sift_try_places_is_placed_with_asift_keypoints(bent_reference):
+    """The bent reference with the essential matrix off: ASIFT's many more matches on this 35° turn give
+    PnP its consensus. Measured: 588 inliers, 0.19° off, depth scale 0.965."""
+    views, _, ext, k, bent, start = bent_reference
     src = solve_source_cameras(views.images, bent, start, k, MatchConfig(focal_steps=1, essential_min_inliers=0))
     assert src.solved == [True, True] and src.method == ["reference", "pnp"]
     assert src.keypoints == ["sift", "asift"] and src.inliers[1] >= 200
