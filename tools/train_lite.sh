@@ -39,9 +39,10 @@
 #            .venv/bin/structsplat train examples/train_lite_depth.yaml \
 #                --resume-from /work/runs/lite-gtcam2/checkpoints/step_0006400 --output_dir=/work/runs/lite-depth
 #   the same recipe on from the shipped step 8800, 2e-4 to step 10800, then a cosine decay to 0 at step
-#   11200 (begun at the end of session 10 with --steps=12000 --schedule.stable_ratio=0.9333333333333333
-#   --schedule.decay_ratio=0.041666666666666664 and resumed at step 9500 with the schedule below; the
-#   learning rate is the constant 2e-4 to step 10800 under both):
+#   11200, measured in session 11 and not shipped (docs/benchmarks.md); begun at the end of session 10
+#   with --steps=12000 --schedule.stable_ratio=0.9333333333333333 --schedule.decay_ratio=0.041666666666666664
+#   and resumed at step 9500 with the schedule below (the learning rate is the constant 2e-4 to step
+#   10800 under both):
 #            .venv/bin/structsplat train examples/train_lite_gtcam.yaml \
 #                --resume-from /work/runs/lite-gtcam3/checkpoints/step_0008800 --steps=11200 \
 #                --schedule.stable_ratio=0.9375 --schedule.decay_ratio=0.03571428571428571 \
