@@ -854,8 +854,9 @@ def test_batch_one_unusable_input_among_good_ones(tmp_path):
 
 def _python_cli(args: list, patch: str = "") -> list[str]:
     """``python -c`` running the CLI's entry point after ``patch`` (the allocator re-run is off so the
-    patch stays in the process)."""
-    code = "import sys\n" + textwrap.dedent(patch) + (
+    patch stays in the process). Ctrl-C is Python's KeyboardInterrupt in it even where the test runner
+    was started in the background (``make test &``), whose children inherit SIGINT ignored."""
+    code = "import signal, sys\nsignal.signal(signal.SIGINT, signal.default_int_handler)\n" + textwrap.dedent(patch) + (
         "\nfrom structsplat_cli.main import main\n"
         f"sys.argv = ['structsplat', *{[str(a) for a in args]!r}]\nmain()\n")
     return [sys.executable, "-c", code]

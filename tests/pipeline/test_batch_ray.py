@@ -64,8 +64,11 @@ def inputs(tmp_path_factory, fox, apple_video) -> list[Path]:
 
 
 def _cli(args: list, *, patch: str = "", after: str = "") -> list[str]:
-    """``python -c`` running the CLI after ``patch``; ``after`` runs at exit (the allocator re-run is off)."""
-    code = ("import sys, atexit\n" + textwrap.dedent(patch) + "\n"
+    """``python -c`` running the CLI after ``patch``; ``after`` runs at exit (the allocator re-run is off).
+    Ctrl-C is Python's KeyboardInterrupt in it even where the test runner was started in the background
+    (``make test &``), whose children inherit SIGINT ignored."""
+    code = ("import signal, sys, atexit\nsignal.signal(signal.SIGINT, signal.default_int_handler)\n"
+            + textwrap.dedent(patch) + "\n"
             + (f"def _after():\n{textwrap.indent(textwrap.dedent(after), '    ')}\natexit.register(_after)\n"
                if after else "")
             + "from structsplat_cli.main import main\n"
