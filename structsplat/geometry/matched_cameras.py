@@ -39,9 +39,9 @@ from directions 40–60° apart match there where plain SIFT finds a few dozen m
 detection time, so it runs only for the views that need it, on copies at most twice the model size
 (0.5 s a view at 224×392). Views SIFT places are never touched. On 30 development scenes it cut the
 targets left to the network's camera from 12 to 4 of 90 and their mean rotation error from 7.57° to
-5.59°; on the 50 held-out cases the views solved rose from 86 to 97 %, the target PSNR from 24.87 to
-25.52 dB and the rotation error fell from 6.08° to 5.75° (step-8800 weights; ``docs/benchmarks.md``,
-session 11). Used for every view (session 9), ASIFT had made the held-out rotation worse.
+5.59°; on the 50 held-out cases the views solved rose from 86 to 97 %, the target PSNR from 24.89 to
+25.52 dB and the rotation error fell from 6.06° to 5.75° at one thread (at two: 24.87 → 25.33 dB,
+6.08° → 5.93°; step-8800 weights, ``docs/benchmarks.md``, session 11). Used for every view (session 9), ASIFT had made the held-out rotation worse.
 
 A view that none of this places keeps the network's camera (and depth scale 1); ``solved`` says which
 did, ``method`` how and ``keypoints`` with which. The first view is the reference and keeps the
