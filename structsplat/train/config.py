@@ -109,10 +109,9 @@ class DataConfig:
             (``SyntheticConfig.look_jitter_deg``; 0: the camera path alone)
         prefetch: draw the next batch in a background thread while a step computes
             (:class:`~structsplat.train.runtime.BatchPrefetch`; the same batches either way). None
-            (the default): only where the step's torch threads leave a core free. On 2 cores, the
-            lite recipe alone at 1 thread: 0.389 → 0.445 steps/s with it; at 2 threads it would cost
-            0.603 → 0.542; two 1-thread runs side by side lose with it too (0.396 / 0.376 → 0.367 /
-            0.347), so set false where runs share a machine
+            (the default): only where the step's torch threads leave a core free. Without a free core
+            it costs steps, so set false where runs share a machine (figures: docs/benchmarks.md,
+            structsplat-lite, session 11)
     """
 
     roots: list[str] = field(default_factory=list)
