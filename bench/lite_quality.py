@@ -7,7 +7,8 @@ Held-out cases are the procedural scenes ``synthetic:1000000+N`` (training uses 
 (:func:`structsplat.train.evaluate.evaluate`, two-stream camera alignment, 256×256 centre crops)
 at the model's size, textures mipmapped (``--point-sampled``: as drawn before session 7). For each
 model it prints target PSNR and SSIM, the nearest-source baseline
-(the closest source image shown at the target), source depth AbsRel (median-scaled), and the
+(the closest source image shown at the target), source depth AbsRel (median-scaled; over the pixels
+that see a surface, and over every pixel with the sky dome at its drawn radius), and the
 rotation and centre-direction errors of the target cameras, with the network's cameras and with
 the cameras solved from feature matches on its depths (``--cameras``; what ``reconstruct`` uses for
 structsplat-lite, :mod:`structsplat.camera_source`); the same model with random weights (same seed)
@@ -29,8 +30,8 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 HELD_OUT = 1_000_000
-COLUMNS = ("psnr", "ssim", "nearest_psnr", "nearest_ssim", "depth_absrel", "rot_err_deg", "rot_identity_deg",
-           "trans_err_rel")
+COLUMNS = ("psnr", "ssim", "nearest_psnr", "nearest_ssim", "depth_absrel", "depth_absrel_all", "rot_err_deg",
+           "rot_identity_deg", "trans_err_rel")
 
 
 def _row(label: str, summary: dict) -> str:
@@ -80,8 +81,9 @@ def main(argv: list[str] | None = None) -> int:
         runs.append((f"{loaded.name} on examples/apple_video (no poses)", model, video))
     results = {}
     print("| model | cases | PSNR | SSIM | nearest-source PSNR | nearest-source SSIM | depth AbsRel | "
-          "target rot. err (°) | no-rotation baseline (°) | target centre err (× scene depth) |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+          "depth AbsRel, sky dome too | target rot. err (°) | no-rotation baseline (°) | "
+          "target centre err (× scene depth) |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     modes = ("network", "matched") if args.cameras == "both" else (args.cameras,)
     for label, net, cs in runs:
         for mode in modes:

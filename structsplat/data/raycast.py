@@ -223,8 +223,10 @@ def sample_texture_lod(levels: list[np.ndarray], uv: np.ndarray, lod: np.ndarray
 
 
 def cast(layout: Layout, origin: np.ndarray, dirs: np.ndarray,
-         pixel_angle: np.ndarray | float | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Colour [N, 3] and ray length [N] of rays from one origin [3] along unit ``dirs`` [N, 3].
+         pixel_angle: np.ndarray | float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Colour [N, 3], ray length [N] and emissive hit [N] of rays from one origin [3] along unit ``dirs`` [N, 3].
+
+    A ray's first hit is emissive where its texture is not lit (``Layout.lit``): the sky dome.
 
     Args:
         layout: the scene
@@ -266,5 +268,6 @@ def cast(layout: Layout, origin: np.ndarray, dirs: np.ndarray,
             shade = layout.ambient + (1 - layout.ambient) * np.clip(normal[sel] @ layout.light, 0, None)
             c = c * shade[:, None]
         color[sel] = c
+    emissive = ~np.asarray(layout.lit, bool)[tex]
     best_t = np.where(np.isfinite(best_t), best_t, 1e3)  # nothing escapes the room or the dome
-    return np.clip(color, 0, 1), best_t
+    return np.clip(color, 0, 1), best_t, emissive

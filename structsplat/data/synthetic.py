@@ -12,7 +12,10 @@ the model's 16:9-like size, as ``reconstruct`` resizes without cropping).
 Rays are cast exactly (analytic intersections with planes, boxes, spheres and capped cylinders,
 vectorised in numpy) through pixel centres ``(col + 0.5, row + 0.5)`` (the rasterizer's
 convention, ``docs/conventions.md``); depth is the camera-space z of the first hit, so every
-pixel has a finite depth (the sky dome is a sphere far away). Textures are mipmapped by each
+pixel has a finite depth (the sky dome is a sphere far away, its radius drawn per scene in 25–40 m;
+``with_sky`` says which pixels see it, since its depth is not one a camera could measure: the
+evaluation's AbsRel leaves them out, and training can leave them unsupervised,
+``data.synthetic_sky_depth``). Textures are mipmapped by each
 ray's footprint (``SyntheticConfig.mipmap``), so colours are what a camera would record, not
 aliased texel noise. Cameras are OpenCV axes, world-to-camera, in metres of a world with y up.
 
@@ -330,8 +333,10 @@ class SyntheticScene:
     def names(self) -> list[str]:
         return list(self.cameras.names)
 
-    def render(self, index: int) -> tuple[np.ndarray, np.ndarray]:
-        """Frame ``index``: RGB in [0, 1] [H, W, 3] float32 and camera-space depth [H, W] float32."""
+    def render(self, index: int, *, with_sky: bool = False):
+        """Frame ``index``: RGB in [0, 1] [H, W, 3] float32 and camera-space depth [H, W] float32, and
+        with ``with_sky`` the pixels that see the sky dome [H, W] bool (their depth is the dome's,
+        whose radius is drawn per scene and cannot be seen in the image: not a surface's depth)."""
         cam = self.cameras
         h, w, ss = cam.height, cam.width, self.config.supersample
         k = cam.intrinsics[index].double().numpy()
@@ -347,15 +352,18 @@ class SyntheticScene:
         origin = -rot.T @ t
         # a pixel's angular side along each ray: 1 / f at the centre, shrinking off-axis with the ray's length
         angle = 1.0 / (math.sqrt(k[0, 0] * k[1, 1]) * ss * norm) if self.config.mipmap else None
-        color, dist = cast(self.layout, origin, dirs.astype(np.float32), angle)
+        color, dist, sky = cast(self.layout, origin, dirs.astype(np.float32), angle)
         depth = (dist / norm).reshape(h * ss, w * ss)
         color = color.reshape(h * ss, w * ss, 3)
         if ss > 1:
             color = color.reshape(h, ss, w, ss, 3).mean(axis=(1, 3))
             depth = depth.reshape(h, ss, w, ss)[:, ss // 2, :, ss // 2]
+        sky = sky.reshape(h * ss, w * ss)[ss // 2::ss, ss // 2::ss]  # the ray the depth came from
+        if with_sky:
+            return color.astype(np.float32), depth.astype(np.float32), sky
         return color.astype(np.float32), depth.astype(np.float32)
 
-    def views(self, sample, size: tuple[int, int] | None = None, *, rebase: bool = True):
+    def views(self, sample, size: tuple[int, int] | None = None, *, rebase: bool = True, with_sky: bool = False):
         """Render the frames of a view sample as :class:`~structsplat.data.sampling.Views`, with depths.
 
         The frames are rendered at the scene's size; a portrait scene is transposed to landscape
@@ -366,9 +374,10 @@ class SyntheticScene:
             sample: a :class:`~structsplat.data.sampling.ViewSample` or frame indices [S]
             size: the model (height, width) (checked), or None
             rebase: express poses in the first view's camera frame
+            with_sky: also return which pixels see the sky dome (:meth:`render`)
 
         Returns:
-            (views, depth [S, H, W]) at the landscape size.
+            (views, depth [S, H, W]) at the landscape size, with ``with_sky`` also the sky [S, H, W] bool.
         """
         from structsplat.data.sampling import Views, ViewSample, rebase_on_first, transpose_cameras
         from structsplat.io.preprocess import Preprocessed
@@ -381,13 +390,14 @@ class SyntheticScene:
         if size is not None and tuple(size) != land:
             raise ValueError(f"synthetic scenes render at {land[0]}x{land[1]}; asked for {size[0]}x{size[1]} "
                              "(set the synthetic size to the model size)")
-        rendered = [self.render(i) for i in idx]
-        images = torch.from_numpy(np.stack([c for c, _ in rendered])).permute(0, 3, 1, 2)
-        depth = torch.from_numpy(np.stack([d for _, d in rendered]))
+        rendered = [self.render(i, with_sky=True) for i in idx]
+        images = torch.from_numpy(np.stack([c for c, _, _ in rendered])).permute(0, 3, 1, 2)
+        depth = torch.from_numpy(np.stack([d for _, d, _ in rendered]))
+        sky = torch.from_numpy(np.stack([m for _, _, m in rendered]))
         k = self.cameras.intrinsics[idx].double()
         ext = self.cameras.extrinsics[idx].double()
         if self.portrait:
-            images, depth = images.transpose(-1, -2), depth.transpose(-1, -2)
+            images, depth, sky = images.transpose(-1, -2), depth.transpose(-1, -2), sky.transpose(-1, -2)
             k, ext = transpose_cameras(k, ext)
         if rebase:
             ext = rebase_on_first(ext)
@@ -396,8 +406,10 @@ class SyntheticScene:
                        names=[self.cameras.names[i] for i in idx], roles=sample.roles)
         pre = Preprocessed(images=images.contiguous(), original_sizes=[(self.cameras.height, self.cameras.width)] * len(idx),
                            transposed=self.portrait, size=(h, w), notes=[])
-        return Views(images=images.contiguous(), cameras=cams, indices=idx, preprocessed=pre, rebased=rebase), \
-            depth.contiguous()
+        views = Views(images=images.contiguous(), cameras=cams, indices=idx, preprocessed=pre, rebased=rebase)
+        if with_sky:
+            return views, depth.contiguous(), sky.contiguous()
+        return views, depth.contiguous()
 
 
 def parse_synthetic_spec(spec: str) -> tuple[int, int]:

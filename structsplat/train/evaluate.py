@@ -114,7 +114,10 @@ class CaseResult:
         rot_err_deg: mean geodesic rotation error of the target cameras in degrees
         trans_err_rel: mean target centre error after a scale fit, as a fraction of the scene size
             (median true source depth, or the source baseline without depth; see :func:`camera_errors`)
-        depth_absrel: source depth AbsRel (median-scaled), or None without ground-truth depth
+        depth_absrel: source depth AbsRel (median-scaled) over pixels that see a surface (synthetic:
+            the sky dome left out, as real benchmarks have no depth there), or None without ground-truth depth
+        depth_absrel_all: the same over every pixel, the dome at its drawn radius (the figure before
+            session 12), or None without ground-truth depth
         nearest_psnr: PSNR of the nearest source shown at each target (baseline)
         nearest_ssim: SSIM of that baseline
         rot_identity_deg: the rotation error a model would have that predicts no rotation at all
@@ -137,6 +140,7 @@ class CaseResult:
     nearest_psnr: float | None = None
     nearest_ssim: float | None = None
     rot_identity_deg: float | None = None
+    depth_absrel_all: float | None = None
 
 
 @dataclass
@@ -369,14 +373,20 @@ def identity_rotation_error(gt: torch.Tensor, n_src: int) -> float:
     return float(torch.rad2deg(quat_angle(matrix_to_quat(rot), matrix_to_quat(eye))).mean())
 
 
-def depth_absrel(pred: torch.Tensor, gt: torch.Tensor) -> float:
-    """AbsRel ``mean(|s·d − d*| / d*)`` with ``s = median(d*) / median(d)`` over all source pixels.
+def depth_absrel(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor | None = None) -> float:
+    """AbsRel ``mean(|s·d − d*| / d*)`` with ``s = median(d*) / median(d)``, both over the valid source pixels.
 
     Args:
         pred: predicted depths [S, H, W]
         gt: ground-truth depths (> 0) [S, H, W]
+        valid: the pixels to score, or None for all [S, H, W] bool
     """
     pred, gt = pred.double(), gt.double()
+    if valid is not None:
+        if not valid.any():
+            valid = None  # nothing but sky: score every pixel rather than none
+        else:
+            pred, gt = pred[valid], gt[valid]
     scale = gt.median() / pred.median().clamp_min(1e-12)
     return float(((scale * pred - gt).abs() / gt).mean())
 
@@ -491,14 +501,14 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         n_src = len(case.views.sources)
         if not case.views.targets:
             raise ValueError(f"case {case.name!r} has no target views")
-        gt_depth = gt = None
+        gt_depth = gt = sky = None
         if isinstance(case.scene, PoseFreeScene):
             if align != "ours":
                 raise ValueError(f"case {case.name!r} has no ground-truth cameras: only align 'ours' can run")
             images = case.scene.images(case.views.indices, model.image_size).to(device)
         else:
             if isinstance(case.scene, SyntheticScene):
-                views, gt_depth = case.scene.views(case.views, model.image_size)
+                views, gt_depth, sky = case.scene.views(case.views, model.image_size, with_sky=True)
             else:
                 views = load_views(case.scene, case.views, model.image_size, resample=resample)
             images = views.images.to(device)
@@ -530,19 +540,22 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         names = case.scene.names
         nearest = [min(range(n_src), key=lambda j, f=f: abs(case.views.sources[j] - f)) for f in case.views.targets]
         base = target_metrics(src[0, nearest], tar[0], None).means()
-        absrel = None if gt_depth is None else depth_absrel(src_depth.float().cpu(), gt_depth[:n_src])
+        absrel = absrel_all = None
+        if gt_depth is not None:
+            absrel_all = depth_absrel(src_depth.float().cpu(), gt_depth[:n_src])
+            absrel = depth_absrel(src_depth.float().cpu(), gt_depth[:n_src], ~sky[:n_src])
         size = None if gt_depth is None else float(gt_depth[:n_src].median())
         geo = (None, None) if gt is None else camera_errors(torch.cat([src_ext, ext]), gt, n_src, size)
         res = CaseResult(case.name, [names[i] for i in case.views.sources], [names[i] for i in case.views.targets],
                          means["psnr"], means["ssim"], means["lpips"], rot_err, pos_err, refine_loss,
                          geo[0], geo[1], absrel, base["psnr"], base["ssim"],
-                         None if gt is None else identity_rotation_error(gt, n_src))
+                         None if gt is None else identity_rotation_error(gt, n_src), absrel_all)
         results.append(res)
         if progress is not None:
             progress(ci, res)
     totals = summary.summary()
-    for key in ("ate_rot_deg", "ate_pos", "rot_err_deg", "trans_err_rel", "depth_absrel", "nearest_psnr",
-                "nearest_ssim", "rot_identity_deg"):
+    for key in ("ate_rot_deg", "ate_pos", "rot_err_deg", "trans_err_rel", "depth_absrel", "depth_absrel_all",
+                "nearest_psnr", "nearest_ssim", "rot_identity_deg"):
         values = [getattr(r, key) for r in results]
         totals[key] = None if any(v is None for v in values) else sum(values) / len(values)
     settings = {"align": align, "refine": None if refine is None else asdict(refine),
@@ -555,7 +568,7 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
 
 
 _CSV_FIELDS = ("name", "sources", "targets", "psnr", "ssim", "lpips", "ate_rot_deg", "ate_pos", "rot_err_deg",
-               "trans_err_rel", "depth_absrel", "nearest_psnr", "nearest_ssim", "rot_identity_deg")
+               "trans_err_rel", "depth_absrel", "depth_absrel_all", "nearest_psnr", "nearest_ssim", "rot_identity_deg")
 
 
 def write_report(report: EvalReport, folder: str | os.PathLike[str]) -> tuple[Path, Path]:

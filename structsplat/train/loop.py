@@ -193,7 +193,8 @@ class TrainingData:
         Returns:
             (images [S + T, 3, H, W], number of sources, frame order [S + T], ground truth: for
             synthetic scenes ``gt_pose_enc`` [S + T, 9] and ``gt_depth`` [S, H, W], with the scene
-            scaled so the mean source depth is 1, and with ``correspondence_patch`` set
+            scaled so the mean source depth is 1 (where ``data.synthetic_sky_depth`` is off: over
+            surfaces, the sky given as minus the farthest surface's depth, a bound), and with ``correspondence_patch`` set
             ``gt_corr`` [S + T, P, 2] and ``gt_corr_visible`` [S + T, P] (reference: the first source);
             empty for scenes on disk)
         """
@@ -204,10 +205,16 @@ class TrainingData:
         if not isinstance(scene, SyntheticScene):
             views = load_views(scene, sample, self.size)
             return views.images, len(sample.sources), sample.frame_order, {}
-        views, depth = scene.views(sample, self.size)
+        views, depth, sky = scene.views(sample, self.size, with_sky=True)
         n_src = len(sample.sources)
         src_depth = depth[:n_src]
-        scale = 1.0 / float(src_depth.mean())
+        surface = ~sky[:n_src]
+        if self.config.synthetic_sky_depth or not surface.any():
+            scale = 1.0 / float(src_depth.mean())
+        else:
+            scale = 1.0 / float(src_depth[surface].mean())
+            # the sky: no depth, only that it lies beyond every surface (< 0: at least that far)
+            src_depth = torch.where(surface, src_depth, -src_depth[surface].max())
         cams = views.cameras
         ext = cams.extrinsics.clone()
         ext[:, :, 3] *= scale
@@ -380,7 +387,8 @@ _RESUME_FREE = {"stop_after", "output_dir", "log_every", "ckpt_every", "keep_che
                 "eval_every", "eval_data", "eval_gap", "data.prefetch"}
 
 #: summary keys of a held-out evaluation, as logged (``eval_`` + key)
-_EVAL_KEYS = ("psnr", "ssim", "nearest_psnr", "depth_absrel", "rot_err_deg", "rot_identity_deg", "trans_err_rel")
+_EVAL_KEYS = ("psnr", "ssim", "nearest_psnr", "depth_absrel", "depth_absrel_all", "rot_err_deg", "rot_identity_deg",
+              "trans_err_rel")
 
 
 def _held_out_eval(model: StructSplat, cases, backend: str) -> dict[str, float]:

@@ -180,18 +180,33 @@ def camera_loss(pred: torch.Tensor, gt: torch.Tensor, *, fov_weight: float = 0.5
 def depth_loss(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     """Mean relative depth error ``|d - d*| / d*`` plus the same on x/y gradients of log depth.
 
+    Pixels with ``d* ≤ 0`` have no depth (the synthetic sky with ``data.synthetic_sky_depth`` off)
+    and count in neither term (a gradient needs both of its pixels). Where ``d* < 0``, ``|d*|`` is a
+    lower bound (the sky lies beyond every surface): such a pixel adds ``relu(log|d*| − log d)``,
+    averaged over those pixels.
+
     Args:
         pred: predicted depths [..., H, W]
-        gt: ground-truth depths (> 0) [..., H, W]
+        gt: ground-truth depths (> 0; 0: none; < 0: at least that far) [..., H, W]
 
     Returns:
         The scalar loss.
     """
     pred, gt = pred.float(), gt.float()
-    rel = ((pred - gt).abs() / gt).mean()
-    lp, lg = torch.log(pred.clamp_min(1e-4)), torch.log(gt)
-    grad = ((lp.diff(dim=-1) - lg.diff(dim=-1)).abs().mean() + (lp.diff(dim=-2) - lg.diff(dim=-2)).abs().mean())
-    return rel + grad
+    valid, beyond = gt > 0, gt < 0
+    safe = torch.where(valid, gt, torch.ones_like(gt))
+    rel = _masked_mean((pred - safe).abs() / safe, valid)
+    lp, lg = torch.log(pred.clamp_min(1e-4)), torch.log(safe)
+    vx, vy = valid[..., 1:] & valid[..., :-1], valid[..., 1:, :] & valid[..., :-1, :]
+    grad = (_masked_mean((lp.diff(dim=-1) - lg.diff(dim=-1)).abs(), vx)
+            + _masked_mean((lp.diff(dim=-2) - lg.diff(dim=-2)).abs(), vy))
+    bound = torch.log(torch.where(beyond, -gt, torch.ones_like(gt)))
+    return rel + grad + _masked_mean(torch.relu(bound - lp), beyond)
+
+
+def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of ``x`` where ``mask`` (0 with no pixel: a loss that has nothing to say)."""
+    return (x * mask).sum() / mask.sum().clamp_min(1)
 
 
 def log_depth_spread(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
@@ -199,17 +214,21 @@ def log_depth_spread(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
 
     Zero for any depth map that is the truth times one factor; a map with too little depth contrast
     (the lite model's rooms, ``docs/training.md``) pays the variance of what it misses. Eigen et
-    al.'s scale-invariant loss with λ = 1, per view, then the mean over views.
+    al.'s scale-invariant loss with λ = 1, per view, then the mean over views. Pixels with
+    ``d* ≤ 0`` (no depth, or only a bound: :func:`depth_loss`) are left out.
 
     Args:
         pred: predicted depths [..., H, W]
-        gt: ground-truth depths (> 0) [..., H, W]
+        gt: ground-truth depths (> 0; ≤ 0: none) [..., H, W]
 
     Returns:
         The scalar loss.
     """
-    diff = torch.log(pred.float().clamp_min(1e-4)) - torch.log(gt.float())
-    return diff.flatten(-2).var(dim=-1, unbiased=False).mean()
+    valid = (gt > 0).flatten(-2)
+    diff = (torch.log(pred.float().clamp_min(1e-4)) - torch.log(torch.where(gt > 0, gt, 1.0).float())).flatten(-2)
+    n = valid.sum(-1).clamp_min(1)
+    mean = (diff * valid).sum(-1) / n
+    return (((diff - mean[..., None]) ** 2 * valid).sum(-1) / n).mean()
 
 
 class GeometryLoss(torch.nn.Module):

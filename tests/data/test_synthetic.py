@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from structsplat.data.sampling import ViewSample, load_views
+from structsplat.data.sampling import ViewSample, load_views, step_rng
 from structsplat.data.scenes import read_scene
 from structsplat.data.synthetic import (
     SyntheticConfig,
@@ -107,6 +107,53 @@ def test_training_data_gives_normalised_ground_truth():
     fov = cameras_to_pose_encoding(torch.eye(3, 4)[None], SyntheticScene(0, data.synthetic[0].config).cameras
                                    .intrinsics[:1], 56, 98)[0, 7:]
     assert torch.all(fov > 0.3) and torch.all(batch.gt_pose_enc[..., 7:] > 0.3)
+
+
+@pytest.mark.parametrize("portrait", [False, True])
+def test_the_sky_mask_is_where_rays_reach_the_dome(portrait):
+    scene = _find("open", portrait)
+    views, depth, sky = scene.views([0, 5], rebase=False, with_sky=True)
+    (dome,) = [p for p in scene.layout.prims if getattr(p, "inside", False)]
+    assert 0.02 < float(sky.float().mean()) < 0.98
+    k, ext = views.cameras.intrinsics.double(), views.cameras.extrinsics.double()
+    h, w = depth.shape[-2:]
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float64) + 0.5, torch.arange(w, dtype=torch.float64) + 0.5,
+                            indexing="ij")
+    pix = torch.stack([xs, ys, torch.ones_like(xs)], -1)
+    for i in range(2):
+        world = ((pix @ torch.linalg.inv(k[i]).T) * depth[i].double()[..., None] - ext[i][:, 3]) @ ext[i][:, :3]
+        off_dome = ((world - torch.from_numpy(dome.center).double()).norm(dim=-1) - dome.radius).abs()
+        assert float(off_dome[sky[i]].max()) < 1e-3 * dome.radius
+        assert float(off_dome[~sky[i]].min()) > 1e-3 * dome.radius
+    same, same_depth = scene.views([0, 5], rebase=False)
+    assert torch.equal(same.images, views.images) and torch.equal(same_depth, depth)
+    assert not _find("room", False).views([0], with_sky=True)[2].any()
+
+
+def test_training_without_the_sky_depth_scales_on_surfaces_and_bounds_the_sky_by_the_farthest():
+    config = DataConfig(roots=["synthetic:100-199"], gap=6, num_targets=2, synthetic_frames=12,
+                        synthetic_sky_depth=False)
+    data = TrainingData.from_config(config, (56, 98))
+    with_sky = TrainingData.from_config(DataConfig(**{**config.__dict__, "synthetic_sky_depth": True}), (56, 98))
+    seen = 0
+    for index in range(40):
+        images, n_src, _, gt = data.example(index)
+        scene = data._scene(step_rng(config.seed, index).randrange(len(data)))
+        if scene.layout.kind != "open":
+            continue
+        depth = gt["gt_depth"]
+        surface = depth > 0
+        if surface.all():
+            continue
+        torch.testing.assert_close(depth[surface].mean(), torch.tensor(1.0), atol=1e-5, rtol=0)
+        assert torch.all(depth[~surface] == -depth[surface].max())  # the sky: beyond the farthest surface
+        old = with_sky.example(index)[3]
+        assert torch.equal(images, with_sky.example(index)[0])
+        # the same scene at another scale: the sky no longer sets it
+        ratio = depth[surface] / old["gt_depth"][surface]
+        assert float(ratio.std()) < 1e-4 and float(ratio.mean()) > 1.01
+        seen += 1
+    assert seen >= 3
 
 
 def test_spec_parsing():

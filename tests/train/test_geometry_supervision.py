@@ -103,6 +103,39 @@ def test_camera_errors_and_absrel_are_the_textbook_numbers():
     assert depth_absrel(depth * torch.tensor([1.0, 1.2])[:, None, None], depth) > 0.05
 
 
+def test_absrel_scores_only_the_valid_pixels_and_scales_on_them():
+    depth = torch.rand(2, 6, 7) + 1.0
+    sky = torch.zeros(2, 6, 7, dtype=torch.bool)
+    sky[:, :2] = True
+    pred = depth.clone()
+    pred[sky] = 0.1  # a sky far off the truth: invisible to the score, and to its median scale
+    assert depth_absrel(pred * 3.0, depth, ~sky) == pytest.approx(0.0, abs=1e-7)
+    assert depth_absrel(pred, depth) > 0.2
+    # a view that is all sky is scored over every pixel rather than over none
+    assert depth_absrel(pred, depth, torch.zeros_like(sky)) == depth_absrel(pred, depth)
+
+
+def test_depth_terms_leave_out_pixels_without_depth():
+    gt = torch.rand(2, 8, 10) + 0.5
+    pred = gt * torch.exp(0.1 * torch.randn(2, 8, 10, generator=torch.Generator().manual_seed(1)))
+    holed = gt.clone()
+    holed[:, :3] = 0.0  # no depth there
+    wild = pred.clone()
+    wild[:, :3] = 50.0  # whatever is predicted there costs nothing
+    for term in (depth_loss, log_depth_spread):
+        torch.testing.assert_close(term(wild, holed), term(pred[:, 3:], gt[:, 3:]), rtol=1e-5, atol=1e-7)
+        assert torch.isfinite(term(wild, torch.zeros_like(gt)))
+    # a bound (d* < 0: at least |d*| away) costs nothing beyond it and log(|d*| / d) short of it
+    bounded = holed.clone()
+    bounded[:, :3] = -20.0
+    torch.testing.assert_close(depth_loss(wild, bounded), depth_loss(pred[:, 3:], gt[:, 3:]), rtol=1e-5, atol=1e-7)
+    near = wild.clone()
+    near[:, :3] = 10.0
+    torch.testing.assert_close(depth_loss(near, bounded) - depth_loss(wild, bounded), torch.tensor(math.log(2.0)),
+                               rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(log_depth_spread(near, bounded), log_depth_spread(wild, holed), rtol=1e-5, atol=1e-7)
+
+
 def test_the_no_rotation_baseline_is_the_targets_turn_from_the_first_source():
     t = torch.zeros(3, 1)
     gt = torch.stack([torch.cat([_rot_y(a), t], 1) for a in (0, 40, 10, -30)])  # 2 sources, 2 targets
