@@ -143,7 +143,14 @@ def main(argv: list[str] | None = None) -> int:
     if evals:
         es = [r["step"] for r in evals]
         ax = axes[1, 0]
-        ax.plot(es, [r["eval_depth_absrel"] for r in evals], "o-")
+        # runs before session 12 logged the AbsRel over every pixel (the sky dome too) as eval_depth_absrel;
+        # later runs log that as eval_depth_absrel_all and the AbsRel over surfaces as eval_depth_absrel
+        ax.plot(es, [r.get("eval_depth_absrel_all", r["eval_depth_absrel"]) for r in evals], "o-",
+                label="every pixel (the sky dome too)")
+        surf = [r for r in evals if "eval_depth_absrel_all" in r]
+        if surf:
+            ax.plot([r["step"] for r in surf], [r["eval_depth_absrel"] for r in surf], "s-",
+                    label="surfaces (the sky left out)")
         ax.axhline(0.15, color="gray", ls=":", label="goal 0.15")
         ax.set_xlabel("step")
         ax.set_title("held-out source depth AbsRel")

@@ -13,9 +13,9 @@ Rays are cast exactly (analytic intersections with planes, boxes, spheres and ca
 vectorised in numpy) through pixel centres ``(col + 0.5, row + 0.5)`` (the rasterizer's
 convention, ``docs/conventions.md``); depth is the camera-space z of the first hit, so every
 pixel has a finite depth (the sky dome is a sphere far away, its radius drawn per scene in 25–40 m;
-``with_sky`` says which pixels see it, since its depth is not one a camera could measure: the
-evaluation's AbsRel leaves them out, and training can leave them unsupervised,
-``data.synthetic_sky_depth``). Textures are mipmapped by each
+``with_sky`` says which pixels see it and how near the nearest dome the generator draws would be,
+since its depth is not one a camera could measure: the evaluation's AbsRel leaves those pixels out,
+and training can supervise them with that bound alone, ``data.synthetic_sky_depth``). Textures are mipmapped by each
 ray's footprint (``SyntheticConfig.mipmap``), so colours are what a camera would record, not
 aliased texel noise. Cameras are OpenCV axes, world-to-camera, in metres of a world with y up.
 
@@ -80,6 +80,8 @@ class SyntheticConfig:
 
 
 # --- scene layout -------------------------------------------------------------------------------------
+
+SKY_RADIUS = (25.0, 40.0)  # the sky dome's radius in metres, drawn per open scene
 
 
 def _rand_texture(rng: np.random.Generator, cfg: SyntheticConfig, textures: list, lit: list,
@@ -155,7 +157,7 @@ def _open(rng: np.random.Generator, cfg: SyntheticConfig) -> tuple[Layout, dict]
     prims: list = [Plane(0.0, ground, rng.uniform(0.2, 0.8))]
     textures.append(_sky(rng, cfg.texture_size))
     lit.append(False)
-    prims.append(Sphere(np.zeros(3, np.float32), rng.uniform(25.0, 40.0), len(textures) - 1, 0.02, inside=True))
+    prims.append(Sphere(np.zeros(3, np.float32), rng.uniform(*SKY_RADIUS), len(textures) - 1, 0.02, inside=True))
     spread = rng.uniform(1.5, 3.0)
     for _ in range(int(rng.integers(3, 9))):
         tex = _rand_texture(rng, cfg, textures, lit)
@@ -335,8 +337,10 @@ class SyntheticScene:
 
     def render(self, index: int, *, with_sky: bool = False):
         """Frame ``index``: RGB in [0, 1] [H, W, 3] float32 and camera-space depth [H, W] float32, and
-        with ``with_sky`` the pixels that see the sky dome [H, W] bool (their depth is the dome's,
-        whose radius is drawn per scene and cannot be seen in the image: not a surface's depth)."""
+        with ``with_sky`` the sky's bound [H, W] float32: where a pixel sees the sky dome, the depth at
+        which its ray would meet the nearest dome the generator draws (radius ``SKY_RADIUS[0]``), else 0.
+        The dome's own radius is drawn per scene and cannot be seen in the image, so its depth is not
+        one a camera could measure; that bound is all the image says."""
         cam = self.cameras
         h, w, ss = cam.height, cam.width, self.config.supersample
         k = cam.intrinsics[index].double().numpy()
@@ -358,10 +362,17 @@ class SyntheticScene:
         if ss > 1:
             color = color.reshape(h, ss, w, ss, 3).mean(axis=(1, 3))
             depth = depth.reshape(h, ss, w, ss)[:, ss // 2, :, ss // 2]
-        sky = sky.reshape(h * ss, w * ss)[ss // 2::ss, ss // 2::ss]  # the ray the depth came from
-        if with_sky:
-            return color.astype(np.float32), depth.astype(np.float32), sky
-        return color.astype(np.float32), depth.astype(np.float32)
+        if not with_sky:
+            return color.astype(np.float32), depth.astype(np.float32)
+        near = np.zeros(len(dirs), np.float64)
+        domes = [p for p in self.layout.prims if isinstance(p, Sphere) and p.inside]
+        if domes:  # the far root of |origin + t·dir − centre| = SKY_RADIUS[0], as a z depth
+            oc = origin - domes[0].center.astype(np.float64)
+            b = dirs @ oc
+            t_near = -b + np.sqrt(np.maximum(b * b - (oc @ oc - SKY_RADIUS[0] ** 2), 0.0))
+            near = np.where(sky, np.maximum(t_near / norm, 1e-3), 0.0)
+        near = near.reshape(h * ss, w * ss)[ss // 2::ss, ss // 2::ss]  # the ray the depth came from
+        return color.astype(np.float32), depth.astype(np.float32), near.astype(np.float32)
 
     def views(self, sample, size: tuple[int, int] | None = None, *, rebase: bool = True, with_sky: bool = False):
         """Render the frames of a view sample as :class:`~structsplat.data.sampling.Views`, with depths.
@@ -374,10 +385,10 @@ class SyntheticScene:
             sample: a :class:`~structsplat.data.sampling.ViewSample` or frame indices [S]
             size: the model (height, width) (checked), or None
             rebase: express poses in the first view's camera frame
-            with_sky: also return which pixels see the sky dome (:meth:`render`)
+            with_sky: also return the sky's bound (:meth:`render`; > 0 where a pixel sees the sky)
 
         Returns:
-            (views, depth [S, H, W]) at the landscape size, with ``with_sky`` also the sky [S, H, W] bool.
+            (views, depth [S, H, W]) at the landscape size, with ``with_sky`` also the sky's bound [S, H, W].
         """
         from structsplat.data.sampling import Views, ViewSample, rebase_on_first, transpose_cameras
         from structsplat.io.preprocess import Preprocessed
@@ -393,11 +404,11 @@ class SyntheticScene:
         rendered = [self.render(i, with_sky=True) for i in idx]
         images = torch.from_numpy(np.stack([c for c, _, _ in rendered])).permute(0, 3, 1, 2)
         depth = torch.from_numpy(np.stack([d for _, d, _ in rendered]))
-        sky = torch.from_numpy(np.stack([m for _, _, m in rendered]))
+        sky_near = torch.from_numpy(np.stack([m for _, _, m in rendered]))
         k = self.cameras.intrinsics[idx].double()
         ext = self.cameras.extrinsics[idx].double()
         if self.portrait:
-            images, depth, sky = images.transpose(-1, -2), depth.transpose(-1, -2), sky.transpose(-1, -2)
+            images, depth, sky_near = images.transpose(-1, -2), depth.transpose(-1, -2), sky_near.transpose(-1, -2)
             k, ext = transpose_cameras(k, ext)
         if rebase:
             ext = rebase_on_first(ext)
@@ -408,7 +419,7 @@ class SyntheticScene:
                            transposed=self.portrait, size=(h, w), notes=[])
         views = Views(images=images.contiguous(), cameras=cams, indices=idx, preprocessed=pre, rebased=rebase)
         if with_sky:
-            return views, depth.contiguous(), sky.contiguous()
+            return views, depth.contiguous(), sky_near.contiguous()
         return views, depth.contiguous()
 
 

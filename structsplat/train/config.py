@@ -107,12 +107,13 @@ class DataConfig:
             as the runs before session 7 drew them)
         synthetic_look_jitter: each synthetic frame's own random turn about its centre, in degrees
             (``SyntheticConfig.look_jitter_deg``; 0: the camera path alone)
-        synthetic_sky_depth: the sky dome's pixels are supervised at the dome's depth and count in the
-            scene's scale (the mean source depth), as the runs before session 12 did. False: they only
-            have to lie beyond the farthest surface of the sources (a bound, ``depth_loss``), and the
-            scale is the mean over surfaces. The dome's radius
-            is drawn per scene (25–40 m) and cannot be seen in the images, so with it the sky's depth is
-            noise and, where the sky fills much of a view, so is the scale of everything else
+        synthetic_sky_depth: the sky dome's pixels are supervised at the dome's depth, as the runs
+            before session 12 were. False: only with a bound, the depth of the nearest dome the generator
+            draws (``SyntheticScene.render``; ``depth_loss`` charges only a sky nearer than that): the
+            dome's radius is drawn per scene (25–40 m) and cannot be seen in the images. The scene's
+            scale stays the mean over every source pixel either way (set on surfaces alone, it changed
+            the scale of every open scene and, in a 300-step trial, the depth of rooms as well:
+            docs/training.md, session 12)
         prefetch: draw the next batch in a background thread while a step computes
             (:class:`~structsplat.train.runtime.BatchPrefetch`; the same batches either way). None
             (the default): only where the step's torch threads leave a core free. Without a free core

@@ -501,14 +501,14 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         n_src = len(case.views.sources)
         if not case.views.targets:
             raise ValueError(f"case {case.name!r} has no target views")
-        gt_depth = gt = sky = None
+        gt_depth = gt = sky_near = None
         if isinstance(case.scene, PoseFreeScene):
             if align != "ours":
                 raise ValueError(f"case {case.name!r} has no ground-truth cameras: only align 'ours' can run")
             images = case.scene.images(case.views.indices, model.image_size).to(device)
         else:
             if isinstance(case.scene, SyntheticScene):
-                views, gt_depth, sky = case.scene.views(case.views, model.image_size, with_sky=True)
+                views, gt_depth, sky_near = case.scene.views(case.views, model.image_size, with_sky=True)
             else:
                 views = load_views(case.scene, case.views, model.image_size, resample=resample)
             images = views.images.to(device)
@@ -543,7 +543,7 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         absrel = absrel_all = None
         if gt_depth is not None:
             absrel_all = depth_absrel(src_depth.float().cpu(), gt_depth[:n_src])
-            absrel = depth_absrel(src_depth.float().cpu(), gt_depth[:n_src], ~sky[:n_src])
+            absrel = depth_absrel(src_depth.float().cpu(), gt_depth[:n_src], sky_near[:n_src] == 0)
         size = None if gt_depth is None else float(gt_depth[:n_src].median())
         geo = (None, None) if gt is None else camera_errors(torch.cat([src_ext, ext]), gt, n_src, size)
         res = CaseResult(case.name, [names[i] for i in case.views.sources], [names[i] for i in case.views.targets],

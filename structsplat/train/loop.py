@@ -193,8 +193,8 @@ class TrainingData:
         Returns:
             (images [S + T, 3, H, W], number of sources, frame order [S + T], ground truth: for
             synthetic scenes ``gt_pose_enc`` [S + T, 9] and ``gt_depth`` [S, H, W], with the scene
-            scaled so the mean source depth is 1 (where ``data.synthetic_sky_depth`` is off: over
-            surfaces, the sky given as minus the farthest surface's depth, a bound), and with ``correspondence_patch`` set
+            scaled so the mean source depth is 1 (where ``data.synthetic_sky_depth`` is off, the sky
+            is given as minus its bound, ``SyntheticScene.render``), and with ``correspondence_patch`` set
             ``gt_corr`` [S + T, P, 2] and ``gt_corr_visible`` [S + T, P] (reference: the first source);
             empty for scenes on disk)
         """
@@ -205,16 +205,13 @@ class TrainingData:
         if not isinstance(scene, SyntheticScene):
             views = load_views(scene, sample, self.size)
             return views.images, len(sample.sources), sample.frame_order, {}
-        views, depth, sky = scene.views(sample, self.size, with_sky=True)
+        views, depth, sky_near = scene.views(sample, self.size, with_sky=True)
         n_src = len(sample.sources)
         src_depth = depth[:n_src]
-        surface = ~sky[:n_src]
-        if self.config.synthetic_sky_depth or not surface.any():
-            scale = 1.0 / float(src_depth.mean())
-        else:
-            scale = 1.0 / float(src_depth[surface].mean())
-            # the sky: no depth, only that it lies beyond every surface (< 0: at least that far)
-            src_depth = torch.where(surface, src_depth, -src_depth[surface].max())
+        scale = 1.0 / float(src_depth.mean())
+        if not self.config.synthetic_sky_depth:
+            # the sky: no depth, only as far as the nearest dome the generator draws (< 0: at least that far)
+            src_depth = torch.where(sky_near[:n_src] > 0, -sky_near[:n_src], src_depth)
         cams = views.cameras
         ext = cams.extrinsics.clone()
         ext[:, :, 3] *= scale

@@ -180,10 +180,10 @@ def camera_loss(pred: torch.Tensor, gt: torch.Tensor, *, fov_weight: float = 0.5
 def depth_loss(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     """Mean relative depth error ``|d - d*| / d*`` plus the same on x/y gradients of log depth.
 
-    Pixels with ``d* ≤ 0`` have no depth (the synthetic sky with ``data.synthetic_sky_depth`` off)
-    and count in neither term (a gradient needs both of its pixels). Where ``d* < 0``, ``|d*|`` is a
-    lower bound (the sky lies beyond every surface): such a pixel adds ``relu(log|d*| − log d)``,
-    averaged over those pixels.
+    Pixels with ``d* ≤ 0`` have no depth and count in neither term (a gradient needs both of its
+    pixels). Where ``d* < 0``, ``|d*|`` is a lower bound (the synthetic sky with
+    ``data.synthetic_sky_depth`` off: no nearer than the nearest dome the generator draws): such a
+    pixel adds ``relu(log|d*| − log d)``, averaged over those pixels.
 
     Args:
         pred: predicted depths [..., H, W]

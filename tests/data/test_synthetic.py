@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from structsplat.data.sampling import ViewSample, load_views, step_rng
+from structsplat.data.sampling import ViewSample, load_views
 from structsplat.data.scenes import read_scene
 from structsplat.data.synthetic import (
+    SKY_RADIUS,
     SyntheticConfig,
     SyntheticScene,
     parse_synthetic_spec,
@@ -110,48 +111,52 @@ def test_training_data_gives_normalised_ground_truth():
 
 
 @pytest.mark.parametrize("portrait", [False, True])
-def test_the_sky_mask_is_where_rays_reach_the_dome(portrait):
+def test_the_sky_bound_is_where_rays_reach_the_dome_and_as_near_as_the_smallest_dome(portrait):
     scene = _find("open", portrait)
-    views, depth, sky = scene.views([0, 5], rebase=False, with_sky=True)
+    views, depth, near = scene.views([0, 5], rebase=False, with_sky=True)
     (dome,) = [p for p in scene.layout.prims if getattr(p, "inside", False)]
-    assert 0.02 < float(sky.float().mean()) < 0.98
+    sky = near > 0
+    assert 0.02 < float(sky.float().mean()) < 0.98 and SKY_RADIUS[0] <= dome.radius <= SKY_RADIUS[1]
     k, ext = views.cameras.intrinsics.double(), views.cameras.extrinsics.double()
     h, w = depth.shape[-2:]
     ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float64) + 0.5, torch.arange(w, dtype=torch.float64) + 0.5,
                             indexing="ij")
     pix = torch.stack([xs, ys, torch.ones_like(xs)], -1)
+    centre = torch.from_numpy(dome.center).double()
+    def dist(i: int, z: torch.Tensor) -> torch.Tensor:  # from the dome's centre, the point at depth z on each ray
+        return (((pix @ torch.linalg.inv(k[i]).T) * z.double()[..., None] - ext[i][:, 3]) @ ext[i][:, :3]
+                - centre).norm(dim=-1)
+
     for i in range(2):
-        world = ((pix @ torch.linalg.inv(k[i]).T) * depth[i].double()[..., None] - ext[i][:, 3]) @ ext[i][:, :3]
-        off_dome = ((world - torch.from_numpy(dome.center).double()).norm(dim=-1) - dome.radius).abs()
+        off_dome = (dist(i, depth[i]) - dome.radius).abs()
         assert float(off_dome[sky[i]].max()) < 1e-3 * dome.radius
         assert float(off_dome[~sky[i]].min()) > 1e-3 * dome.radius
+        # the bound: on the smallest dome the generator draws, nearer than the real one
+        on_smallest = dist(i, near[i])[sky[i]]
+        torch.testing.assert_close(on_smallest, torch.full_like(on_smallest, SKY_RADIUS[0]), rtol=1e-4, atol=0)
+        assert torch.all(near[i][sky[i]] <= depth[i][sky[i]] * (1 + 1e-5))
     same, same_depth = scene.views([0, 5], rebase=False)
     assert torch.equal(same.images, views.images) and torch.equal(same_depth, depth)
     assert not _find("room", False).views([0], with_sky=True)[2].any()
 
 
-def test_training_without_the_sky_depth_scales_on_surfaces_and_bounds_the_sky_by_the_farthest():
+def test_training_without_the_sky_depth_gives_the_sky_its_bound_alone():
     config = DataConfig(roots=["synthetic:100-199"], gap=6, num_targets=2, synthetic_frames=12,
                         synthetic_sky_depth=False)
     data = TrainingData.from_config(config, (56, 98))
     with_sky = TrainingData.from_config(DataConfig(**{**config.__dict__, "synthetic_sky_depth": True}), (56, 98))
     seen = 0
     for index in range(40):
-        images, n_src, _, gt = data.example(index)
-        scene = data._scene(step_rng(config.seed, index).randrange(len(data)))
-        if scene.layout.kind != "open":
-            continue
-        depth = gt["gt_depth"]
-        surface = depth > 0
+        images, _, _, gt = data.example(index)
+        old = with_sky.example(index)
+        depth, surface = gt["gt_depth"], gt["gt_depth"] > 0
+        assert torch.equal(images, old[0]) and torch.equal(gt["gt_pose_enc"], old[3]["gt_pose_enc"])
+        assert torch.equal(depth[surface], old[3]["gt_depth"][surface])  # the same scale: the mean over all
         if surface.all():
             continue
-        torch.testing.assert_close(depth[surface].mean(), torch.tensor(1.0), atol=1e-5, rtol=0)
-        assert torch.all(depth[~surface] == -depth[surface].max())  # the sky: beyond the farthest surface
-        old = with_sky.example(index)[3]
-        assert torch.equal(images, with_sky.example(index)[0])
-        # the same scene at another scale: the sky no longer sets it
-        ratio = depth[surface] / old["gt_depth"][surface]
-        assert float(ratio.std()) < 1e-4 and float(ratio.mean()) > 1.01
+        bound, dome = -depth[~surface], old[3]["gt_depth"][~surface]
+        assert torch.all(bound > 0) and torch.all(bound <= dome * (1 + 1e-5))
+        assert float((bound / dome).min()) >= SKY_RADIUS[0] / SKY_RADIUS[1] * 0.8  # a bound, not nothing
         seen += 1
     assert seen >= 3
 
