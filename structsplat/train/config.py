@@ -108,9 +108,10 @@ class DataConfig:
         synthetic_look_jitter: each synthetic frame's own random turn about its centre, in degrees
             (``SyntheticConfig.look_jitter_deg``; 0: the camera path alone)
         synthetic_sky_depth: the sky dome's pixels are supervised at the dome's depth, as the runs
-            before session 12 were. False: only with a bound, the depth of the nearest dome the generator
-            draws (``SyntheticScene.render``; ``depth_loss`` charges only a sky nearer than that): the
-            dome's radius is drawn per scene (25–40 m) and cannot be seen in the images. The scene's
+            before session 12 were. False: only with a band, from the depth of the nearest dome the
+            generator draws to that of the farthest (``SyntheticScene.render``; ``depth_loss`` charges
+            only a sky outside it): the dome's radius is drawn per scene (25–40 m) and cannot be seen
+            in the images. The scene's
             scale stays the mean over every source pixel either way (set on surfaces alone, it changed
             the scale of every open scene and, in a 300-step trial, the depth of rooms as well:
             docs/training.md, session 12)

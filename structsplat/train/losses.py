@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import torch
 
+from structsplat.data.synthetic import SKY_RADIUS
 from structsplat.metrics import LPIPS_TRAIN_NET, load_lpips, lpips_available, lpips_missing_message, ssim
 from structsplat.train.config import LossConfig, ScheduleConfig
 
@@ -181,13 +182,15 @@ def depth_loss(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     """Mean relative depth error ``|d - d*| / d*`` plus the same on x/y gradients of log depth.
 
     Pixels with ``d* ≤ 0`` have no depth and count in neither term (a gradient needs both of its
-    pixels). Where ``d* < 0``, ``|d*|`` is a lower bound (the synthetic sky with
-    ``data.synthetic_sky_depth`` off: no nearer than the nearest dome the generator draws): such a
-    pixel adds ``relu(log|d*| − log d)``, averaged over those pixels.
+    pixels). Where ``d* < 0`` the depth is only known to lie in ``[|d*|, SKY_SPAN·|d*|]`` (the synthetic
+    sky with ``data.synthetic_sky_depth`` off: ``|d*|`` where the pixel's ray meets the nearest dome
+    the generator draws, and ``SKY_SPAN``, the ratio of its largest radius to its smallest, holds the
+    farthest to within a few per cent): such a pixel adds its log distance to that band, averaged over
+    those pixels.
 
     Args:
         pred: predicted depths [..., H, W]
-        gt: ground-truth depths (> 0; 0: none; < 0: at least that far) [..., H, W]
+        gt: ground-truth depths (> 0; 0: none; < 0: the near end of a band) [..., H, W]
 
     Returns:
         The scalar loss.
@@ -200,8 +203,12 @@ def depth_loss(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     vx, vy = valid[..., 1:] & valid[..., :-1], valid[..., 1:, :] & valid[..., :-1, :]
     grad = (_masked_mean((lp.diff(dim=-1) - lg.diff(dim=-1)).abs(), vx)
             + _masked_mean((lp.diff(dim=-2) - lg.diff(dim=-2)).abs(), vy))
-    bound = torch.log(torch.where(beyond, -gt, torch.ones_like(gt)))
-    return rel + grad + _masked_mean(torch.relu(bound - lp), beyond)
+    near = torch.log(torch.where(beyond, -gt, torch.ones_like(gt)))
+    band = torch.relu(near - lp) + torch.relu(lp - near - math.log(SKY_SPAN))
+    return rel + grad + _masked_mean(band, beyond)
+
+
+SKY_SPAN = SKY_RADIUS[1] / SKY_RADIUS[0]  # the band of a sky pixel's depth: [near, SKY_SPAN·near]
 
 
 def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

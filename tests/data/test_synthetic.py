@@ -19,6 +19,7 @@ from structsplat.data.textures import PHOTO_SOURCES, TEXTURE_KINDS, load_photos,
 from structsplat.geometry.pose_encoding import cameras_to_pose_encoding
 from structsplat.train.config import DataConfig
 from structsplat.train.loop import TrainingData
+from structsplat.train.losses import SKY_SPAN
 
 SMALL = SyntheticConfig(num_frames=12, size=(56, 98), texture_size=64)
 
@@ -140,7 +141,7 @@ def test_the_sky_bound_is_where_rays_reach_the_dome_and_as_near_as_the_smallest_
     assert not _find("room", False).views([0], with_sky=True)[2].any()
 
 
-def test_training_without_the_sky_depth_gives_the_sky_its_bound_alone():
+def test_training_without_the_sky_depth_gives_the_sky_a_band_that_holds_every_dome():
     config = DataConfig(roots=["synthetic:100-199"], gap=6, num_targets=2, synthetic_frames=12,
                         synthetic_sky_depth=False)
     data = TrainingData.from_config(config, (56, 98))
@@ -154,9 +155,10 @@ def test_training_without_the_sky_depth_gives_the_sky_its_bound_alone():
         assert torch.equal(depth[surface], old[3]["gt_depth"][surface])  # the same scale: the mean over all
         if surface.all():
             continue
-        bound, dome = -depth[~surface], old[3]["gt_depth"][~surface]
-        assert torch.all(bound > 0) and torch.all(bound <= dome * (1 + 1e-5))
-        assert float((bound / dome).min()) >= SKY_RADIUS[0] / SKY_RADIUS[1] * 0.8  # a bound, not nothing
+        near, dome = -depth[~surface], old[3]["gt_depth"][~surface]
+        # the drawn dome lies in the band the loss allows ([near, SKY_SPAN·near], to a few per cent)
+        assert torch.all(near > 0) and torch.all(near <= dome * (1 + 1e-5))
+        assert torch.all(dome <= near * SKY_SPAN * 1.05)
         seen += 1
     assert seen >= 3
 

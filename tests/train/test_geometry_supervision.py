@@ -11,7 +11,14 @@ from structsplat.geometry.pose_encoding import cameras_to_pose_encoding
 from structsplat.train.config import load_config
 from structsplat.train.evaluate import camera_errors, depth_absrel, identity_rotation_error
 from structsplat.train.loop import train
-from structsplat.train.losses import GeometryLoss, LossTerms, camera_loss, depth_loss, log_depth_spread
+from structsplat.train.losses import (
+    SKY_SPAN,
+    GeometryLoss,
+    LossTerms,
+    camera_loss,
+    depth_loss,
+    log_depth_spread,
+)
 from structsplat.train.runtime import read_metrics
 
 
@@ -125,15 +132,16 @@ def test_depth_terms_leave_out_pixels_without_depth():
     for term in (depth_loss, log_depth_spread):
         torch.testing.assert_close(term(wild, holed), term(pred[:, 3:], gt[:, 3:]), rtol=1e-5, atol=1e-7)
         assert torch.isfinite(term(wild, torch.zeros_like(gt)))
-    # a bound (d* < 0: at least |d*| away) costs nothing beyond it and log(|d*| / d) short of it
-    bounded = holed.clone()
-    bounded[:, :3] = -20.0
-    torch.testing.assert_close(depth_loss(wild, bounded), depth_loss(pred[:, 3:], gt[:, 3:]), rtol=1e-5, atol=1e-7)
-    near = wild.clone()
-    near[:, :3] = 10.0
-    torch.testing.assert_close(depth_loss(near, bounded) - depth_loss(wild, bounded), torch.tensor(math.log(2.0)),
-                               rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(log_depth_spread(near, bounded), log_depth_spread(wild, holed), rtol=1e-5, atol=1e-7)
+    # a band (d* < 0: between |d*| and SKY_SPAN·|d*|) costs nothing inside and the log distance outside
+    banded = holed.clone()
+    banded[:, :3] = -40.0
+    torch.testing.assert_close(depth_loss(wild, banded), depth_loss(pred[:, 3:], gt[:, 3:]), rtol=1e-5, atol=1e-7)
+    for value, cost in ((20.0, math.log(2.0)), (40.0 * SKY_SPAN * 3, math.log(3.0))):
+        off = wild.clone()
+        off[:, :3] = value
+        torch.testing.assert_close(depth_loss(off, banded) - depth_loss(wild, banded), torch.tensor(cost),
+                                   rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(log_depth_spread(wild, banded), log_depth_spread(wild, holed), rtol=1e-5, atol=1e-7)
 
 
 def test_the_no_rotation_baseline_is_the_targets_turn_from_the_first_source():
