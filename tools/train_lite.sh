@@ -49,6 +49,12 @@
 #                --output_dir=/work/runs/lite-gtcam4
 #            tools/train_lite.sh /work/runs/lite-gtcam4 1 examples/train_lite_gtcam.yaml --steps=11200 \
 #                --schedule.stable_ratio=0.9375 --schedule.decay_ratio=0.03571428571428571   (to continue)
+#   session 12, the same from step 8800 with the sky's depth known only as a band (data.synthetic_sky_depth),
+#   2e-4 to step 10000, then a cosine decay to 0 at 10400; measured and not shipped (docs/benchmarks.md):
+#            .venv/bin/structsplat train examples/train_lite_gtcam.yaml \
+#                --resume-from /work/runs/lite-gtcam3/checkpoints/step_0008800 --steps=10400 \
+#                --schedule.stable_ratio=0.9326923076923077 --schedule.decay_ratio=0.038461538461538464 \
+#                --data.synthetic_sky_depth=false --output_dir=/work/runs/lite-sky
 # Resumes from RUN_DIR's latest checkpoint when there is one, else starts; never runs two at once.
 # With THREADS below the machine's cores the next batch is drawn ahead in a thread (data.prefetch);
 # runs started by hand beside this one should pass --data.prefetch=false.
