@@ -82,6 +82,7 @@ class SyntheticConfig:
 # --- scene layout -------------------------------------------------------------------------------------
 
 SKY_RADIUS = (25.0, 40.0)  # the sky dome's radius in metres, drawn per open scene
+SKY_SPAN = SKY_RADIUS[1] / SKY_RADIUS[0]  # a sky pixel's depth lies in [its bound, SKY_SPAN · bound] (render)
 
 
 def _rand_texture(rng: np.random.Generator, cfg: SyntheticConfig, textures: list, lit: list,

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import torch
 
-from structsplat.data.synthetic import SKY_RADIUS
+from structsplat.data.synthetic import SKY_SPAN
 from structsplat.metrics import LPIPS_TRAIN_NET, load_lpips, lpips_available, lpips_missing_message, ssim
 from structsplat.train.config import LossConfig, ScheduleConfig
 
@@ -206,9 +206,6 @@ def depth_loss(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     near = torch.log(torch.where(beyond, -gt, torch.ones_like(gt)))
     band = torch.relu(near - lp) + torch.relu(lp - near - math.log(SKY_SPAN))
     return rel + grad + _masked_mean(band, beyond)
-
-
-SKY_SPAN = SKY_RADIUS[1] / SKY_RADIUS[0]  # the band of a sky pixel's depth: [near, SKY_SPAN·near]
 
 
 def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

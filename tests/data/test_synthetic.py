@@ -10,6 +10,7 @@ from structsplat.data.sampling import ViewSample, load_views
 from structsplat.data.scenes import read_scene
 from structsplat.data.synthetic import (
     SKY_RADIUS,
+    SKY_SPAN,
     SyntheticConfig,
     SyntheticScene,
     parse_synthetic_spec,
@@ -19,7 +20,6 @@ from structsplat.data.textures import PHOTO_SOURCES, TEXTURE_KINDS, load_photos,
 from structsplat.geometry.pose_encoding import cameras_to_pose_encoding
 from structsplat.train.config import DataConfig
 from structsplat.train.loop import TrainingData
-from structsplat.train.losses import SKY_SPAN
 
 SMALL = SyntheticConfig(num_frames=12, size=(56, 98), texture_size=64)
 
