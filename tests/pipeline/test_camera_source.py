@@ -73,22 +73,33 @@ def test_matched_cameras_move_the_gaussians_along_their_own_pixels_rays(tmp_path
         structsplat.reconstruct(walk, views=2, model=LITE_PRESET, cameras="colmap")
 
 
-def test_views_without_matches_keep_the_network_camera_and_say_so():
-    """The demo's fox: two photos 80° apart on floral wallpaper."""
+def test_views_without_matches_keep_the_network_camera_and_say_so(tmp_path):
+    """A fox photo and a smooth gradient of the same size: nothing in the second to match on, whichever
+    processor runs it (the fox's own second view, across 80° of floral wallpaper, is left unplaced on
+    some and placed by a false consensus on others: a RANSAC on repeated texture)."""
+    import shutil
+
+    from PIL import Image
+
     from structsplat.progress import Reporter
 
+    shutil.copy(FOX / "images" / "0004.jpg", tmp_path / "0004.jpg")
+    w, h = Image.open(tmp_path / "0004.jpg").size
+    ramp = torch.linspace(40, 220, w).expand(h, w)
+    rgb = torch.stack([ramp, ramp.flip(-1), torch.full((h, w), 128.0)], dim=-1).round().to(torch.uint8)
+    Image.fromarray(rgb.numpy()).save(tmp_path / "0005.png")
     notes = []
 
     class Notes(Reporter):
         def note(self, text: str) -> None:
             notes.append(text)
 
-    net = structsplat.reconstruct(FOX, views=2, model=LITE_PRESET, cameras="network")
-    auto = structsplat.reconstruct(FOX, views=2, model=LITE_PRESET, reporter=Notes())
+    net = structsplat.reconstruct(tmp_path, views=2, model=LITE_PRESET, cameras="network")
+    auto = structsplat.reconstruct(tmp_path, views=2, model=LITE_PRESET, reporter=Notes())
     assert auto.settings["camera_solve"]["solved"] == [True, False]
     torch.testing.assert_close(auto.cameras.extrinsics, net.cameras.extrinsics)
     assert auto.settings["camera_solve"]["method"] == ["reference", "network"]
-    assert any("1 of 2 views could not be placed from feature matches" in n and "0033" in n for n in notes), notes
+    assert any("1 of 2 views could not be placed from feature matches" in n and "0005" in n for n in notes), notes
 
 
 def test_a_bad_cameras_option_is_one_line_before_anything_runs(tmp_path):
