@@ -43,13 +43,20 @@ targets left to the network's camera from 12 to 4 of 90 and their mean rotation 
 25.52 dB and the rotation error fell from 6.06° to 5.75° at one thread (at two: 24.87 → 25.33 dB,
 6.08° → 5.93°; step-8800 weights, ``docs/benchmarks.md``, session 11). Used for every view (session 9), ASIFT had made the held-out rotation worse.
 
+A target that no source places is **turned from a placed target** it overlaps (``chain_min_inliers``):
+its rotation is the neighbour's times their relative turn, from the essential matrix of their matches
+or, where the two views turned more than they moved, from their homography; its focal length and
+centre are the neighbour's. On 40 development scenes (seeds 3 000 000+, step-8800 weights, one thread)
+it took the mean target rotation error from 6.06° to 4.69° (session 13, ``docs/training.md``).
+
 A view that none of this places keeps the network's camera (and depth scale 1); ``solved`` says which
 did, ``method`` how and ``keypoints`` with which. The first view is the reference and keeps the
 network's camera.
 
-Source views are solved from source views only, and each target from the sources alone, never from
-other targets: the same leakage-free split as the paper's two-stream target alignment (a target's
-pixels place only its own camera).
+Source views are solved from source views only, so the Gaussians never depend on a target's pixels
+(the paper's leakage-free split). A target's camera is solved from the sources and, where they do not
+place it, from the other targets: the paper's target stream, too, estimates the target cameras with
+all the views together.
 
 Pixel conventions (:mod:`structsplat.geometry.backproject`): the model back-projects integer pixel
 indices, so source keypoints are used as OpenCV gives them (centre at the integer); target cameras
@@ -66,6 +73,7 @@ import torch
 
 from .features import Features, detect, match
 from .quaternions import matrix_to_quat, quat_multiply
+from .two_view import essential_pose, relative_turn, sample_depth
 
 __all__ = ["MatchConfig", "SolvedCameras", "solve_source_cameras", "solve_target_cameras", "move_gaussians"]
 
@@ -101,6 +109,18 @@ class MatchConfig:
             alike (0 or 1: no second try)
         affine_detail: those keypoints are detected on copies at most this many times the model size
             (ASIFT costs 3–10× SIFT's time: 0.5 s a view at 224×392, 1.9 s at 448×784)
+        affine_essential: a source ASIFT matches but PnP does not place may be placed from the essential
+            matrix too (False: PnP alone). Such poses are often 15–30° off (3 of 3 on 40 development
+            scenes; and the fox's second view, 11.5° where the truth is 80°, on an AMD processor), yet
+            with them off those scenes' target PSNR fell from 24.82 to 24.37 dB and the rotation error
+            rose from 4.69 to 4.83° (session 13): a view 20° off still beats the network's camera
+        chain_min_inliers: a target that no source places is turned from a placed target it matches,
+            by the two-view geometry of their matches, when that has at least this many inliers (0: never)
+        chain_homography_share: that turn is read from the homography of the matches, not the essential
+            matrix, when the homography explains at least this share of the essential matrix's inliers
+            (a turn with little move, where the essential matrix is ill-posed)...
+        chain_homography_spread: ...and its largest singular value is at most this times its smallest
+            (a rotation's are equal; a plane's homography between two places is not)
     """
 
     upsample: float = 2.0
@@ -116,6 +136,10 @@ class MatchConfig:
     essential_max_spread: float = 0.25
     affine_tilt: int = 3
     affine_detail: float = 2.0
+    affine_essential: bool = True
+    chain_min_inliers: int = 20
+    chain_homography_share: float = 0.8
+    chain_homography_spread: float = 1.1
 
     def grid(self) -> np.ndarray:
         if self.focal_steps <= 1:
@@ -134,7 +158,8 @@ class SolvedCameras:
         solved: whether each view was solved from matches (else it keeps the network's camera) [V]
         inliers: RANSAC inliers of each view's pose (0 for the reference and unsolved views) [V]
         focal_factor: the factor on the predicted focal lengths (sources: shared; targets: each its own) [V]
-        method: how each view was placed: "reference", "pnp", "essential" or "network" (not solved) [V]
+        method: how each view was placed: "reference", "pnp", "essential", "chained" (a target turned from
+            another target: :func:`_chain_targets`) or "network" (not solved) [V]
         keypoints: "asift" for a view placed by the second try with ASIFT keypoints, else "sift" [V]
     """
 
@@ -171,23 +196,6 @@ def _scaled(k: np.ndarray, c: float) -> np.ndarray:
     out[0, 0] *= c
     out[1, 1] *= c
     return out
-
-
-def _sample(depth: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Bilinear depth at sub-pixel points (integer = pixel centre), clamped at the border.
-
-    Written out rather than ``cv2.remap``, which quantises the bilinear weights to 1/32 of a pixel.
-    """
-    h, w = depth.shape
-    x = np.clip(points[:, 0], 0, w - 1)
-    y = np.clip(points[:, 1], 0, h - 1)
-    x0 = np.minimum(np.floor(x).astype(np.int64), w - 2) if w > 1 else np.zeros(len(x), np.int64)
-    y0 = np.minimum(np.floor(y).astype(np.int64), h - 2) if h > 1 else np.zeros(len(y), np.int64)
-    fx, fy = x - x0, y - y0
-    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
-    top = depth[y0, x0] * (1 - fx) + depth[y0, x1] * fx
-    bottom = depth[y1, x0] * (1 - fx) + depth[y1, x1] * fx
-    return top * (1 - fy) + bottom * fy
 
 
 def _unproject(points: np.ndarray, z: np.ndarray, k: np.ndarray, ext: np.ndarray) -> np.ndarray:
@@ -249,62 +257,6 @@ def _best_on_grid(points_for, pixels: np.ndarray, k: np.ndarray, grid: np.ndarra
     return best
 
 
-def _essential_pose(p_ref: np.ndarray, p_v: np.ndarray, k_ref: np.ndarray, k_v: np.ndarray, ext_ref: np.ndarray,
-                    d_ref: np.ndarray, d_v: np.ndarray, config: MatchConfig) -> tuple[np.ndarray, float, int] | None:
-    """A view's camera from the essential matrix of its matches with a placed view, scaled by that view's depth.
-
-    Args:
-        p_ref: matched keypoints in the placed view [M, 2]
-        p_v: the same matches in the view to place [M, 2]
-        k_ref: the placed view's intrinsics [3, 3]
-        k_v: the view's intrinsics [3, 3]
-        ext_ref: the placed view's world-to-camera [3, 4]
-        d_ref: the placed view's depth, in the world's scale [H, W]
-        d_v: the view's own predicted depth [H, W]
-        config: settings
-
-    Returns:
-        ``(world-to-camera [3, 4], depth scale, inliers)``, or None where it does not hold.
-    """
-    import cv2
-
-    if len(p_ref) < max(config.essential_min_inliers, 8):
-        return None
-    n_ref = (p_ref - k_ref[:2, 2]) / np.diag(k_ref)[:2]
-    n_v = (p_v - k_v[:2, 2]) / np.diag(k_v)[:2]
-    e, mask = cv2.findEssentialMat(n_ref, n_v, np.eye(3), method=cv2.RANSAC, prob=0.999,
-                                   threshold=config.reprojection_px / float(k_v[0, 0]))
-    if e is None or e.shape[0] < 3:
-        return None
-    inl = mask[:, 0] > 0
-    # the one of the four decompositions with the most points in front of both cameras (written out
-    # rather than cv2.recoverPose, whose default drops points beyond 50 baselines: most of a view that
-    # turns more than it moves)
-    rot_a, rot_b, t_unit = cv2.decomposeEssentialMat(e[:3])
-    best = None
-    for rot, t in ((rot_a, t_unit), (rot_a, -t_unit), (rot_b, t_unit), (rot_b, -t_unit)):
-        x = cv2.triangulatePoints(np.eye(3, 4), np.concatenate([rot, t], axis=1), n_ref[inl].T, n_v[inl].T)
-        x = x[:3] / x[3]
-        z_ref, z_v = x[2], (rot @ x + t)[2]
-        front = (z_ref > 0) & (z_v > 0)
-        if best is None or front.sum() > best[0].sum():
-            best = (front, rot, t, z_ref, z_v)
-    front, rot, t, z_ref, z_v = best
-    own_ref, own_v = _sample(d_ref, p_ref[inl]), _sample(d_v, p_v[inl])
-    good = front & (own_ref > 1e-6) & (own_v > 1e-6)
-    if good.sum() < config.essential_min_inliers:
-        return None
-    log_ratio = np.log(own_ref[good] / z_ref[good])
-    centre = float(np.median(log_ratio))
-    if float(np.median(np.abs(log_ratio - centre))) > config.essential_max_spread:
-        return None  # the depths disagree with the triangulation: no single scale, no pose
-    s = float(np.exp(centre))
-    scale_v = float(np.median(z_v[good] * s / own_v[good]))
-    # x_v = rot · x_ref + s·t with x_ref = R_ref · X + t_ref
-    ext_v = np.concatenate([rot @ ext_ref[:, :3], (rot @ ext_ref[:, 3] + s * t[:, 0])[:, None]], axis=1)
-    return ext_v, scale_v, int(good.sum())
-
-
 def _scale_ok(scale: float, config: MatchConfig) -> bool:
     return config.max_depth_scale <= 0 or 1.0 / config.max_depth_scale <= scale <= config.max_depth_scale
 
@@ -328,7 +280,7 @@ def _place_by_pnp(points_for, pairs: list, pixels: np.ndarray, feats: list[Featu
     pose, c = found
     world = points_for(c)[pose.inliers]
     z_pose = (world @ pose.rot.T + pose.trans)[:, 2]
-    z_own = _sample(d[v], pixels[pose.inliers])
+    z_own = sample_depth(d[v], pixels[pose.inliers])
     ok = z_own > 1e-6
     if ok.sum() < config.min_inliers:
         return None
@@ -339,7 +291,7 @@ def _place_by_pnp(points_for, pairs: list, pixels: np.ndarray, feats: list[Featu
     if config.reverse_check_deg > 0:
         r, m = max(pairs, key=lambda rm: len(rm[1]))
         p = feats[v].points[m[:, 1]]
-        back = _pnp(_unproject(p, _sample(d[v], p) * scale_v, _scaled(k[v], c), ext_v), feats[r].points[m[:, 0]],
+        back = _pnp(_unproject(p, sample_depth(d[v], p) * scale_v, _scaled(k[v], c), ext_v), feats[r].points[m[:, 0]],
                     _scaled(k[r], c), config)
         if back is not None and _angle_deg(back.rot, ext[r][:, :3]) > config.reverse_check_deg:
             return None  # the other view's depth places the reference elsewhere: a false consensus
@@ -375,7 +327,7 @@ def solve_source_cameras(images: torch.Tensor, depths: torch.Tensor, extrinsics:
     solved, inliers, c_shared = [True] + [False] * (s - 1), [0] * s, None
     method, keypoints = ["reference"] + ["network"] * (s - 1), ["sift"] * s
 
-    def place(v: int, feats: list[Features], refs: list[int], distinct_px: float) -> bool:
+    def place(v: int, feats: list[Features], refs: list[int], distinct_px: float, essential: bool) -> bool:
         nonlocal c_shared
         pairs = [(r, match(feats[r], feats[v], ratio=config.ratio, distinct_px=distinct_px)) for r in refs]
         pixels = np.concatenate([feats[v].points[m[:, 1]] for _, m in pairs]) if pairs else np.zeros((0, 2))
@@ -384,17 +336,18 @@ def solve_source_cameras(images: torch.Tensor, depths: torch.Tensor, extrinsics:
             chunks = []
             for r, m in pairs:
                 p = feats[r].points[m[:, 0]]
-                chunks.append(_unproject(p, _sample(d[r], p) * scale[r], _scaled(k[r], c), ext[r]))
+                chunks.append(_unproject(p, sample_depth(d[r], p) * scale[r], _scaled(k[r], c), ext[r]))
             return np.concatenate(chunks) if chunks else np.zeros((0, 3))
 
         grid = config.grid() if c_shared is None else np.array([c_shared])
         placed = _place_by_pnp(points_for, pairs, pixels, feats, d, k, ext, v, grid, config)
         how = "pnp"
-        if placed is None and config.essential_min_inliers > 0 and pairs:
+        if placed is None and essential and config.essential_min_inliers > 0 and pairs:
             r, m = max(pairs, key=lambda rm: len(rm[1]))
             c = 1.0 if c_shared is None else c_shared
-            found_e = _essential_pose(feats[r].points[m[:, 0]], feats[v].points[m[:, 1]], _scaled(k[r], c),
-                                      _scaled(k[v], c), ext[r], d[r] * scale[r], d[v], config)
+            found_e = essential_pose(feats[r].points[m[:, 0]], feats[v].points[m[:, 1]], _scaled(k[r], c),
+                                     _scaled(k[v], c), ext[r], d[r] * scale[r], d[v], config.reprojection_px,
+                                     config.essential_min_inliers, config.essential_max_spread)
             if found_e is not None and _scale_ok(found_e[1], config):
                 placed, how = (*found_e, None), "essential"
         if placed is None:
@@ -407,12 +360,12 @@ def solve_source_cameras(images: torch.Tensor, depths: torch.Tensor, extrinsics:
         return True
 
     for v in range(1, s):
-        place(v, feats, [r for r in range(v) if solved[r]], 0.0)
+        place(v, feats, [r for r in range(v) if solved[r]], 0.0, True)
     affine: list[Features] = []
     if config.affine_tilt > 1 and not all(solved):
         affine = _affine_features(detail, images.shape[-2:], config)
         for v in range(1, s):
-            if not solved[v] and place(v, affine, [r for r in range(s) if solved[r]], 1.0):
+            if not solved[v] and place(v, affine, [r for r in range(s) if solved[r]], 1.0, config.affine_essential):
                 keypoints[v] = "asift"
     c_shared = 1.0 if c_shared is None else c_shared
     dtype = extrinsics.dtype
@@ -486,7 +439,7 @@ def solve_target_cameras(images: torch.Tensor, sources: SolvedCameras, source_de
             if len(m) == 0:
                 continue
             p = src_feats[r].points[m[:, 0]]
-            sets.append((_unproject(p, _sample(src_d[r], p), src_k[r], src_ext[r]), feats.points[m[:, 1]] + 0.5))
+            sets.append((_unproject(p, sample_depth(src_d[r], p), src_k[r], src_ext[r]), feats.points[m[:, 1]] + 0.5))
         if len(sets) > 1:
             sets.append((np.concatenate([w for w, _ in sets]), np.concatenate([p for _, p in sets])))
         best = None
@@ -502,21 +455,90 @@ def solve_target_cameras(images: torch.Tensor, sources: SolvedCameras, source_de
         solved[v], inliers[v], factor[v] = True, int(pose.inliers.sum()), c
         return True
 
+    sift = [detect(detail[v], upsample=config.upsample, scale=detail_scale) for v in range(t)]
     for v in range(t):
-        place(v, detect(detail[v], upsample=config.upsample, scale=detail_scale), sources.features, 0.0)
+        place(v, sift[v], sources.features, 0.0)
+    method = ["pnp" if ok else "network" for ok in solved]
     left = [v for v in range(t) if not solved[v]]
+    affine: dict[int, Features] = {}
     if config.affine_tilt > 1 and left and placed:
         src_affine = sources.affine_features
         if not src_affine and source_images is not None:
             src_affine = _affine_features(source_images, images.shape[-2:], config)
         if src_affine:
-            for v, feats in zip(left, _affine_features(detail[left], images.shape[-2:], config), strict=True):
-                if place(v, feats, src_affine, 1.0):
-                    keypoints[v] = "asift"
+            affine.update(zip(left, _affine_features(detail[left], images.shape[-2:], config), strict=True))
+            for v in left:
+                if place(v, affine[v], src_affine, 1.0):
+                    keypoints[v], method[v] = "asift", "pnp"
+    if config.chain_min_inliers > 0 and not all(solved) and any(solved):
+        _chain_targets(sift, affine, detail, images.shape[-2:], ext, k, solved, inliers, factor, method,
+                       keypoints, config)
     return SolvedCameras(torch.tensor(np.stack(ext), dtype=extrinsics.dtype),
                          torch.tensor(np.stack(k), dtype=intrinsics.dtype),
                          torch.ones(t, dtype=extrinsics.dtype), solved, inliers, factor,
-                         method=["pnp" if ok else "network" for ok in solved], keypoints=keypoints)
+                         method=method, keypoints=keypoints)
+
+
+def _chain_targets(sift: list[Features], affine: dict[int, Features], detail: torch.Tensor, size: tuple[int, int],
+                   ext: list[np.ndarray], k: list[np.ndarray], solved: list[bool], inliers: list[int],
+                   factor: list[float], method: list[str], keypoints: list[str], config: MatchConfig) -> None:
+    """Turn each target that no source placed from a placed target it matches (in place, on the lists).
+
+    The targets of a wide turn between two sources often see neither well enough for PnP, yet each
+    overlaps its neighbour: its rotation is then the neighbour's times their relative turn
+    (:func:`~structsplat.geometry.two_view.relative_turn`, SIFT keypoints first, then ASIFT), its focal length the neighbour's, and
+    its centre the neighbour's (two views alone do not give the length of the move; the turn is
+    what such views are about). The camera of a target depends on the pixels of other targets then,
+    as in the paper's target stream (the sources and the targets through the aggregator together);
+    the Gaussians never do. Repeated until no more targets are placed.
+
+    Args:
+        sift: each target's SIFT keypoints [T]
+        affine: the ASIFT keypoints detected so far, by target (filled in as needed)
+        detail: the targets as keypoints are detected on [T, 3, f·H, f·W]
+        size: the model size (H, W)
+        ext: world-to-camera of each target [T] of [3, 4]
+        k: intrinsics of each target [T] of [3, 3]
+        solved: whether each target is placed [T]
+        inliers: inliers of each target's pose [T]
+        factor: focal factor of each target [T]
+        method: how each target was placed [T]
+        keypoints: which keypoints placed it [T]
+        config: settings
+    """
+    def asift(v: int) -> Features:
+        if v not in affine:
+            affine[v] = _affine_features(detail[v:v + 1], size, config)[0]
+        return affine[v]
+
+    progress = True
+    while progress:
+        progress = False
+        for v in [v for v in range(len(ext)) if not solved[v]]:
+            best = None
+            for kind, feats_of, distinct_px in (("sift", sift.__getitem__, 0.0), ("asift", asift, 1.0)):
+                if kind == "asift" and (config.affine_tilt <= 1 or best is not None):
+                    break
+                for u in [u for u in range(len(ext)) if solved[u]]:
+                    m = match(feats_of(u), feats_of(v), ratio=config.ratio, distinct_px=distinct_px)
+                    k_v = _scaled(k[v], float(k[u][0, 0] / k[v][0, 0]))
+                    # target pixels: centres at +0.5, as the rasterizer that uses these cameras has them
+                    found = relative_turn(feats_of(u).points[m[:, 0]] + 0.5, feats_of(v).points[m[:, 1]] + 0.5,
+                                          k[u], k_v, config.reprojection_px, config.chain_min_inliers,
+                                          config.chain_homography_share,
+                                          config.chain_homography_spread) if len(m) else None
+                    if found is not None and (best is None or found[1] > best[1]):
+                        best = (found[0], found[1], u, kind, k_v)
+            if best is None:
+                continue
+            rot, n_in, u, kind, k_v = best
+            rot = rot @ ext[u][:, :3]
+            centre = -ext[u][:, :3].T @ ext[u][:, 3]
+            ext[v] = np.concatenate([rot, (-rot @ centre)[:, None]], axis=1)
+            factor[v] *= float(k_v[0, 0] / k[v][0, 0])
+            k[v] = k_v
+            solved[v], inliers[v], method[v], keypoints[v] = True, n_in, "chained", kind
+            progress = True
 
 
 def move_gaussians(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, view: torch.Tensor,

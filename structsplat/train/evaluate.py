@@ -474,7 +474,8 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         cameras: "network" (the paper: the predicted cameras, targets by ``align``) or "matched"
             (:mod:`structsplat.geometry.matched_cameras`: the sources' cameras and depth scales solved
             from feature matches on the predicted depths, each target's camera from its matches to
-            the sources; views that do not solve keep the network's camera; needs ``align="ours"``). The
+            the sources, else turned from a placed target it overlaps; views that do not solve keep the
+            network's camera; needs ``align="ours"``). The
             depth AbsRel is then that of the depths the Gaussians are placed with (each source's
             times its solved scale). Keypoints are detected on the views at twice the model size
             (:func:`_match_views`)

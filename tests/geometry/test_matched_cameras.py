@@ -206,3 +206,27 @@ def test_a_target_sift_cannot_place_is_placed_with_asift_keypoints():
     t = solve_target_cameras(views.images[1:], src, depth[:1], ext[:1], k[1:], config, source_images=views.images[:1])
     assert t.solved == [True] and t.keypoints == ["asift"] and t.inliers[0] >= 200
     assert _angle(t.extrinsics[0, :, :3], ext[1, :, :3]) < 1.0
+
+
+def test_a_target_no_source_places_is_turned_from_a_placed_target_it_overlaps():
+    """Targets 33° and 63° from their one source, with a ratio test (0.6) strict enough that the far one
+    matches the source too little for PnP (and no ASIFT try): it overlaps the near one, and their
+    relative turn places it. Measured: 70 inliers, 1.5° off; without the chain it keeps the network's
+    camera, 63.5° off. Its focal length and centre are the near one's."""
+    views, depth = SyntheticScene(1_000_013, SyntheticConfig(size=(112, 196))).views([0, 12, 23])
+    ext, k = views.cameras.extrinsics, views.cameras.intrinsics
+    start = ext[:1].expand(2, 3, 4)
+    off = MatchConfig(focal_steps=1, ratio=0.6, affine_tilt=0, chain_min_inliers=0)
+    src = solve_source_cameras(views.images[:1], depth[:1], ext[:1], k[:1], off)
+    plain = solve_target_cameras(views.images[1:], src, depth[:1], start, k[1:], off)
+    assert plain.method == ["pnp", "network"] and _angle(plain.extrinsics[1, :, :3], ext[2, :, :3]) > 60
+    config = MatchConfig(focal_steps=1, ratio=0.6, affine_tilt=0)
+    t = solve_target_cameras(views.images[1:], src, depth[:1], start, k[1:], config)
+    assert t.solved == [True, True] and t.method == ["pnp", "chained"] and t.keypoints == ["sift", "sift"]
+    assert t.inliers[1] >= 40
+    assert _angle(t.extrinsics[0, :, :3], ext[1, :, :3]) < 1.0
+    assert _angle(t.extrinsics[1, :, :3], ext[2, :, :3]) < 3.0
+    torch.testing.assert_close(t.intrinsics[1], t.intrinsics[0])
+    centres = [-e[:, :3].T @ e[:, 3] for e in t.extrinsics]
+    torch.testing.assert_close(centres[1], centres[0])
+    assert t.summary()["method"] == ["pnp", "chained"]

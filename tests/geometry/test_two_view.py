@@ -1,0 +1,53 @@
+"""Two views related by their matches alone (structsplat.geometry.two_view), on exact synthetic matches."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from structsplat.geometry.two_view import relative_turn
+
+
+def _angle(a: torch.Tensor, b: torch.Tensor) -> float:
+    c = ((a.double().T @ b.double()).trace() - 1) / 2
+    return math.degrees(math.acos(float(c.clamp(-1, 1))))
+
+
+def _turn(axis: list[float], deg: float) -> torch.Tensor:
+    a = torch.tensor(axis, dtype=torch.float64)
+    a = a / a.norm() * math.radians(deg)
+    x = torch.tensor([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]], dtype=torch.float64)
+    return torch.linalg.matrix_exp(x)
+
+
+def _project(points: torch.Tensor, rot: torch.Tensor, t: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+    cam = points @ rot.T + t
+    return (cam @ k.T)[:, :2] / cam[:, 2:]
+
+
+def test_the_relative_turn_of_two_views_comes_from_the_homography_or_the_essential_matrix():
+    """A pure turn is read from the homography (the essential matrix has no baseline to work with);
+    a plane seen from two places fits a homography as well, but one far from a rotation, so the
+    essential matrix gives the turn there."""
+    gen = torch.Generator().manual_seed(0)
+    k = torch.tensor([[150.0, 0.0, 98.0], [0.0, 150.0, 56.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    rot = _turn([0.2, 1.0, 0.1], 25.0)
+    zero = torch.zeros(3, dtype=torch.float64)
+    depth = 2.0 + 6.0 * torch.rand(300, 1, generator=gen, dtype=torch.float64)
+    pix = torch.rand(300, 2, generator=gen, dtype=torch.float64) * torch.tensor([196.0, 112.0], dtype=torch.float64)
+    points = torch.cat([(pix - k[:2, 2]) / k[0, 0], torch.ones(300, 1, dtype=torch.float64)], dim=1) * depth
+    b = _project(points, rot, zero, k)
+    keep = (b[:, 0] > 0) & (b[:, 0] < 196) & (b[:, 1] > 0) & (b[:, 1] < 112)
+    found = relative_turn(pix[keep].numpy(), b[keep].numpy(), k.numpy(), k.numpy(), 1.5, 20)
+    assert found is not None and found[1] >= 0.9 * int(keep.sum())
+    assert _angle(torch.from_numpy(found[0]), rot) < 0.05
+    # a plane (z = 4 + x / 2) seen from a second place 1.2 m to the side, turned 20°
+    plane = torch.cat([(pix - k[:2, 2]) / k[0, 0], torch.ones(300, 1, dtype=torch.float64)], dim=1)
+    plane = plane * (4.0 / (1.0 - 0.5 * plane[:, :1]))
+    rot = _turn([0.0, 1.0, 0.0], -20.0)
+    centre = torch.tensor([1.2, 0.0, 0.2], dtype=torch.float64)
+    b = _project(plane, rot, -rot @ centre, k)
+    found = relative_turn(pix.numpy(), b.numpy(), k.numpy(), k.numpy(), 1.5, 20)
+    assert found is not None and _angle(torch.from_numpy(found[0]), rot) < 0.5
+    assert relative_turn(pix[:10].numpy(), b[:10].numpy(), k.numpy(), k.numpy(), 1.5, 20) is None
