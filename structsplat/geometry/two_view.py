@@ -111,8 +111,8 @@ def essential_pose(p_ref: np.ndarray, p_v: np.ndarray, k_ref: np.ndarray, k_v: n
 
 
 def relative_turn(p_a: np.ndarray, p_b: np.ndarray, k_a: np.ndarray, k_b: np.ndarray, threshold_px: float,
-                  min_inliers: int, homography_share: float = 0.8,
-                  homography_spread: float = 1.1) -> tuple[np.ndarray, int] | None:
+                  min_inliers: int, homography_share: float,
+                  homography_spread: float) -> tuple[np.ndarray, int] | None:
     """The rotation from camera ``a`` to camera ``b`` from their matches alone: ``(R, inliers)`` or None.
 
     From the essential matrix (OpenCV's five-point RANSAC; of its four decompositions the one with the

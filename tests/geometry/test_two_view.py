@@ -6,7 +6,11 @@ import math
 
 import torch
 
+from structsplat.geometry.matched_cameras import MatchConfig
 from structsplat.geometry.two_view import relative_turn
+
+_C = MatchConfig()
+_SETTINGS = (_C.reprojection_px, _C.chain_min_inliers, _C.chain_homography_share, _C.chain_homography_spread)
 
 
 def _angle(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -39,7 +43,7 @@ def test_the_relative_turn_of_two_views_comes_from_the_homography_or_the_essenti
     points = torch.cat([(pix - k[:2, 2]) / k[0, 0], torch.ones(300, 1, dtype=torch.float64)], dim=1) * depth
     b = _project(points, rot, zero, k)
     keep = (b[:, 0] > 0) & (b[:, 0] < 196) & (b[:, 1] > 0) & (b[:, 1] < 112)
-    found = relative_turn(pix[keep].numpy(), b[keep].numpy(), k.numpy(), k.numpy(), 1.5, 20)
+    found = relative_turn(pix[keep].numpy(), b[keep].numpy(), k.numpy(), k.numpy(), *_SETTINGS)
     assert found is not None and found[1] >= 0.9 * int(keep.sum())
     assert _angle(torch.from_numpy(found[0]), rot) < 0.05
     # a plane (z = 4 + x / 2) seen from a second place 1.2 m to the side, turned 20°
@@ -48,6 +52,6 @@ def test_the_relative_turn_of_two_views_comes_from_the_homography_or_the_essenti
     rot = _turn([0.0, 1.0, 0.0], -20.0)
     centre = torch.tensor([1.2, 0.0, 0.2], dtype=torch.float64)
     b = _project(plane, rot, -rot @ centre, k)
-    found = relative_turn(pix.numpy(), b.numpy(), k.numpy(), k.numpy(), 1.5, 20)
+    found = relative_turn(pix.numpy(), b.numpy(), k.numpy(), k.numpy(), *_SETTINGS)
     assert found is not None and _angle(torch.from_numpy(found[0]), rot) < 0.5
-    assert relative_turn(pix[:10].numpy(), b[:10].numpy(), k.numpy(), k.numpy(), 1.5, 20) is None
+    assert relative_turn(pix[:10].numpy(), b[:10].numpy(), k.numpy(), k.numpy(), *_SETTINGS) is None
