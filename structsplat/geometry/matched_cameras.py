@@ -66,6 +66,7 @@ a pixel before their PnP.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -246,10 +247,22 @@ def _best_over_focal(points_for, pixels: np.ndarray, k: np.ndarray, grid: np.nda
 
 def _best_on_grid(points_for, pixels: np.ndarray, k: np.ndarray, grid: np.ndarray,
                   config: MatchConfig) -> tuple[_Pose, float] | None:
-    """The least-cost pose over the focal factors of ``grid``."""
+    """The least-cost pose over the focal factors of ``grid``.
+
+    The PnPs of the grid are independent and OpenCV releases the GIL, so they run on as many
+    threads as torch uses (each RANSAC draws from its own fixed seed: the same poses as one by one).
+    """
+    def solve(c: float) -> _Pose | None:
+        return _pnp(points_for(c), pixels, _scaled(k, float(c)), config)
+
+    workers = min(len(grid), torch.get_num_threads())
+    if workers > 1:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            poses = list(pool.map(solve, grid))
+    else:
+        poses = [solve(c) for c in grid]
     best = None
-    for c in grid:
-        pose = _pnp(points_for(c), pixels, _scaled(k, float(c)), config)
+    for c, pose in zip(grid, poses, strict=True):
         if pose is None or int(pose.inliers.sum()) < config.min_inliers:
             continue
         if best is None or pose.cost < best[0].cost:  # one point set: inlier counts alone are too flat

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 
 from structsplat.data.textures import make_texture
-from structsplat.geometry.features import Features, detect, match
+from structsplat.geometry.features import Features, detect, match, nearest
+
+FOX = Path(__file__).resolve().parents[2] / "examples" / "fox" / "images"
 
 
 def _features(points, descriptors) -> Features:
@@ -35,6 +39,48 @@ def test_each_pair_of_places_is_matched_once():
     pairs = match(a, b, distinct_px=1.0)
     places = {(tuple(a.points[i].round()), tuple(b.points[j].round())) for i, j in pairs}
     assert len(pairs) == len(places) == 2
+
+
+def _opencv_match(a: Features, b: Features, ratio: float, distinct_px: float) -> np.ndarray:
+    """The matches as OpenCV's brute-force matcher gives them (the twin of :func:`match`)."""
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(a.descriptors, b.descriptors, k=2 if distinct_px <= 0 else 8)
+    pairs = []
+    for m in knn:
+        far = [n for n in m[1:] if distinct_px <= 0 or np.abs(b.points[n.trainIdx] - b.points[m[0].trainIdx]).max()
+               > distinct_px][:1]
+        if (not far and distinct_px > 0) or (far and m[0].distance < ratio * far[0].distance):
+            pairs.append((m[0].queryIdx, m[0].trainIdx))
+    out = np.array(pairs, np.int64).reshape(-1, 2)
+    out = out[np.sort(np.unique(out[:, 1], return_index=True)[1])]
+    if distinct_px > 0:
+        key = np.round(np.concatenate([a.points[out[:, 0]], b.points[out[:, 1]]], axis=1) / distinct_px)
+        out = out[np.sort(np.unique(key, axis=0, return_index=True)[1])]
+    return out
+
+
+def test_nearest_neighbours_are_the_exact_ones_in_order_with_ties_by_index():
+    rng = np.random.default_rng(5)
+    # SIFT-like descriptors: whole numbers 0-255, so exact ties happen; more rows than one block
+    b = rng.integers(0, 256, (700, 128)).astype(np.float32)
+    a = np.concatenate([b[rng.integers(0, 700, 2600)] + rng.integers(-3, 4, (2600, 128)), b[:5]]).astype(np.float32)
+    b = np.concatenate([b, b[:3]])  # rows 700-702 repeat rows 0-2: an exact tie
+    idx, dist = nearest(a, b, 3)
+    full = np.sqrt(((a[:, None, :].astype(np.float64) - b[None].astype(np.float64)) ** 2).sum(-1))
+    want = np.lexsort((np.broadcast_to(np.arange(len(b)), full.shape), full), axis=1)[:, :3]
+    np.testing.assert_array_equal(idx, want)
+    np.testing.assert_allclose(dist, np.take_along_axis(full, want, 1), rtol=1e-12)
+    assert list(idx[-5, :2]) == [0, 700] and dist[-5, 0] == dist[-5, 1] == 0  # the tie: lower index first
+    assert nearest(a[:4], b[:2], 8)[0].shape == (4, 2)  # never more neighbours than there are
+
+
+def test_matches_are_those_of_opencvs_brute_force_matcher_on_real_keypoints():
+    one, two = (cv2.cvtColor(cv2.resize(cv2.imread(str(FOX / name)), (294, 168), interpolation=cv2.INTER_AREA),
+                             cv2.COLOR_BGR2RGB).astype(np.float32) / 255 for name in ("0004.jpg", "0007.jpg"))
+    for tilt, distinct_px in ((0, 0.0), (2, 1.0)):
+        a, b = detect(one, max_tilt=tilt), detect(two, max_tilt=tilt)
+        ours = match(a, b, distinct_px=distinct_px)
+        assert len(a) > 1000 and len(ours) > 100
+        np.testing.assert_array_equal(ours, _opencv_match(a, b, 0.8, distinct_px))
 
 
 def _tilted_pair(tilt_deg: float):
