@@ -53,6 +53,7 @@ class ConfigError(StructsplatError, ValueError):
 
 
 RENDER_CAMERAS = ("predicted", "ground_truth")
+SYNTHETIC_SCALES = ("all", "surfaces")
 
 
 @dataclass
@@ -111,10 +112,12 @@ class DataConfig:
             before session 12 were. False: only with a band, from the depth of the nearest dome the
             generator draws to that of the farthest (``SyntheticScene.render``; ``depth_loss`` charges
             only a sky outside it): the dome's radius is drawn per scene (25–40 m) and cannot be seen
-            in the images. The scene's
-            scale stays the mean over every source pixel either way (set on surfaces alone, it changed
-            the scale of every open scene and, in a 300-step trial, the depth of rooms as well:
-            docs/training.md, session 12)
+            in the images. The scene's scale is ``synthetic_scale``'s either way
+        synthetic_scale: what the scene is scaled by, so that its mean is 1: ``"all"``, the depth of
+            every source pixel, the sky dome's too (the runs before session 14); ``"surfaces"``, the
+            pixels that see a surface. Under an open sky the first mean is mostly the dome's radius,
+            drawn per scene and invisible in the images, so it sets the scale of every depth and
+            camera of the scene at random; rooms are the same under both (docs/training.md, session 14)
         prefetch: draw the next batch in a background thread while a step computes
             (:class:`~structsplat.train.runtime.BatchPrefetch`; the same batches either way). None
             (the default): only where the step's torch threads leave a core free. Without a free core
@@ -133,6 +136,7 @@ class DataConfig:
     synthetic_mipmap: bool = True
     synthetic_look_jitter: float = 0.0
     synthetic_sky_depth: bool = True
+    synthetic_scale: str = "all"
     prefetch: bool | None = None
 
 
@@ -286,7 +290,8 @@ class TrainConfig:
             ("data.num_targets", self.data.num_targets >= 0),
             ("data.synthetic_frames", self.data.synthetic_frames >= 2),
             ("data.synthetic_supersample", 1 <= self.data.synthetic_supersample <= 4),
-            ("data.synthetic_look_jitter", 0 <= self.data.synthetic_look_jitter <= 45), ("optim.lr", self.optim.lr > 0),
+            ("data.synthetic_look_jitter", 0 <= self.data.synthetic_look_jitter <= 45),
+            ("data.synthetic_scale", self.data.synthetic_scale in SYNTHETIC_SCALES), ("optim.lr", self.optim.lr > 0),
             ("optim.betas", len(self.optim.betas) == 2 and all(0 <= b < 1 for b in self.optim.betas)),
             ("optim.grad_clip", self.optim.grad_clip >= 0), ("schedule.warmup_steps", self.schedule.warmup_steps >= 0),
             ("schedule.stable_ratio", 0 <= self.schedule.stable_ratio <= 1),

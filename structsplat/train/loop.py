@@ -193,8 +193,9 @@ class TrainingData:
         Returns:
             (images [S + T, 3, H, W], number of sources, frame order [S + T], ground truth: for
             synthetic scenes ``gt_pose_enc`` [S + T, 9] and ``gt_depth`` [S, H, W], with the scene
-            scaled so the mean source depth is 1 (where ``data.synthetic_sky_depth`` is off, the sky
-            is given as minus its band's near end, ``SyntheticScene.render``), and with ``correspondence_patch`` set
+            scaled so the mean source depth is 1 (over ``data.synthetic_scale``'s pixels; where
+            ``data.synthetic_sky_depth`` is off, the sky is given as minus its band's near end,
+            ``SyntheticScene.render``), and with ``correspondence_patch`` set
             ``gt_corr`` [S + T, P, 2] and ``gt_corr_visible`` [S + T, P] (reference: the first source);
             empty for scenes on disk)
         """
@@ -208,7 +209,11 @@ class TrainingData:
         views, depth, sky_near = scene.views(sample, self.size, with_sky=True)
         n_src = len(sample.sources)
         src_depth = depth[:n_src]
-        scale = 1.0 / float(src_depth.mean())
+        surface = sky_near[:n_src] == 0
+        if self.config.synthetic_scale == "surfaces" and surface.any():
+            scale = 1.0 / float(src_depth[surface].mean())  # the dome's radius is drawn, not seen
+        else:
+            scale = 1.0 / float(src_depth.mean())
         if not self.config.synthetic_sky_depth:
             # the sky: no depth, only a band from the nearest dome the generator draws (< 0: depth_loss)
             src_depth = torch.where(sky_near[:n_src] > 0, -sky_near[:n_src], src_depth)

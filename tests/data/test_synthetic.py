@@ -242,3 +242,31 @@ def test_look_jitter_turns_each_camera_about_its_centre_and_nothing_else():
     angles = torch.rad2deg(torch.arccos(((rel.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2).clamp(-1, 1)))
     assert float(angles.max()) <= 10.0 * 1.5 and float(angles.mean()) > 2.0  # ≤ √(1 + 1 + 1/9)·10°, and not zero
     assert len(set(np.round(angles.numpy(), 3))) == len(angles)  # each frame its own turn
+
+
+
+def test_training_scaled_on_surfaces_sets_their_mean_to_one_and_leaves_rooms_alone():
+    config = DataConfig(roots=["synthetic:100-199"], gap=6, num_targets=2, synthetic_frames=12,
+                        synthetic_sky_depth=False, synthetic_scale="surfaces")
+    data = TrainingData.from_config(config, (56, 98))
+    every = TrainingData.from_config(DataConfig(**{**config.__dict__, "synthetic_scale": "all"}), (56, 98))
+    skies = rooms = 0
+    for index in range(30):
+        images, _, _, gt = data.example(index)
+        old = every.example(index)[3]
+        assert torch.equal(images, every.example(index)[0])
+        depth, surface = gt["gt_depth"], gt["gt_depth"] > 0  # with the sky as a band, < 0 marks it
+        assert abs(float(depth[surface].mean()) - 1.0) < 1e-4
+        factor = float(depth[surface][0] / old["gt_depth"][surface][0])
+        # one factor on every depth (the sky's band too) and on every camera's move; turns and fields
+        # of view as they were
+        torch.testing.assert_close(depth, old["gt_depth"] * factor, rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(gt["gt_pose_enc"][:, :3], old["gt_pose_enc"][:, :3] * factor, rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(gt["gt_pose_enc"][:, 3:], old["gt_pose_enc"][:, 3:])
+        if surface.all():
+            assert abs(factor - 1.0) < 1e-5  # no sky: the same scale either way
+            rooms += 1
+        else:
+            assert factor > 1.2  # the dome is far: the mean over every pixel is mostly its radius
+            skies += 1
+    assert skies >= 3 and rooms >= 3

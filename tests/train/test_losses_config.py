@@ -53,6 +53,7 @@ def test_yaml_and_overrides(tmp_path):
     (["precision=fp16"], "'precision'"),
     (["data.gap"], "not KEY=VALUE"),
     (["tensorboard=3"], "true or false"),
+    (["data.synthetic_scale=sky"], "'data.synthetic_scale' has an invalid value 'sky'"),
 ])
 def test_bad_overrides_name_the_key(override, words):
     with pytest.raises(ConfigError, match=words):
