@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -167,6 +168,9 @@ def test_colmap_points_subset_capped_and_coloured(tmp_path: Path) -> None:
     assert len(select_points(g, 10**6)) == 5000
     header = (out / "points3D.txt").read_text().split("\n")[2]
     assert header == "# Number of points: 700, mean track length: 0"
+    wide = replace(g, means=g.means.double() + 1e-12)  # float64 centres come back to the last bit too
+    xyz64, _ = read_colmap_points3d(write_colmap_text(tmp_path / "d", cams, wide, max_points=700) / "points3D.txt")
+    assert np.array_equal(xyz64, wide.means[select_points(wide, 700)].numpy())
 
 
 @pytest.mark.parametrize(
