@@ -59,9 +59,9 @@ from structsplat.data.sampling import ViewSample, load_views, target_offsets, vi
 from structsplat.data.scenes import Scene, read_eval_annotations, read_scene
 from structsplat.data.synthetic import SPEC_PREFIX, SyntheticConfig, SyntheticScene, parse_synthetic_spec
 from structsplat.geometry.alignment import ate, umeyama_sim3
-from structsplat.geometry.matched_cameras import solve_target_cameras
 from structsplat.geometry.pose_encoding import camera_centers, pose_encoding_to_cameras
 from structsplat.geometry.quaternions import matrix_to_quat, quat_angle
+from structsplat.geometry.target_cameras import solve_target_cameras
 from structsplat.io.atomic import write_json_atomic
 from structsplat.metrics import LPIPS
 from structsplat.models.structsplat import StructSplat

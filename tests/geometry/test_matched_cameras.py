@@ -14,9 +14,9 @@ from structsplat.geometry.matched_cameras import (
     MatchConfig,
     move_gaussians,
     solve_source_cameras,
-    solve_target_cameras,
 )
 from structsplat.geometry.quaternions import quat_to_matrix
+from structsplat.geometry.target_cameras import solve_target_cameras
 
 
 def _angle(a: torch.Tensor, b: torch.Tensor) -> float:
