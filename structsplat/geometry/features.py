@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-__all__ = ["Features", "detect", "match", "nearest"]
+__all__ = ["Features", "detect", "match", "match_opencv", "nearest"]
 
 
 @dataclass
@@ -164,7 +164,32 @@ def match(a: Features, b: Features, *, ratio: float = 0.8, distinct_px: float = 
         far = np.abs(b.points[idx[:, 1:]] - b.points[idx[:, :1]]).max(-1) > distinct_px  # [Na, k - 1]
         second = dist[np.arange(len(idx)), 1 + far.argmax(1)]
         keep = ~far.any(1) | (dist[:, 0] < ratio * second)
-    out = np.stack([np.nonzero(keep)[0], idx[keep, 0]], axis=1).astype(np.int64).reshape(-1, 2)
+    return _unique(a, b, np.stack([np.nonzero(keep)[0], idx[keep, 0]], axis=1), distinct_px)
+
+
+def match_opencv(a: Features, b: Features, *, ratio: float = 0.8, distinct_px: float = 0.0) -> np.ndarray:
+    """:func:`match` through OpenCV's brute-force matcher, one ``DMatch`` at a time: its reference twin.
+
+    The same rules and the same pairs, 2.5–3.3 times slower (``bench/matching.py``); for the tests
+    and the benchmark.
+    """
+    import cv2
+
+    if len(a) < 1 or len(b) < 2:
+        return np.zeros((0, 2), np.int64)
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(a.descriptors, b.descriptors, k=min(2 if distinct_px <= 0 else 8, len(b)))
+    pairs = []
+    for m in knn:
+        far = [n for n in m[1:] if distinct_px <= 0 or np.abs(b.points[n.trainIdx] - b.points[m[0].trainIdx]).max()
+               > distinct_px][:1]
+        if (not far and distinct_px > 0) or (far and m[0].distance < ratio * far[0].distance):
+            pairs.append((m[0].queryIdx, m[0].trainIdx))
+    return _unique(a, b, np.array(pairs, np.int64).reshape(-1, 2), distinct_px)
+
+
+def _unique(a: Features, b: Features, out: np.ndarray, distinct_px: float) -> np.ndarray:
+    """Matches [M, 2] with each keypoint of ``b`` once and, with ``distinct_px``, each pair of places once."""
+    out = out.astype(np.int64).reshape(-1, 2)
     # one keypoint of b for one of a: keep the first (best-ranked by a's order) of duplicates
     _, first = np.unique(out[:, 1], return_index=True)
     out = out[np.sort(first)]

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from structsplat.data.textures import make_texture
-from structsplat.geometry.features import Features, detect, match, nearest
+from structsplat.geometry.features import Features, detect, match, match_opencv, nearest
 
 FOX = Path(__file__).resolve().parents[2] / "examples" / "fox" / "images"
 
@@ -41,23 +41,6 @@ def test_each_pair_of_places_is_matched_once():
     assert len(pairs) == len(places) == 2
 
 
-def _opencv_match(a: Features, b: Features, ratio: float, distinct_px: float) -> np.ndarray:
-    """The matches as OpenCV's brute-force matcher gives them (the twin of :func:`match`)."""
-    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(a.descriptors, b.descriptors, k=2 if distinct_px <= 0 else 8)
-    pairs = []
-    for m in knn:
-        far = [n for n in m[1:] if distinct_px <= 0 or np.abs(b.points[n.trainIdx] - b.points[m[0].trainIdx]).max()
-               > distinct_px][:1]
-        if (not far and distinct_px > 0) or (far and m[0].distance < ratio * far[0].distance):
-            pairs.append((m[0].queryIdx, m[0].trainIdx))
-    out = np.array(pairs, np.int64).reshape(-1, 2)
-    out = out[np.sort(np.unique(out[:, 1], return_index=True)[1])]
-    if distinct_px > 0:
-        key = np.round(np.concatenate([a.points[out[:, 0]], b.points[out[:, 1]]], axis=1) / distinct_px)
-        out = out[np.sort(np.unique(key, axis=0, return_index=True)[1])]
-    return out
-
-
 def test_nearest_neighbours_are_the_exact_ones_in_order_with_ties_by_index():
     rng = np.random.default_rng(5)
     # SIFT-like descriptors: whole numbers 0-255, so exact ties happen; more rows than one block
@@ -80,7 +63,7 @@ def test_matches_are_those_of_opencvs_brute_force_matcher_on_real_keypoints():
         a, b = detect(one, max_tilt=tilt), detect(two, max_tilt=tilt)
         ours = match(a, b, distinct_px=distinct_px)
         assert len(a) > 1000 and len(ours) > 100
-        np.testing.assert_array_equal(ours, _opencv_match(a, b, 0.8, distinct_px))
+        np.testing.assert_array_equal(ours, match_opencv(a, b, distinct_px=distinct_px))
 
 
 def _tilted_pair(tilt_deg: float):
