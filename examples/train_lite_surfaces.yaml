@@ -4,7 +4,9 @@
 # under an open sky that mean was mostly the dome's radius, drawn per scene (25-40 m) and invisible in
 # the images, so every depth and camera move of an open scene was scaled at random (docs/training.md,
 # session 14). 2e-4 to step 1100, then a cosine decay to 0 at step 1400 (steps counted from the start of
-# this run). New data seed (14): batches no earlier run drew in this order.
+# this run). New data seed (14): batches no earlier run drew in this order. Ran once (1.3 h at one
+# thread): held-out AbsRel 0.158 -> 0.153, rotation 5.83 -> 5.83 deg, PSNR 25.33 -> 24.89 dB; not shipped
+# (docs/training.md, session 14). The bundled weights it started from: sha256 67bfc55c... (step 8800).
 #   tools/train_lite.sh /work/runs/lite-surfaces 1 examples/train_lite_surfaces.yaml   (start or continue)
 model:
   preset: structsplat-lite

@@ -57,6 +57,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="the config of each --after (default examples/train_lite.yaml for all)")
     ap.add_argument("--after-overrides", action="append", default=[],
                     help="the command-line overrides of each --after stage (--after-overrides=\"--steps=6400 ...\"; empty for none; default none for all)")
+    ap.add_argument("--from-record", type=Path, default=None, metavar="JSON",
+                    help="the structsplat-lite.json of the weights this run started from (model.weights, a fresh "
+                         "optimiser): its stages and CPU-hours come first, and this run's steps are counted on "
+                         "from its step")
     ap.add_argument("--overrides", default="",
                     help="the command-line overrides of this last stage, for the record (--overrides=\"--steps=6400 ...\")")
     args = ap.parse_args(argv)
@@ -95,7 +99,27 @@ def main(argv: list[str] | None = None) -> int:
     hours = _cpu_hours(run_dir, step)
     training = {"step": step, "cpu_hours": None if hours is None else round(hours, 2), "config": args.config,
                 "command": command}
-    if args.after:  # a chain of stages: each --after, then this run (named RUN0, RUN1, ..., RUN)
+    if args.from_record is not None:
+        if args.after:
+            print("--from-record and --after describe the stages before two ways: give one", file=sys.stderr)
+            return 2
+        before = json.loads(args.from_record.read_text())["training"]
+        start, sha = int(before["step"]), json.loads(args.from_record.read_text())["sha256"]
+        stage = {"config": args.config, "steps": [start, start + step], "from_weights_sha256": sha,
+                 **({"overrides": args.overrides} if args.overrides else {})}
+        training = {
+            "step": start + step,
+            "cpu_hours": None if hours is None or before.get("cpu_hours") is None
+            else round(before["cpu_hours"] + hours, 2),
+            "config": args.config,
+            "command": (f"{before['command']}; structsplat train {args.config} --model.weights=START"
+                        f"{f' {args.overrides}' if args.overrides else ''} --output_dir=RUN (then --resume until "
+                        f"done; START: the weights the commands before export, sha256 {sha}); python "
+                        f"tools/export_lite.py RUN --config {args.config} --from-record START.json"
+                        + (f" --overrides='{args.overrides}'" if args.overrides else "")),
+            "stages": [*before.get("stages", [{"config": before["config"], "steps": [0, start]}]), stage],
+        }
+    elif args.after:  # a chain of stages: each --after, then this run (named RUN0, RUN1, ..., RUN)
         runs, names = [*args.after, run_dir], [f"RUN{i}" for i in range(len(args.after))] + ["RUN"]
         starts, ends = [0, *args.after_step], [*args.after_step, step]
         stage_configs, stage_overrides = [*configs, args.config], [*after_overrides, args.overrides]

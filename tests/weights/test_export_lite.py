@@ -96,3 +96,30 @@ def test_an_earlier_stages_overrides_are_recorded_in_its_stage_and_its_command(t
            "--after-overrides='--steps=20 --schedule.decay_ratio=0.1'" in command
     # overrides for one --after of two are refused
     assert tool("export_lite").main(base + ["--after-overrides=--steps=20"]) == 2
+
+
+def test_a_run_from_shipped_weights_is_recorded_after_their_stages(tmp_path, tool):
+    torch.manual_seed(3)
+    model = create_model(LITE_PRESET, random_init=True).model
+    _run(tmp_path / "first", model, [(10, 1.0)])  # 10 s
+    _run(tmp_path / "second", model, [(20, 0.5)])  # steps 10-20: 20 s
+    shipped = tmp_path / "shipped"
+    assert tool("export_lite").main([str(tmp_path / "second"), "--out", str(shipped), "--after", str(tmp_path / "first"),
+                                     "--after-step", "10"]) == 0
+    before = json.loads((shipped / f"{LITE_PRESET}.json").read_text())
+    # a new run from those weights (a fresh optimiser: its steps count from 0)
+    _run(tmp_path / "fine", model, [(5, 0.5), (8, 0.25)])  # 10 + 12 s
+    out = tmp_path / "bundled"
+    args = [str(tmp_path / "fine"), "--out", str(out), "--config", "examples/train_lite_surfaces.yaml",
+            "--from-record", str(shipped / f"{LITE_PRESET}.json")]
+    assert tool("export_lite").main(args) == 0
+    training = json.loads((out / f"{LITE_PRESET}.json").read_text())["training"]
+    assert training["step"] == 28 and training["config"] == "examples/train_lite_surfaces.yaml"
+    assert [s["steps"] for s in training["stages"]] == [[0, 10], [10, 20], [20, 28]]
+    assert training["stages"][-1]["from_weights_sha256"] == before["sha256"]
+    assert training["cpu_hours"] == round(before["training"]["cpu_hours"] + 2 * 22 / 3600, 2)
+    command = training["command"]
+    assert command.startswith(before["training"]["command"] + "; ")
+    assert "structsplat train examples/train_lite_surfaces.yaml --model.weights=START --output_dir=RUN" in command
+    assert before["sha256"] in command
+    assert tool("export_lite").main(args + ["--after", str(tmp_path / "first"), "--after-step", "10"]) == 2
