@@ -6,8 +6,9 @@ camera can be solved from them the way a visual-odometry front end does: SIFT ma
 and views already placed, 3-D points from the placed views' depths, and a perspective-n-point pose
 (OpenCV's EPnP inside RANSAC, then Levenberg-Marquardt on the inliers). The same idea as VGGT's demo
 refining its predicted cameras by bundle adjustment on tracked points; this is the light version
-(about 1.1–1.4 s for the demo's two views on 2 cores, keypoints on 336×588 copies; 3.7 s with the
-ASIFT second try that its unplaced second view gets).
+(keypoints on 336×588 copies for the demo's two views; with the ASIFT second try its second view
+gets, 2.4 s on 2 cores of an AMD EPYC, 4.2–4.3 s before the matching went through a matrix product
+and the focal grid onto threads, session 14).
 
 What is solved, per view:
 
