@@ -3,7 +3,7 @@
 Used by :mod:`structsplat.geometry.matched_cameras` to solve cameras from image evidence. OpenCV
 does the detection (``SIFT``, and ``AffineFeature`` for ASIFT's simulated tilts) and description; the
 nearest-neighbour search is a matrix product in torch (:func:`nearest`: OpenCV's brute-force matcher's
-answer at a tenth of its time); this module converts images, rescales coordinates and keeps the
+answer in 0.3–0.4 of its time); this module converts images, rescales coordinates and keeps the
 matches that pass the ratio test.
 
 Coordinates are OpenCV's: pixel ``(row i, column j)`` has its centre at ``(j, i)``. That is also the
