@@ -99,27 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     hours = _cpu_hours(run_dir, step)
     training = {"step": step, "cpu_hours": None if hours is None else round(hours, 2), "config": args.config,
                 "command": command}
-    if args.from_record is not None:
-        if args.after:
-            print("--from-record and --after describe the stages before two ways: give one", file=sys.stderr)
-            return 2
-        before = json.loads(args.from_record.read_text())["training"]
-        start, sha = int(before["step"]), json.loads(args.from_record.read_text())["sha256"]
-        stage = {"config": args.config, "steps": [start, start + step], "from_weights_sha256": sha,
-                 **({"overrides": args.overrides} if args.overrides else {})}
-        training = {
-            "step": start + step,
-            "cpu_hours": None if hours is None or before.get("cpu_hours") is None
-            else round(before["cpu_hours"] + hours, 2),
-            "config": args.config,
-            "command": (f"{before['command']}; structsplat train {args.config} --model.weights=START"
-                        f"{f' {args.overrides}' if args.overrides else ''} --output_dir=RUN (then --resume until "
-                        f"done; START: the weights the commands before export, sha256 {sha}); python "
-                        f"tools/export_lite.py RUN --config {args.config} --from-record START.json"
-                        + (f" --overrides='{args.overrides}'" if args.overrides else "")),
-            "stages": [*before.get("stages", [{"config": before["config"], "steps": [0, start]}]), stage],
-        }
-    elif args.after:  # a chain of stages: each --after, then this run (named RUN0, RUN1, ..., RUN)
+    if args.after:  # a chain of stages: each --after, then this run (named RUN0, RUN1, ..., RUN)
         runs, names = [*args.after, run_dir], [f"RUN{i}" for i in range(len(args.after))] + ["RUN"]
         starts, ends = [0, *args.after_step], [*args.after_step, step]
         stage_configs, stage_overrides = [*configs, args.config], [*after_overrides, args.overrides]
@@ -139,6 +119,25 @@ def main(argv: list[str] | None = None) -> int:
         parts.append(f"python tools/export_lite.py RUN --config {args.config}{chain}"
                      + (f" --overrides='{args.overrides}'" if args.overrides else ""))
         training["command"] = "; ".join(parts)
+    if args.from_record is not None:  # the whole chain started from shipped weights: their stages first
+        before_record = json.loads(args.from_record.read_text())
+        before, sha = before_record["training"], before_record["sha256"]
+        start = int(before["step"])
+        stages = training.get("stages") or [{"config": args.config, "steps": [0, step],
+                                             **({"overrides": args.overrides} if args.overrides else {})}]
+        stages = [{**st, "steps": [start + st["steps"][0], start + st["steps"][1]]} for st in stages]
+        stages[0]["from_weights_sha256"] = sha
+        first = f"structsplat train {stages[0]['config']}"
+        command = training["command"].replace(first, f"{first} --model.weights=START", 1)
+        training = {
+            "step": start + step,
+            "cpu_hours": None if training["cpu_hours"] is None or before.get("cpu_hours") is None
+            else round(before["cpu_hours"] + training["cpu_hours"], 2),
+            "config": args.config,
+            "command": (f"{before['command']}; {command} --from-record START.json (START: the weights the "
+                        f"commands before export, sha256 {sha})"),
+            "stages": [*before.get("stages", [{"config": before["config"], "steps": [0, start]}]), *stages],
+        }
     record = {
         "preset": LITE_PRESET,
         "sha256": sha256_file(weights),

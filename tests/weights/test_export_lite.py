@@ -121,5 +121,18 @@ def test_a_run_from_shipped_weights_is_recorded_after_their_stages(tmp_path, too
     command = training["command"]
     assert command.startswith(before["training"]["command"] + "; ")
     assert "structsplat train examples/train_lite_surfaces.yaml --model.weights=START --output_dir=RUN" in command
-    assert before["sha256"] in command
-    assert tool("export_lite").main(args + ["--after", str(tmp_path / "first"), "--after-step", "10"]) == 2
+    assert before["sha256"] in command and "--from-record START.json" in command
+    # and a chain after them: the fine run, then a second one resumed from its step 8 (steps 8-12: 16 s)
+    _run(tmp_path / "again", model, [(12, 0.25)])
+    chain = [str(tmp_path / "again"), "--out", str(out), "--config", "examples/train_lite_surfaces.yaml",
+             "--from-record", str(shipped / f"{LITE_PRESET}.json"), "--after", str(tmp_path / "fine"),
+             "--after-step", "8", "--after-config", "examples/train_lite_surfaces.yaml", "--overrides=--steps=12"]
+    assert tool("export_lite").main(chain) == 0
+    training = json.loads((out / f"{LITE_PRESET}.json").read_text())["training"]
+    assert training["step"] == 32
+    assert [s["steps"] for s in training["stages"]] == [[0, 10], [10, 20], [20, 28], [28, 32]]
+    assert training["stages"][2]["from_weights_sha256"] == before["sha256"]
+    assert training["cpu_hours"] == round(before["training"]["cpu_hours"] + 2 * (22 + 16) / 3600, 2)
+    command = training["command"]
+    assert "structsplat train examples/train_lite_surfaces.yaml --model.weights=START --output_dir=RUN0" in command
+    assert "--resume-from RUN0/checkpoints/step_0000008 --steps=12 --output_dir=RUN" in command
