@@ -5,9 +5,14 @@
 # the images, so every depth and camera move of an open scene was scaled at random (docs/training.md,
 # session 14). 2e-4 to step 1100, then a cosine decay to 0 at step 1400 (steps counted from the start of
 # this run). New data seed (14): batches no earlier run drew in this order. Ran once (1.3 h at one
-# thread): held-out AbsRel 0.158 -> 0.153, rotation 5.83 -> 5.83 deg, PSNR 25.33 -> 24.89 dB; not shipped
-# (docs/training.md, session 14). The bundled weights it started from: sha256 67bfc55c... (step 8800).
+# thread): held-out AbsRel 0.158 -> 0.153, rotation 5.83 -> 5.83 deg, PSNR 25.33 -> 24.89 dB. It started
+# from the step-8800 weights (sha256 67bfc55c...; git show 69b7a7c:structsplat/weights/bundled/...).
 #   tools/train_lite.sh /work/runs/lite-surfaces 1 examples/train_lite_surfaces.yaml   (start or continue)
+# Then a second decay, the shipped step 10,700 (held-out AbsRel 0.149, rotation 5.19 deg, 24.97 dB):
+#   structsplat train examples/train_lite_surfaces.yaml --resume-from /work/runs/lite-surfaces/checkpoints/step_0001400 \
+#       --steps=1900 --optim.lr=1.0e-4 --schedule.stable_ratio=0.6842105263157895 \
+#       --schedule.decay_ratio=0.2631578947368421 --output_dir=/work/runs/lite-surfaces2
+# structsplat/weights/bundled/structsplat-lite.json has the whole chain and the export command.
 model:
   preset: structsplat-lite
   weights: null        # the bundled weights (structsplat/weights/bundled/structsplat-lite.safetensors)

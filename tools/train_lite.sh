@@ -55,11 +55,13 @@
 #                --resume-from /work/runs/lite-gtcam3/checkpoints/step_0008800 --steps=10400 \
 #                --schedule.stable_ratio=0.9326923076923077 --schedule.decay_ratio=0.038461538461538464 \
 #                --data.synthetic_sky_depth=false --output_dir=/work/runs/lite-sky
-#   session 14, from the shipped weights (step 8800; a fresh optimiser, its steps counted from 0) with each
-#   procedural scene scaled by its surfaces' mean depth (data.synthetic_scale); measured, not shipped:
+#   session 14, from the step-8800 weights (a fresh optimiser, its steps counted from 0) with each
+#   procedural scene scaled by its surfaces' mean depth (data.synthetic_scale), then a second decay: the
+#   shipped step 10,700 (the second command is in examples/train_lite_surfaces.yaml):
 #            tools/train_lite.sh /work/runs/lite-surfaces 1 examples/train_lite_surfaces.yaml
-#   (to ship such a run: python tools/export_lite.py RUN --config examples/train_lite_surfaces.yaml
-#    --from-record structsplat/weights/bundled/structsplat-lite.json, before the new file replaces that one)
+#   exported with: python tools/export_lite.py /work/runs/lite-surfaces2 --config examples/train_lite_surfaces.yaml
+#       --from-record STEP8800.json --after /work/runs/lite-surfaces --after-step 1400
+#       --after-config examples/train_lite_surfaces.yaml --overrides="--steps=1900 ..." (the record has it whole)
 # Resumes from RUN_DIR's latest checkpoint when there is one, else starts; never runs two at once.
 # With THREADS below the machine's cores the next batch is drawn ahead in a thread (data.prefetch);
 # runs started by hand beside this one should pass --data.prefetch=false.
