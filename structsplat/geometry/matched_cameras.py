@@ -125,6 +125,9 @@ class MatchConfig:
             (a turn with little move, where the essential matrix is ill-posed)...
         chain_homography_spread: ...and its largest singular value is at most this times its smallest
             (a rotation's are equal; a plane's homography between two places is not)
+        target_parallax_deg: a target's PnP takes the points two placed sources triangulate where their
+            rays meet at this angle or more, in place of those from a source's depth (0: the depths
+            alone; :func:`structsplat.geometry.target_cameras._triangulated`)
     """
 
     upsample: float = 2.0
@@ -144,6 +147,7 @@ class MatchConfig:
     chain_min_inliers: int = 20
     chain_homography_share: float = 0.8
     chain_homography_spread: float = 1.1
+    target_parallax_deg: float = 2.0
 
     def grid(self) -> np.ndarray:
         if self.focal_steps <= 1:

@@ -2,8 +2,10 @@
 
 The second half of the camera solve of :mod:`structsplat.geometry.matched_cameras` (which has the
 settings, :class:`~structsplat.geometry.matched_cameras.MatchConfig`, and the PnP it shares): each
-target is placed by PnP against the sources' points (SIFT, then ASIFT keypoints); a target no source
-places is turned from a placed target it overlaps (:func:`_chain_targets`). The Gaussians never depend on a target's pixels: the sources are solved
+target is placed by PnP against the sources' points (SIFT, then ASIFT keypoints), each from the
+source's depth or, where two placed sources see it with enough parallax, from their triangulation
+(:func:`_triangulated`); a target no source places is turned from a placed target it overlaps
+(:func:`_chain_targets`). The Gaussians never depend on a target's pixels: the sources are solved
 before and without them (the paper's leakage-free split).
 
 Pixel conventions: source keypoints at the integer (the depth's back-projection), target keypoints
@@ -26,7 +28,7 @@ from .matched_cameras import (
     _score,
     _unproject,
 )
-from .two_view import relative_turn, sample_depth
+from .two_view import relative_turn, sample_depth, triangulate
 
 __all__ = ["solve_target_cameras"]
 
@@ -70,14 +72,20 @@ def solve_target_cameras(images: torch.Tensor, sources: SolvedCameras, source_de
     detail_scale = 1.0 if match_images is None else match_images.shape[-1] / images.shape[-1]
     detail = images if match_images is None else match_images
 
-    def place(v: int, feats: Features, src_feats: list[Features], distinct_px: float) -> bool:
+    def place(v: int, feats: Features, src_feats: list[Features], distinct_px: float,
+              tri: list[np.ndarray | None]) -> bool:
         sets = []
         for r in placed:
             m = match(src_feats[r], feats, ratio=config.ratio, distinct_px=distinct_px)
             if len(m) == 0:
                 continue
             p = src_feats[r].points[m[:, 0]]
-            sets.append((_unproject(p, sample_depth(src_d[r], p), src_k[r], src_ext[r]), feats.points[m[:, 1]] + 0.5))
+            world = _unproject(p, sample_depth(src_d[r], p), src_k[r], src_ext[r])
+            if tri[r] is not None:
+                known = tri[r][m[:, 0]]
+                have = np.isfinite(known[:, 0])
+                world[have] = known[have]
+            sets.append((world, feats.points[m[:, 1]] + 0.5))
         if len(sets) > 1:
             sets.append((np.concatenate([w for w, _ in sets]), np.concatenate([p for _, p in sets])))
         best = None
@@ -94,8 +102,9 @@ def solve_target_cameras(images: torch.Tensor, sources: SolvedCameras, source_de
         return True
 
     sift = [detect(detail[v], upsample=config.upsample, scale=detail_scale) for v in range(t)]
+    tri = _triangulated(sources.features, src_ext, src_k, placed, 0.0, config)
     for v in range(t):
-        place(v, sift[v], sources.features, 0.0)
+        place(v, sift[v], sources.features, 0.0, tri)
     method = ["pnp" if ok else "network" for ok in solved]
     left = [v for v in range(t) if not solved[v]]
     affine: dict[int, Features] = {}
@@ -105,8 +114,9 @@ def solve_target_cameras(images: torch.Tensor, sources: SolvedCameras, source_de
             src_affine = _affine_features(source_images, images.shape[-2:], config)
         if src_affine:
             affine.update(zip(left, _affine_features(detail[left], images.shape[-2:], config), strict=True))
+            tri_affine = _triangulated(src_affine, src_ext, src_k, placed, 1.0, config)
             for v in left:
-                if place(v, affine[v], src_affine, 1.0):
+                if place(v, affine[v], src_affine, 1.0, tri_affine):
                     keypoints[v], method[v] = "asift", "pnp"
     if config.chain_min_inliers > 0 and not all(solved) and any(solved):
         _chain_targets(sift, affine, detail, images.shape[-2:], ext, k, solved, inliers, factor, method,
@@ -115,6 +125,46 @@ def solve_target_cameras(images: torch.Tensor, sources: SolvedCameras, source_de
                          torch.tensor(np.stack(k), dtype=intrinsics.dtype),
                          torch.ones(t, dtype=extrinsics.dtype), solved, inliers, factor,
                          method=method, keypoints=keypoints)
+
+
+def _triangulated(feats: list[Features], ext: list[np.ndarray], k: list[np.ndarray], placed: list[int],
+                  distinct_px: float, config: MatchConfig) -> list[np.ndarray | None]:
+    """Each source keypoint's world point as two placed sources triangulate it (NaN where they do not).
+
+    The network's depth of a view is right in scale but often wrong in shape (a tilted wall, a room
+    pressed flat), and a PnP through such points trades the error into the target's rotation: with the
+    true depths (median-scaled) in place of the network's, the mean rotation error of the 32 targets of
+    the 9 development scenes with the worst targets fell from 14.3° to 6.5° (session 15). Where two
+    placed sources see a point with enough parallax (``config.target_parallax_deg``) their cameras fix
+    it without any depth; the depth is used elsewhere. Source pairs are taken in order; a keypoint of
+    several keeps its first.
+
+    Args:
+        feats: keypoints of each source [S]
+        ext: world-to-camera of each source [S] of [3, 4]
+        k: intrinsics of each source [S] of [3, 3]
+        placed: the sources solved from matches (the others' cameras are the network's guesses)
+        distinct_px: as for :func:`~structsplat.geometry.features.match`
+        config: settings
+
+    Returns:
+        Per source, world points of its keypoints [N_s, 3] (NaN rows where not triangulated), or None
+        where there is nothing to triangulate with.
+    """
+    out: list[np.ndarray | None] = [None] * len(ext)
+    if config.target_parallax_deg <= 0 or len(placed) < 2:
+        return out
+    for r in placed:
+        out[r] = np.full((len(feats[r]), 3), np.nan)
+    for i, a in enumerate(placed):
+        for b in placed[i + 1:]:
+            m = match(feats[a], feats[b], ratio=config.ratio, distinct_px=distinct_px)
+            world, ok = triangulate(feats[a].points[m[:, 0]], feats[b].points[m[:, 1]], k[a], k[b], ext[a], ext[b],
+                                    config.reprojection_px, config.target_parallax_deg)
+            for view, idx in ((a, m[:, 0]), (b, m[:, 1])):
+                fresh = ok & np.isnan(out[view][idx, 0])
+                out[view][idx[fresh]] = world[fresh]
+    return out
 
 
 def _chain_targets(sift: list[Features], affine: dict[int, Features], detail: torch.Tensor, size: tuple[int, int],

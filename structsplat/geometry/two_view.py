@@ -2,16 +2,18 @@
 
 Used by :mod:`structsplat.geometry.matched_cameras`: the essential matrix places a source view PnP does
 not (scaled by the placed view's depth, sampled at the keypoints), and the relative turn places a
-target from a placed target it overlaps. Both go through OpenCV
-(five-point RANSAC, ``findHomography``); what is written here is the choice between the four
-decompositions of an essential matrix and between the essential matrix and the homography.
+target from a placed target it overlaps; by :mod:`structsplat.geometry.target_cameras`: two placed
+sources triangulate the points a target's PnP uses. All go through OpenCV
+(five-point RANSAC, ``findHomography``, ``triangulatePoints``); what is written here is the choice between the four
+decompositions of an essential matrix and between the essential matrix and the homography, and which
+triangulated points to trust.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["sample_depth", "decompose_essential", "essential_pose", "relative_turn"]
+__all__ = ["sample_depth", "decompose_essential", "essential_pose", "relative_turn", "triangulate"]
 
 
 def sample_depth(depth: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -160,3 +162,46 @@ def relative_turn(p_a: np.ndarray, p_b: np.ndarray, k_a: np.ndarray, k_b: np.nda
     if found is None or found[1] < min_inliers:
         return None
     return found
+
+
+def triangulate(p_a: np.ndarray, p_b: np.ndarray, k_a: np.ndarray, k_b: np.ndarray, ext_a: np.ndarray,
+                ext_b: np.ndarray, max_px: float, min_parallax_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """World points of the matches of two placed views (OpenCV's linear triangulation) and which to trust.
+
+    A point is trusted when it lies in front of both cameras, reprojects within ``max_px`` in both, and
+    the two rays meet at ``min_parallax_deg`` or more: the relative error of the depth along a ray is
+    about the keypoints' angular noise (their pixel noise over the focal length) over the parallax.
+
+    Args:
+        p_a: matched keypoints in view a [M, 2]
+        p_b: the same matches in view b [M, 2]
+        k_a: view a's intrinsics [3, 3]
+        k_b: view b's intrinsics [3, 3]
+        ext_a: view a's world-to-camera [3, 4]
+        ext_b: view b's world-to-camera [3, 4]
+        max_px: largest reprojection error in either view, in pixels
+        min_parallax_deg: smallest angle between the two rays at the point
+
+    Returns:
+        ``(world points [M, 3], trusted [M] bool)``.
+    """
+    import cv2
+
+    if len(p_a) == 0:
+        return np.zeros((0, 3)), np.zeros(0, bool)
+    x = cv2.triangulatePoints(k_a @ ext_a, k_b @ ext_b, np.asarray(p_a, np.float64).T, np.asarray(p_b, np.float64).T)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        world = (x[:3] / x[3]).T
+    ok = np.isfinite(world).all(axis=1)
+    world = np.where(ok[:, None], world, 0.0)
+    rays = []
+    for k, ext, p in ((k_a, ext_a, p_a), (k_b, ext_b, p_b)):
+        cam = world @ ext[:, :3].T + ext[:, 3]
+        ok &= cam[:, 2] > 0
+        uv = cam[:, :2] / np.maximum(cam[:, 2:], 1e-12) * np.diag(k)[:2] + k[:2, 2]
+        ok &= np.linalg.norm(uv - p, axis=1) <= max_px
+        rays.append(world + ext[:, :3].T @ ext[:, 3])  # the point minus the camera's centre
+    norms = np.linalg.norm(rays[0], axis=1) * np.linalg.norm(rays[1], axis=1)
+    cos = (rays[0] * rays[1]).sum(axis=1) / np.maximum(norms, 1e-300)
+    ok &= np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) >= min_parallax_deg
+    return world, ok

@@ -230,3 +230,27 @@ def test_a_target_no_source_places_is_turned_from_a_placed_target_it_overlaps():
     centres = [-e[:, :3].T @ e[:, 3] for e in t.extrinsics]
     torch.testing.assert_close(centres[1], centres[0])
     assert t.summary()["method"] == ["pnp", "chained"]
+
+
+def test_targets_are_placed_on_the_points_two_sources_triangulate_where_the_depth_is_wrong():
+    """A depth pressed flat (``median · (d / median)^0.4``) on an orbit: PnP through it turns both targets
+    2.6–2.8° off; with the points the two placed sources triangulate in place of the depth's where their
+    rays meet at 2° or more, they are 1.05–1.07° off (measured). With one source nothing is triangulated."""
+    views, depth = SyntheticScene(1_000_013, SyntheticConfig(size=(112, 196))).views([0, 10, 4, 7])
+    ext, k = views.cameras.extrinsics, views.cameras.intrinsics
+    src = solve_source_cameras(views.images[:2], depth[:2], ext[:2], k[:2], MatchConfig(focal_steps=1))
+    assert src.method == ["reference", "pnp"] and _angle(src.extrinsics[1, :, :3], ext[1, :, :3]) < 0.5
+    flat = depth[:2].median() * (depth[:2] / depth[:2].median()) ** 0.4
+    start = ext[:1].expand(2, 3, 4)
+    errors = {}
+    for parallax in (0.0, 2.0):
+        t = solve_target_cameras(views.images[2:], src, flat, start, k[2:],
+                                 MatchConfig(focal_steps=1, target_parallax_deg=parallax))
+        assert t.method == ["pnp", "pnp"]
+        errors[parallax] = [_angle(t.extrinsics[i, :, :3], ext[2 + i, :, :3]) for i in range(2)]
+    assert min(errors[0.0]) > 2.2 and max(errors[2.0]) < 1.4
+    one = solve_source_cameras(views.images[:1], depth[:1], ext[:1], k[:1], MatchConfig(focal_steps=1))
+    a = solve_target_cameras(views.images[2:], one, flat[:1], start, k[2:], MatchConfig(focal_steps=1))
+    b = solve_target_cameras(views.images[2:], one, flat[:1], start, k[2:],
+                             MatchConfig(focal_steps=1, target_parallax_deg=0.0))
+    torch.testing.assert_close(a.extrinsics, b.extrinsics, atol=0, rtol=0)
