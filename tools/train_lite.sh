@@ -62,6 +62,12 @@
 #   exported with: python tools/export_lite.py /work/runs/lite-surfaces2 --config examples/train_lite_surfaces.yaml
 #       --from-record STEP8800.json --after /work/runs/lite-surfaces --after-step 1400
 #       --after-config examples/train_lite_surfaces.yaml --overrides="--steps=1900 ..." (the record has it whole)
+#   session 15, a third decay from the shipped step 10,700 (stage 2's step 1900): worse on the development
+#   cases on every figure, not shipped (docs/training.md, session 15):
+#            OMP_NUM_THREADS=1 .venv/bin/structsplat train examples/train_lite_surfaces.yaml \
+#                --resume-from /work/runs/lite-surfaces2/checkpoints/step_0001900 --steps=2400 --optim.lr=1.0e-4 \
+#                --schedule.stable_ratio=0.75 --schedule.decay_ratio=0.20833333333333334 \
+#                --output_dir=/work/runs/lite-surfaces3
 # Resumes from RUN_DIR's latest checkpoint when there is one, else starts; never runs two at once.
 # With THREADS below the machine's cores the next batch is drawn ahead in a thread (data.prefetch);
 # runs started by hand beside this one should pass --data.prefetch=false.

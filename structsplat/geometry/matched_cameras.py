@@ -127,7 +127,9 @@ class MatchConfig:
             (a rotation's are equal; a plane's homography between two places is not)
         target_parallax_deg: a target's PnP takes the points two placed sources triangulate where their
             rays meet at this angle or more, in place of those from a source's depth (0: the depths
-            alone; :func:`structsplat.geometry.target_cameras._triangulated`)
+            alone; :func:`structsplat.geometry.target_cameras._triangulated`). Mean target rotation error,
+            one thread, the bundled weights: 80 development scenes 4.92° → 4.65° (1°: 4.63°, 4°: 4.70°),
+            50 held-out scenes 4.86° → 4.26° (session 15)
     """
 
     upsample: float = 2.0
