@@ -41,6 +41,8 @@ def solve_target_cameras(images: torch.Tensor, sources: SolvedCameras, source_de
 
     Candidates are the points of each solved source alone and of all of them together; the pose with
     the best inlier count and share wins (a wrongly placed source then cannot drag a target along).
+    A source keypoint's point is the one two placed sources triangulate where they can
+    (:func:`_triangulated`), else its depth's.
     A target SIFT does not place is tried again with ASIFT keypoints (``config.affine_tilt``), for
     which the sources' own are needed: those of their solve, else detected on ``source_images``.
 
