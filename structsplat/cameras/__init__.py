@@ -1,0 +1,15 @@
+"""Camera sources of a reconstruction: structure-from-motion over the input's frames, cameras given in
+a file, or the network's own; and what each view's depth is fitted to.
+
+Modules:
+
+- :mod:`structsplat.cameras.sfm`: COLMAP's incremental SfM through pycolmap over every frame the input
+  offers (up to a budget), with a two-view path where the mapper returns no model;
+- :mod:`structsplat.cameras.known`: cameras read from a nerfstudio ``transforms.json``, a COLMAP model
+  or our ``cameras.json``, matched to the input images by file name;
+- :mod:`structsplat.cameras.depth_fit`: each view's network depth corrected to the SfM points it sees;
+- :mod:`structsplat.cameras.views`: the model's views chosen among the registered frames by overlap.
+
+This package may import :mod:`structsplat.geometry`, :mod:`structsplat.io` and :mod:`structsplat.types`;
+it never imports the pipeline.
+"""
