@@ -1,11 +1,13 @@
 """``structsplat eval MODEL SCENE...``: the paper's evaluation protocol on scenes with cameras.
 
+Without ``--annotations``, each scene gives one case: ``--sources`` sources ``--gap`` frames apart
+from frame 0 and ``--targets`` targets spread evenly between the first and the last source.
 Gaussians from the sources, target cameras by the two-stream alignment (or ``--align anysplat`` /
 ``umeyama``), frames resized to the model size as the official loader does (``--resample official``, the
 default; ``area`` for ours), renders and ground truth resized and centre-cropped to 256×256, PSNR / SSIM (and
-LPIPS-VGG when its files are given) on the targets only, ATE of the target cameras. Writes
-``metrics.csv`` and ``metrics.json`` to ``--out`` and prints a summary table. The numbers are
-those of :func:`structsplat.train.evaluate`.
+LPIPS-VGG when its files are given) on the targets only, ATE of the target cameras (Sim(3) fitted on all
+cameras of a case, centres and orientations). Writes ``metrics.csv`` and ``metrics.json`` to ``--out`` and
+prints a summary table. The numbers are those of :func:`structsplat.train.evaluate`.
 """
 
 from __future__ import annotations
@@ -39,8 +41,11 @@ def eval_command(
     refine: bool = typer.Option(False, "--refine", help="Test-time refinement of the target poses."),
     refine_steps: int = typer.Option(100, "--refine-steps", min=1, help="Refinement iterations (Adam)."),
     refine_lr: float = typer.Option(5e-3, "--refine-lr", help="Refinement learning rate."),
-    gap: int = typer.Option(10, "--gap", min=1, help="Without annotations: frames between the two sources."),
-    targets: int = typer.Option(4, "--targets", min=1, help="Without annotations: targets between the sources."),
+    gap: int = typer.Option(10, "--gap", min=1, help="Without annotations: frames between consecutive sources."),
+    sources: int = typer.Option(2, "--sources", help="Without annotations: number of sources, at frames 0, gap, "
+                                "2·gap, … (at least 2)."),
+    targets: int = typer.Option(4, "--targets", min=1, help="Without annotations: targets spread evenly between the "
+                                "first and the last source, none on a source."),
     pose_free: bool = typer.Option(False, "--pose-free", help="Also take inputs without cameras (a video, a photo "
                                    "folder): PSNR/SSIM/LPIPS from the model's own cameras, no camera errors "
                                    "(--align ours)."),
@@ -62,11 +67,12 @@ def eval_command(
     checks.choice("--resample", resample, RESAMPLE_MODES)
     if pose_free and align != "ours":
         raise UsageError(f"--pose-free renders from the model's own cameras: it needs --align ours, not {align}")
+    checks.at_least("--sources", sources, 2, "sources")
     checks.positive_number("--refine-lr", refine_lr)
     checks.device_and_dtype(device)
     checks.backend(backend, device)
     report = _run(model, data, weights, annotations, align, refine, refine_steps, refine_lr, gap, targets,
-                  lpips_backbone, lpips_linear, backend, device, quiet, resample, pose_free, cameras)
+                  lpips_backbone, lpips_linear, backend, device, quiet, resample, pose_free, cameras, sources)
     if out is not None:
         from structsplat.train.evaluate import write_report
 
@@ -76,7 +82,7 @@ def eval_command(
 
 
 def _run(model, data, weights, annotations, align, refine, refine_steps, refine_lr, gap, targets, lpips_backbone,
-         lpips_linear, backend, device, quiet, resample, pose_free=False, cameras="network"):
+         lpips_linear, backend, device, quiet, resample, pose_free=False, cameras="network", sources=2):
     from structsplat.metrics import LPIPS_EVAL_NET, load_lpips, lpips_available, lpips_missing_message
     from structsplat.models.presets import PRESETS, create_model
     from structsplat.train.checkpoint import find_latest
@@ -88,7 +94,7 @@ def _run(model, data, weights, annotations, align, refine, refine_steps, refine_
     if model in PRESETS and weights is None and PRESETS[model].bundled is None:
         raise fail(f"preset {model!r} needs --weights (or give a checkpoint folder)")
     cases = cases_from_data(data, annotations=annotations, gap=gap, num_targets=targets,  # the data first
-                            pose_free=pose_free)
+                            num_sources=sources, pose_free=pose_free)
     lp = None
     files = [lpips_backbone, lpips_linear]
     if lpips_available(files):

@@ -9,6 +9,9 @@ offsets 2, 4, 6, 8 for the official numbers. The draws are made with ``random.Ra
 same order as upstream, so ``random.Random(k)`` picks exactly what upstream's ``random.seed(k)``
 picks for the same scene length. Views are given to the model sources first, then targets;
 ``ViewSample.frame_order`` sorts them back into frame order (upstream's ``sorting_idx``).
+Evaluation cases without annotations (:func:`evaluation_views`) put N sources ``gap`` frames apart
+from the start and T targets spread evenly between the first and the last, none on a source; with
+2 sources those are the training positions above.
 
 :func:`load_views` decodes the chosen frames and resizes them with
 :func:`structsplat.io.preprocess.preprocess_images` (resize, never crop; a mostly-portrait set is
@@ -50,9 +53,11 @@ __all__ = [
     "OFFICIAL_NUM_TARGETS",
     "ViewSample",
     "Views",
+    "evaluation_views",
     "load_views",
     "rebase_on_first",
     "sample_training_views",
+    "spread_targets",
     "step_rng",
     "target_offsets",
     "transpose_cameras",
@@ -118,6 +123,74 @@ def target_offsets(gap: int, num_targets: int = OFFICIAL_NUM_TARGETS) -> tuple[i
     if gap <= num_targets:
         raise ValueError(f"a gap of {gap} frames cannot hold {num_targets} distinct targets (needs gap > targets)")
     return tuple(round(i * gap / (num_targets + 1)) for i in range(1, num_targets + 1))
+
+
+def spread_targets(sources: Sequence[int], num_targets: int) -> tuple[int, ...]:
+    """Target frames spread evenly between the first and the last source, none on a source.
+
+    With ``a`` the first source and ``L`` the frames from it to the last, the targets sit at
+    ``a + round(i·L / (T + 1))``, i = 1..T (Python's ``round``; for two sources
+    :func:`target_offsets` after the first). A position that falls on a source moves to the
+    nearest frame strictly between the first and the last source that is neither a source nor
+    another target (the earlier of two equally near).
+
+    Args:
+        sources: source frame indices, in increasing order [S]
+        num_targets: targets to place (T)
+
+    Returns:
+        T distinct frame indices in increasing order [T].
+    """
+    if num_targets < 0:
+        raise ValueError(f"num_targets must be >= 0, got {num_targets}")
+    if list(sources) != sorted(set(sources)):
+        raise ValueError(f"sources must be distinct and increasing, got {tuple(sources)}")
+    if num_targets == 0:
+        return ()
+    if len(sources) < 2:
+        raise ValueError(f"{len(sources)} source cannot enclose targets; use at least 2")
+    first, last = sources[0], sources[-1]
+    taken = set(sources)
+    free = last - first - 1 - (len(sources) - 2)
+    if free < num_targets:
+        raise ValueError(f"sources {', '.join(map(str, sources))} leave {free} free frames between the first and "
+                         f"the last, fewer than the {num_targets} targets (a larger gap or fewer targets)")
+    span = last - first
+    wanted = [first + round(i * span / (num_targets + 1)) for i in range(1, num_targets + 1)]
+    targets = {p for p in wanted if p not in taken}
+    for p in wanted:
+        if p not in taken:
+            continue
+        for d in range(1, span):
+            near = [q for q in (p - d, p + d) if first < q < last and q not in taken and q not in targets]
+            if near:
+                targets.add(near[0])
+                break
+    return tuple(sorted(targets))
+
+
+def evaluation_views(gap: int, num_targets: int = OFFICIAL_NUM_TARGETS, num_sources: int = OFFICIAL_NUM_SOURCES,
+                     start: int = 0) -> ViewSample:
+    """An evaluation case's frames: sources ``gap`` frames apart, targets spread between them.
+
+    The sources are at ``start + j·gap``, j = 0..N−1; the targets come from :func:`spread_targets`.
+    With two sources the targets are ``start + target_offsets(gap, T)``.
+
+    Args:
+        gap: frames between consecutive sources
+        num_targets: targets between the first and the last source (T)
+        num_sources: number of sources (N >= 2)
+        start: frame of the first source
+
+    Returns:
+        The :class:`ViewSample` (sources in increasing order, then the targets in increasing order).
+    """
+    if num_sources < 2:
+        raise ValueError(f"an evaluation case needs at least 2 sources, got {num_sources}")
+    if gap < 1:
+        raise ValueError(f"gap must be >= 1, got {gap}")
+    sources = tuple(start + j * gap for j in range(num_sources))
+    return ViewSample(sources, spread_targets(sources, num_targets))
 
 
 def step_rng(seed: int, index: int) -> random.Random:

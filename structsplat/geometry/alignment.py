@@ -40,6 +40,7 @@ not determined. Then ``λ = 1`` and ``Δτ = τ̄_B − τ̄_A`` (the mean diffe
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -272,13 +273,13 @@ def umeyama_sim3(
 
 @dataclass(frozen=True)
 class ATEResult:
-    """Absolute trajectory error after aligning the predicted camera centres to the ground truth.
+    """Absolute trajectory error after aligning the predicted cameras to the ground truth (:func:`ate`).
 
     Args:
-        rotation_deg: RMS over cameras of the rotation error angle, degrees [...]
-        position: RMS over cameras of the camera-centre error, ground-truth units [...]
-        rotation_errors_deg: per-camera rotation error angles, degrees [..., N]
-        position_errors: per-camera centre errors [..., N]
+        rotation_deg: RMS over the reported cameras of the rotation error angle, degrees [...]
+        position: RMS over the reported cameras of the camera-centre error, ground-truth units [...]
+        rotation_errors_deg: per-camera rotation error angles of the reported cameras, degrees [..., R]
+        position_errors: per-camera centre errors of the reported cameras [..., R]
         scale: alignment scale s [...]
         rotation: alignment rotation R [..., 3, 3]
         translation: alignment translation t [..., 3]
@@ -293,48 +294,129 @@ class ATEResult:
     translation: torch.Tensor
 
 
-def ate(pred_extrinsics: torch.Tensor, gt_extrinsics: torch.Tensor, align: str = "sim3") -> ATEResult:
+def _sim3_from_poses(
+    centres_pred: torch.Tensor, centres_gt: torch.Tensor, c2w_pred: torch.Tensor, c2w_gt: torch.Tensor,
+    with_scale: bool,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Similarity ``x_gt ≈ s·Q·x_pred + d`` fitted on camera centres and orientations (see :func:`ate`).
+
+    Args:
+        centres_pred: predicted camera centres [..., N, 3]
+        centres_gt: ground-truth camera centres [..., N, 3]
+        c2w_pred: predicted camera-to-world rotations [..., N, 3, 3]
+        c2w_gt: ground-truth camera-to-world rotations [..., N, 3, 3]
+        with_scale: fit the scale; if False, ``s = 1``
+
+    Returns:
+        ``(s, Q, d)``: scale [...], rotation [..., 3, 3], translation [..., 3].
+    """
+    n = centres_pred.shape[-2]
+    mu_pred = centres_pred.mean(-2)
+    mu_gt = centres_gt.mean(-2)
+    a = centres_pred - mu_pred[..., None, :]
+    b = centres_gt - mu_gt[..., None, :]
+    var_a = (a * a).sum((-1, -2)) / n
+    var_b = (b * b).sum((-1, -2)) / n
+    eps, tiny = torch.finfo(a.dtype).eps, torch.finfo(a.dtype).tiny
+    flat = (var_a <= eps * ((centres_pred * centres_pred).sum((-1, -2)) / n) + tiny) | (
+        var_b <= eps * ((centres_gt * centres_gt).sum((-1, -2)) / n) + tiny
+    )
+    norm = torch.where(flat, torch.ones_like(var_a), (var_a * var_b).sqrt())
+    weight = torch.where(flat, torch.zeros_like(var_a), 1.0 / norm)
+    # Σ_i b_i a_iᵀ/(N·σ_a·σ_b) + Σ_i R_gt,i R_pred,iᵀ/N: Q maximises tr(Qᵀ·M) (orthogonal Procrustes).
+    m = weight[..., None, None] * (b.transpose(-1, -2) @ a) / n + (c2w_gt @ c2w_pred.transpose(-1, -2)).mean(-3)
+    u, _, vh = torch.linalg.svd(m)
+    d = torch.ones(m.shape[:-1], dtype=m.dtype, device=m.device)
+    d[..., 2] = torch.sign(torch.linalg.det(u) * torch.linalg.det(vh))
+    d[..., 2] = torch.where(d[..., 2] == 0, torch.ones_like(d[..., 2]), d[..., 2])
+    rotation = u @ torch.diag_embed(d) @ vh
+    if with_scale:
+        rotated = a @ rotation.transpose(-1, -2)
+        safe_var = torch.where(flat, torch.ones_like(var_a), var_a)
+        scale = torch.where(flat, torch.ones_like(var_a), (b * rotated).sum((-1, -2)) / n / safe_var)
+    else:
+        scale = torch.ones_like(var_a)
+    translation = mu_gt - scale[..., None] * (rotation @ mu_pred[..., None]).squeeze(-1)
+    return scale, rotation, translation
+
+
+def ate(
+    pred_extrinsics: torch.Tensor,
+    gt_extrinsics: torch.Tensor,
+    align: str = "sim3",
+    *,
+    report: slice | Sequence[int] | torch.Tensor | None = None,
+    fit_orientations: bool = False,
+) -> ATEResult:
     """Absolute trajectory error (ATE) of predicted cameras, rotation and position.
 
     The paper (Table 6, "ATE_rot" and "ATE_pos") cites the tutorial of Zhang & Scaramuzza (2018)
     and gives no further definition; this follows that tutorial:
 
-    1. Align the predicted camera centres ``C = −Rᵀt`` to the ground-truth ones with Umeyama:
-       ``align="sim3"`` (scale, rotation, translation; the default, since the model is
-       scale-free), ``"se3"`` (no scale) or ``"none"``.
+    1. Align the predicted cameras to the ground-truth ones by a similarity ``x_gt = s·Q·x_pred + d``
+       fitted on **all N cameras given**: ``align="sim3"`` (scale, rotation, translation; the
+       default, since the model is scale-free), ``"se3"`` (no scale) or ``"none"`` (``s = 1``,
+       ``Q = I``, ``d = 0``). By default the fit is Umeyama on the camera centres ``C = −Rᵀt``.
+       Centres on one line (a straight trajectory) leave the rotation about that line free, and
+       the rotation error then measures an arbitrary choice. ``fit_orientations=True`` fits ``Q``
+       on the centres and the orientations together: it maximises
+       ``Σ_i (C_gt,i − C̄_gt)·Q(C_pred,i − C̄_pred)/(N·σ_gt·σ_pred) + Σ_i tr(R_c2w,gt,i·(Q·R_c2w,pred,i)ᵀ)/N``
+       (σ the RMS distance of the centres from their mean; orthogonal Procrustes, never a
+       reflection), i.e. each camera's centre offset at unit spread and its three axes map onto
+       the true ones, which pins ``Q`` for any trajectory. Then ``s`` and ``d`` are the least
+       squares of the centres for that ``Q`` (with no spread in the centres: the orientations
+       alone and ``s = 1``).
     2. Per camera, the position error is ``|C_gt − (s·Q·C_pred + d)|`` and the rotation error is
-       the angle of ``R_c2w,gt · (Q·R_c2w,pred)ᵀ``.
-    3. Report the root mean square over cameras of each: ``ATE_pos`` in ground-truth units,
-       ``ATE_rot`` in **degrees** (the paper does not state its unit).
+       the geodesic angle between the aligned predicted and the true orientation, that of
+       ``R_c2w,gt · (Q·R_c2w,pred)ᵀ``.
+    3. Report the root mean square of each over the cameras in ``report`` (default: all):
+       ``ATE_pos`` in ground-truth units, ``ATE_rot`` in **degrees** (the paper does not state
+       its unit).
 
-    With fewer than 3 cameras the alignment rotation is not fully determined by the centres (see
-    :func:`umeyama_sim3`), so the rotation error then depends on that choice.
+    With fewer than 3 cameras and centres alone, the alignment rotation is not fully determined
+    (see :func:`umeyama_sim3`), so the rotation error then depends on that choice.
 
     Args:
         pred_extrinsics: predicted world-to-camera ``[R | t]`` [..., N, 3, 4] or [..., N, 4, 4]
         gt_extrinsics: ground-truth world-to-camera ``[R | t]`` [..., N, 3, 4] or [..., N, 4, 4]
         align: "sim3", "se3" or "none"
+        report: the cameras whose errors are returned and averaged (a slice, indices or a mask over
+            the N cameras), e.g. the targets of a case whose alignment is fitted on sources and
+            targets; None: all [R]
+        fit_orientations: fit the alignment rotation on the orientations as well as the centres
 
     Returns:
-        An :class:`ATEResult`.
+        An :class:`ATEResult` (``rotation_errors_deg`` and ``position_errors`` over the ``report``
+        cameras; the alignment is that fitted on all N).
     """
     if align not in ("sim3", "se3", "none"):
         raise ValueError(f"align must be 'sim3', 'se3' or 'none', got {align!r}")
     centres_pred = camera_centers(pred_extrinsics)
     centres_gt = camera_centers(gt_extrinsics).to(centres_pred.dtype)
+    r_c2w_pred = pred_extrinsics[..., :3, :3].transpose(-1, -2)
+    r_c2w_gt = gt_extrinsics[..., :3, :3].transpose(-1, -2).to(r_c2w_pred.dtype)
     if align == "none":
         batch = centres_pred.shape[:-2]
         scale = torch.ones(batch, dtype=centres_pred.dtype, device=centres_pred.device)
         rotation = torch.eye(3, dtype=centres_pred.dtype, device=centres_pred.device).expand(batch + (3, 3))
         translation = torch.zeros(batch + (3,), dtype=centres_pred.dtype, device=centres_pred.device)
+    elif fit_orientations:
+        scale, rotation, translation = _sim3_from_poses(
+            centres_pred, centres_gt, r_c2w_pred, r_c2w_gt, with_scale=align == "sim3"
+        )
     else:
         scale, rotation, translation = umeyama_sim3(centres_pred, centres_gt, with_scale=align == "sim3")
     aligned = scale[..., None, None] * (centres_pred @ rotation.transpose(-1, -2)) + translation[..., None, :]
     position_errors = torch.linalg.vector_norm(aligned - centres_gt, dim=-1)
-    c2w_pred = rotation[..., None, :, :] @ pred_extrinsics[..., :3, :3].transpose(-1, -2)
-    c2w_gt = gt_extrinsics[..., :3, :3].transpose(-1, -2).to(c2w_pred.dtype)
-    angles = quat_angle(matrix_to_quat(c2w_gt), matrix_to_quat(c2w_pred))
+    c2w_pred = rotation[..., None, :, :] @ r_c2w_pred
+    angles = quat_angle(matrix_to_quat(r_c2w_gt), matrix_to_quat(c2w_pred))
     rotation_errors = angles * (180.0 / math.pi)
+    if report is not None:
+        index = report if isinstance(report, (slice, torch.Tensor)) else list(report)
+        rotation_errors = rotation_errors[..., index]
+        position_errors = position_errors[..., index]
+        if rotation_errors.shape[-1] == 0:
+            raise ValueError("report selects no camera")
     return ATEResult(
         rotation_deg=rotation_errors.square().mean(-1).sqrt(),
         position=position_errors.square().mean(-1).sqrt(),

@@ -10,9 +10,13 @@ the targets are rendered at the model size, and renders and ground truth are res
 centre-cropped to 256×256 (:func:`structsplat.data.eval_crop.target_metrics`) for PSNR, SSIM and
 LPIPS-VGG (when its files are given; otherwise reported as unavailable). Only targets count.
 The ATE of the target cameras used for rendering against the ground truth is reported too
-(:func:`structsplat.geometry.alignment.ate`, Sim(3)-aligned, degrees and GT units) when a case
-has at least 3 targets (a Sim(3) fits 2 centres exactly, so the number would be meaningless);
-otherwise it is None.
+(:func:`structsplat.geometry.alignment.ate`, degrees and GT units) when a case has at least 3
+targets; otherwise it is None. Its Sim(3) is fitted on **all** cameras of the case, the predicted
+sources and the target cameras used for rendering against the true sources and targets, on their
+centres and orientations (``fit_orientations=True``: the centres of a case, sources included, often
+lie close to one line, which leaves a centre-only fit free to turn about it); the errors are those of
+the targets under that alignment, the rotation error the geodesic angle between each aligned
+predicted and true orientation.
 
 Alignments (``align``):
 
@@ -55,7 +59,7 @@ import torch
 from structsplat.camera_source import matched_scene
 from structsplat.data.eval_crop import EvalSummary, target_metrics
 from structsplat.data.posefree import PoseFreeScene, read_pose_free
-from structsplat.data.sampling import ViewSample, load_views, target_offsets, views_for_entry
+from structsplat.data.sampling import ViewSample, evaluation_views, load_views, views_for_entry
 from structsplat.data.scenes import Scene, read_eval_annotations, read_scene
 from structsplat.data.synthetic import SPEC_PREFIX, SyntheticConfig, SyntheticScene, parse_synthetic_spec
 from structsplat.geometry.alignment import ate, umeyama_sim3
@@ -77,7 +81,7 @@ CAMERA_SOURCES = ("network", "matched")
 MATCH_DETAIL = 2  # cameras="matched": keypoints on the views at twice the model size
 #: how the frames are resized to the model size: the official loader's resize (default) or ours
 RESAMPLE_MODES = ("official", "area")
-#: a Sim(3) fit to fewer camera centres is exact (7 degrees of freedom), so ATE needs 3 targets
+#: cases with fewer targets report no ATE (None)
 MIN_ATE_TARGETS = 3
 
 
@@ -108,8 +112,10 @@ class CaseResult:
         psnr: mean PSNR in dB
         ssim: mean SSIM
         lpips: mean LPIPS, or None when unavailable
-        ate_rot_deg: ATE rotation of the target cameras in degrees, or None with < 3 targets
-        ate_pos: ATE position in ground-truth units, or None with < 3 targets
+        ate_rot_deg: ATE rotation of the target cameras in degrees (Sim(3) fitted on all cameras of
+            the case, see the module doc), or None with < 3 targets
+        ate_pos: ATE position of the target cameras in ground-truth units (the same fit), or None
+            with < 3 targets
         refine_loss: refinement loss before and after, or None without refinement [2]
         rot_err_deg: mean geodesic rotation error of the target cameras in degrees
         trans_err_rel: mean target centre error after a scale fit, as a fraction of the scene size
@@ -287,16 +293,23 @@ def refine_target_poses(means: torch.Tensor, quats: torch.Tensor, scales: torch.
 
 
 def cases_from_data(roots: Sequence[str | os.PathLike[str]], *, annotations: str | os.PathLike[str] | None = None,
-                    gap: int = 10, num_targets: int = 4, allow_distortion: bool = True,
+                    gap: int = 10, num_targets: int = 4, num_sources: int = 2, allow_distortion: bool = True,
                     synthetic: SyntheticConfig | None = None, pose_free: bool = False) -> list[EvalCase]:
     """Evaluation cases from an official annotation file, or one per scene with the official spacing.
+
+    Without annotations the frames are :func:`~structsplat.data.sampling.evaluation_views`: sources at
+    0, ``gap``, 2·``gap``, … and the targets spread evenly between the first and the last source,
+    none on a source (with 2 sources: ``round(i·gap/(T+1))``, i = 1..T, the official spacing).
 
     Args:
         roots: with ``annotations``: the dataset root (first entry); otherwise scene folders or
             ``synthetic:FIRST+COUNT`` seed ranges (one case per seed) [R]
         annotations: official evaluation JSON (``[{path, src, tar}]``)
-        gap: without annotations: sources at frames 0 and ``gap`` (clamped to the scene)
-        num_targets: without annotations: targets at ``round(i·gap/(T+1))`` between them
+        gap: without annotations: frames between consecutive sources (on scenes from disk clamped so
+            that the last source is in the scene; a procedural scene must hold them)
+        num_targets: without annotations: targets between the first and the last source (0 on
+            ``synthetic:`` roots: 2 to 4 by seed)
+        num_sources: without annotations: number of sources (at least 2)
         allow_distortion: ignore lens distortion in camera files
         synthetic: settings of procedural scenes (their size must be the model's)
         pose_free: take a root without cameras (a video, a folder of photos) as a
@@ -305,6 +318,8 @@ def cases_from_data(roots: Sequence[str | os.PathLike[str]], *, annotations: str
     Returns:
         The cases, in file / root order.
     """
+    if num_sources < 2:
+        raise ValueError(f"an evaluation case needs at least 2 sources, got {num_sources}")
     if annotations is not None:
         root = Path(roots[0]) if roots else Path(".")
         cases = []
@@ -319,7 +334,11 @@ def cases_from_data(roots: Sequence[str | os.PathLike[str]], *, annotations: str
             for seed in range(first, first + count):
                 scene = SyntheticScene(seed, synthetic or SyntheticConfig())
                 t = num_targets if num_targets > 0 else 2 + seed % 3  # 0: 2 to 4 targets, by seed
-                cases.append(EvalCase(scene.name, scene, ViewSample((0, gap), tuple(target_offsets(gap, t)))))
+                sample = evaluation_views(gap, t, num_sources)
+                if sample.sources[-1] >= len(scene):
+                    raise ValueError(f"{num_sources} sources {gap} frames apart need {sample.sources[-1] + 1} frames, "
+                                     f"the procedural scene {scene.name!r} has {len(scene)}")
+                cases.append(EvalCase(scene.name, scene, sample))
             continue
         try:
             scene = read_scene(r, allow_distortion=allow_distortion)
@@ -327,9 +346,10 @@ def cases_from_data(roots: Sequence[str | os.PathLike[str]], *, annotations: str
             if not pose_free or not Path(r).exists():
                 raise
             scene = read_pose_free(r)
-        g = min(gap, len(scene) - 1)
-        sample = ViewSample((0, g), tuple(target_offsets(g, num_targets)))
-        cases.append(EvalCase(str(r), scene, sample))
+        g = min(gap, (len(scene) - 1) // (num_sources - 1))
+        if g < 1:
+            raise ValueError(f"{r}: {len(scene)} frames cannot hold {num_sources} sources")
+        cases.append(EvalCase(str(r), scene, evaluation_views(g, num_targets, num_sources)))
     return cases
 
 
@@ -536,7 +556,9 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         means = summary.add(case.name, m)
         rot_err = pos_err = None
         if gt is not None and len(case.views.targets) >= MIN_ATE_TARGETS:
-            errors = ate(ext.double(), gt[n_src:].double())
+            # fitted on all cameras (centres and orientations), reported on the targets
+            errors = ate(torch.cat([src_ext, ext]).double(), gt.double(), report=slice(n_src, None),
+                         fit_orientations=True)
             rot_err, pos_err = float(errors.rotation_deg), float(errors.position)
         names = case.scene.names
         nearest = [min(range(n_src), key=lambda j, f=f: abs(case.views.sources[j] - f)) for f in case.views.targets]

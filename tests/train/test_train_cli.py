@@ -109,14 +109,16 @@ def test_train_resume_eval_from_cli(tmp_path):
 def test_eval_alignments_and_refinement(tmp_path):
     torch.set_num_threads(2)
     model = create_model("structsplat-small", weights=WEIGHTS).model
-    cases = cases_from_data([DTU], gap=6, num_targets=3)  # 3 targets: ATE rotation determined
+    cases = cases_from_data([DTU], gap=6, num_targets=3)  # 3 targets: ATE reported
     from structsplat.train.evaluate import RefineConfig
 
     ours = evaluate(model, cases, align="ours", render_backend="cpu")
     anysplat = evaluate(model, cases, align="anysplat", render_backend="cpu")
     umeyama = evaluate(model, cases, align="umeyama", render_backend="cpu")
-    # umeyama renders from the ground-truth targets (Sim(3)-mapped), whose ATE is zero up to float error
-    assert umeyama.summary["ate_pos"] < 1e-4 and umeyama.summary["ate_rot_deg"] < 1e-2
+    # umeyama renders from the ground-truth targets (Sim(3)-mapped); the ATE's fit on all cameras includes
+    # the predicted sources, so they are not exact there, but nearer the truth than the model's targets
+    assert 0 < umeyama.summary["ate_pos"] < ours.summary["ate_pos"]
+    assert 0 < umeyama.summary["ate_rot_deg"] < ours.summary["ate_rot_deg"]
     assert ours.summary["ate_pos"] > 1e-4 and ours.summary["psnr"] != anysplat.summary["psnr"]
     refined = evaluate(model, cases, align="ours", render_backend="cpu", refine=RefineConfig(iterations=4))
     before, after = refined.cases[0].refine_loss
