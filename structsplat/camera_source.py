@@ -1,4 +1,4 @@
-"""Which cameras a reconstruction uses: the network's, or those solved from matches on its depths.
+"""Which cameras a reconstruction uses: SfM's, the network's, or those solved from matches on its depths.
 
 ``cameras`` of :func:`structsplat.pipeline.reconstruct`, ``batch``, the CLI and
 :func:`structsplat.train.evaluate.evaluate`:
@@ -8,8 +8,8 @@
   length and each view's depth scale solved from SIFT matches and the predicted depths; the
   Gaussians are moved with them (each stays on its pixel's ray). Views that do not solve keep the
   network's camera;
-- ``auto`` (the default): ``matched`` for the bundled ``structsplat-lite``, whose camera head has not
-  learned relative poses yet (``docs/training.md``), ``network`` for every other model.
+- ``sfm``: structure from motion over the input's frames (:mod:`structsplat.cameras`);
+- ``auto`` (the default): ``sfm`` where SfM registers the frames, ``network`` elsewhere, for every model.
 """
 
 from __future__ import annotations
@@ -24,31 +24,33 @@ from structsplat.geometry.matched_cameras import (
     move_gaussians,
     solve_source_cameras,
 )
-from structsplat.models.presets import LITE_PRESET
 
 __all__ = ["CAMERA_CHOICES", "MatchedScene", "choose_cameras", "matched_scene"]
 
-CAMERA_CHOICES = ("auto", "network", "matched")
+CAMERA_CHOICES = ("auto", "sfm", "network", "matched")
 
 
-def choose_cameras(requested: str, model_name: str) -> tuple[str, str]:
+def choose_cameras(requested: str, model_name: str, *, sfm: bool = False) -> tuple[str, str]:
     """Resolve ``auto`` and check the name.
 
     Args:
-        requested: "auto", "network" or "matched"
+        requested: "auto", "sfm", "network" or "matched"
         model_name: the loaded model's name (preset or path)
+        sfm: whether structure from motion registered the views (:mod:`structsplat.cameras.prepare`)
 
     Returns:
-        ``(mode, reason)``: "network" or "matched", and why, for the report.
+        ``(mode, reason)``: "sfm", "network" or "matched", and why, for the report.
     """
     if requested not in CAMERA_CHOICES:
         raise ValueError(f"cameras must be one of {', '.join(CAMERA_CHOICES)}, got {requested!r}")
+    if requested == "sfm" or (requested == "auto" and sfm):
+        if not sfm:
+            raise ValueError("cameras 'sfm': structure from motion did not register these views")
+        return "sfm", ("asked for" if requested == "sfm" else
+                       "auto: structure from motion (COLMAP through pycolmap) registered the frames")
     if requested != "auto":
         return requested, "asked for"
-    if model_name == LITE_PRESET:
-        return "matched", (f"auto: {LITE_PRESET}'s camera head is weak; its cameras are solved from feature "
-                           "matches on its depths")
-    return "network", "auto: the model's own cameras"
+    return "network", (f"auto: structure from motion registered no two frames; {model_name}'s own cameras")
 
 
 @dataclass

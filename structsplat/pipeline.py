@@ -22,6 +22,8 @@ import torch
 
 from structsplat.allocator import active as active_allocator
 from structsplat.camera_source import CAMERA_CHOICES, choose_cameras, matched_scene
+from structsplat.cameras.place import place_views
+from structsplat.cameras.prepare import SFM_CAMERAS, PreparedViews, prepare_views
 from structsplat.cpu import bf16_slow_note, cpu_info
 from structsplat.errors import PartialOutputError, StructsplatError
 from structsplat.flythrough import FlythroughOptions, write_flythrough
@@ -30,10 +32,9 @@ from structsplat.io.cameras import ViewMeta, write_cameras_json
 from structsplat.io.colmap import write_colmap_text
 from structsplat.io.depth import robust_near_far, write_depth_maps
 from structsplat.io.exports import DEFAULT_EXPORT, write_exports
-from structsplat.io.frames import DECODE_MIN_SIDE, Frame, gather_frames, load_frames
+from structsplat.io.frames import Frame
 from structsplat.io.nerfstudio import write_transforms_json
 from structsplat.io.preprocess import preprocess_images
-from structsplat.io.sampling import check_distinct, sample_views
 from structsplat.io.video import VideoError
 from structsplat.models.presets import AUTO_MODEL, LoadedModel, create_model
 from structsplat.outputs import (
@@ -184,19 +185,21 @@ def _as_loaded(model: str | os.PathLike | LoadedModel | None, weights, progress:
     return create_model(model if model is not None else AUTO_MODEL, weights=weights, progress=progress)
 
 
-def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "uniform",
+def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "auto",
                 start: int | float | str | None = None, end: int | float | str | None = None, every: int = 1,
                 model: str | os.PathLike | LoadedModel | None = None, weights=None, device: str = "auto",
                 dtype: str = "auto", prune: PruneOptions | None = None, skip_bad: bool = False,
                 low_memory: bool = False, cameras: str = "auto",
-                reporter: Reporter | None = None, prepared: tuple[list[Frame], list[np.ndarray]] | None = None,
+                reporter: Reporter | None = None,
+                prepared: PreparedViews | tuple[list[Frame], list[np.ndarray]] | None = None,
                 prepared_seconds: float | None = None) -> Reconstruction:
     """Reconstruct a Gaussian scene from uncalibrated images or a video.
 
     Args:
         inputs: a folder of images, a glob, a text file of paths, an image list, or a video
         views: number of views fed to the model (the paper uses 2)
-        strategy: view sampling: "uniform", "sharp" or "spread"
+        strategy: view sampling: "auto" (by overlap among the frames SfM registered,
+            :mod:`structsplat.cameras.views`; uniform where SfM does not run), "uniform", "sharp" or "spread"
         start: first frame or time considered ("2.5s" or 2.5 seconds, or an int frame number)
         end: last frame or time considered
         every: consider only every K-th frame
@@ -210,11 +213,11 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
         low_memory: decode one view at a time in the Gaussian head (about 3 GB less at the official size;
             outputs within about 1e-6 of the default, not bit-identical); bf16 on the CPU always does
             (see ``head_view_by_view``)
-        cameras: "auto", "network" or "matched" (:mod:`structsplat.camera_source`: auto solves the
-            cameras of ``structsplat-lite`` from feature matches on its depths, and keeps every other
-            model's own)
+        cameras: "auto" (SfM where it registers, the network's cameras elsewhere), "sfm" (SfM or fail),
+            "network" or "matched" (:mod:`structsplat.camera_source`)
         reporter: progress reporter
-        prepared: frames and decoded images from :func:`load_views` (decoded ahead, e.g. by ``batch``)
+        prepared: the views from :func:`load_views` (decoded ahead, e.g. by ``batch``; a plain
+            ``(frames, images)`` pair has no SfM)
         prepared_seconds: how long that decoding took, for the report
 
     Returns:
@@ -233,10 +236,15 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
     timings["load_model"] = time.perf_counter() - t1
     t0 = time.perf_counter()
     if prepared is None:
-        task = reporter.task("decoding views", total=1)
+        stage = "structure from motion" if cameras in SFM_CAMERAS else "decoding views"
+        task = reporter.task(stage, total=1)
         prepared = load_views(inputs, views=views, strategy=strategy, start=start, end=end, every=every,
-                              skip_bad=skip_bad)
+                              skip_bad=skip_bad, cameras=cameras)
         reporter.done(task)
+    if not isinstance(prepared, PreparedViews):
+        prepared = PreparedViews(*prepared)
+    for line in prepared.notes:
+        reporter.note(line)
     chosen, images = prepared
     timings["decode"] = prepared_seconds if prepared_seconds is not None else time.perf_counter() - t0
 
@@ -260,9 +268,22 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
     gaussians = pred.gaussians(0).to(torch.float32)
     own_depth = _own_view_depths(pred, s, g_per_pixel, h, w)
     names = [f.name for f in chosen]
-    camera_mode, camera_reason = choose_cameras(cameras, loaded.name)
+    camera_mode, camera_reason = choose_cameras(cameras, loaded.name, sfm=prepared.sfm is not None)
     extrinsics, intrinsics, depths, solve = pred.extrinsics[0].float(), pred.intrinsics[0].float(), pred.depth[0], None
-    if camera_mode == "matched":
+    camera_sources = ["network"] * s
+    if camera_mode == "sfm":
+        sfm = prepared.sfm.with_focal(_sfm_focal(pred, prepared, pre)) if prepared.sfm.pair else prepared.sfm
+        placed = place_views(pred, sfm, prepared.positions, pre.transposed)
+        gaussians = replace(gaussians, means=placed.means.to(gaussians.means), quats=placed.quats.to(gaussians.quats),
+                            scales=placed.scales.to(gaussians.scales))
+        extrinsics, intrinsics, depths = placed.extrinsics, placed.intrinsics, placed.depth
+        own_depth = _depths_in_own_view(gaussians.means, extrinsics.to(gaussians.means), s)
+        camera_sources = placed.camera_sources
+        solve = {"sfm": sfm.summary(), "depth_fits": placed.fits, "units_per_sfm_unit": placed.units_per_sfm,
+                 "seconds": round(prepared.seconds, 3),
+                 "distortion": _distortion_note(sfm, prepared.positions)}
+        timings["sfm"] = prepared.seconds
+    elif camera_mode == "matched":
         t3 = time.perf_counter()
         task = reporter.task("solving cameras from matches", total=1)
         matched = matched_scene(pred, pre.images, match_images=_match_images(images, pre))
@@ -296,6 +317,7 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "u
                 "allocator": active_allocator(), "low_memory": low_memory,
                 "head_views_per_chunk": 1 if per_view else 8,
                 "cameras": camera_mode, "cameras_reason": camera_reason, "camera_solve": solve,
+                "camera_sources": dict(zip(names, camera_sources, strict=True)),
                 "cpu": cpu_info().as_dict() if dev.type == "cpu" else None}
     return Reconstruction(gaussians=gaussians, cameras=cameras, depths=depths, views=views_t, frames=chosen,
                           model=loaded.name, weights=dict(loaded.weights), transposed=pre.transposed,
@@ -321,19 +343,42 @@ def _check_cameras(cameras: Cameras, model_name: str) -> None:
                                    "pose; are these the model's trained weights?")
 
 
-def load_views(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "uniform",
+def load_views(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "auto",
                start: int | float | str | None = None, end: int | float | str | None = None, every: int = 1,
-               skip_bad: bool = False) -> tuple[list[Frame], list[np.ndarray]]:
-    """Gather candidate frames, sample ``views`` of them and decode them (arguments as ``reconstruct``).
+               skip_bad: bool = False, cameras: str = "auto") -> PreparedViews:
+    """Gather candidate frames, run SfM where the cameras come from it, choose and decode the views
+    (arguments as ``reconstruct``; :func:`structsplat.cameras.prepare.prepare_views`).
 
     Returns:
-        (the chosen frames, their RGB float32 images [H, W, 3] in [0, 1]).
+        The views (unpacks as ``frames, images``: RGB float32 [H, W, 3] in [0, 1]) and their SfM.
     """
-    candidates = gather_frames(inputs, min_frames=views, skip_bad=skip_bad)
-    chosen = sample_views(candidates, views, strategy, start=start, end=end, every=every)
-    images = load_frames(chosen, min_side=DECODE_MIN_SIDE)  # a 12000x9000 photo decodes at 1/4
-    check_distinct(chosen, images)
-    return chosen, images
+    return prepare_views(inputs, views=views, strategy=strategy, start=start, end=end, every=every,
+                         skip_bad=skip_bad, cameras=cameras)
+
+
+def _sfm_focal(pred, prepared: PreparedViews, pre) -> float:
+    """The network's focal length of the first view, in pixels of the frame as SfM saw it (the two-view prior)."""
+    k = pred.intrinsics[0, 0].float().cpu()
+    ws, hs = prepared.sfm.sizes[prepared.positions[0]]
+    if pre.transposed:
+        ws, hs = hs, ws
+    h, w = pre.size
+    return float(0.5 * (k[0, 0] * ws / w + k[1, 1] * hs / h))
+
+
+def _depths_in_own_view(means: torch.Tensor, extrinsics: torch.Tensor, s: int) -> torch.Tensor:
+    """Depth of every Gaussian in its own view's camera, flat official order (view-major) [N]."""
+    view = torch.arange(means.shape[0], device=means.device) // (means.shape[0] // s)
+    return torch.einsum("nj,nj->n", extrinsics[view, 2, :3], means) + extrinsics[view, 2, 3]
+
+
+def _distortion_note(sfm, positions: list[int]) -> str | None:
+    """What report.json says of the lens distortion SfM estimated for the views (None: none estimated)."""
+    found = {k: v for i in positions for k, v in (sfm.distortion[i] or {}).items()}
+    if not found:
+        return None
+    coeffs = ", ".join(f"{k}={v:.4g}" for k, v in found.items())
+    return f"ignored: SfM estimated {coeffs}; the views are used as decoded, not undistorted"
 
 
 def _match_images(images: Sequence[np.ndarray], pre) -> torch.Tensor | None:

@@ -130,7 +130,7 @@ def sampling(views: int, strategy: str, start: str | None = None, end: str | Non
     from structsplat.io.sampling import STRATEGIES
 
     at_least("--views", views, 1, "view")
-    choice("--strategy", strategy, STRATEGIES)
+    choice("--strategy", strategy, ("auto", *STRATEGIES))
     at_least("--every", every, 1, "(keep every K-th frame)")
     lo, hi = _bound("--start", start), _bound("--end", end)
     if lo is not None and hi is not None and lo[0] == hi[0] and lo[1] > hi[1]:
@@ -160,7 +160,7 @@ def device_and_dtype(device: str, dtype: str = "auto") -> None:
 
 def cameras(value: str) -> None:
     """``--cameras``: auto, network or matched (``structsplat.camera_source.CAMERA_CHOICES``, not imported: torch)."""
-    choice("--cameras", value, ("auto", "network", "matched"))
+    choice("--cameras", value, ("auto", "sfm", "network", "matched"))
 
 
 def rerun(value: str | None) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 
 VIEWS = typer.Option(2, "--views", help="Number of views fed to the model (the paper uses 2).")
-STRATEGY = typer.Option("uniform", "--strategy", help="View sampling: uniform, sharp or spread.")
+STRATEGY = typer.Option("auto", "--strategy", help="View sampling: auto (by overlap among the frames SfM registered; uniform without SfM), uniform, sharp or spread.")
 MODEL = typer.Option("auto", "--model", help="auto (the official model when its weights are on this machine, "
                      "else the bundled structsplat-lite), a preset name, a checkpoint folder or file, or hf://.")
 DEVICE = typer.Option("auto", "--device", help="auto, cpu or cuda.")
@@ -13,8 +13,9 @@ DTYPE = typer.Option("auto", "--dtype", help="auto (bf16 on CUDA and on CPUs wit
 LOW_MEMORY = typer.Option(False, "--low-memory", help="Decode one view at a time (about 3 GB less at the "
                           "official size; outputs within about 1e-6 of the default). Always on for bf16 "
                           "on the CPU.")
-CAMERAS = typer.Option("auto", "--cameras", help="auto (structsplat-lite: solved from feature matches on its "
-                       "depths; other models: their own), network (the model's predicted cameras) or matched.")
+CAMERAS = typer.Option("auto", "--cameras", help="auto (structure from motion over the input's frames where it "
+                       "registers them, the model's cameras elsewhere), sfm (SfM or fail), network (the model's "
+                       "predicted cameras) or matched (solved from feature matches on the model's depths).")
 
 TRAJECTORY = typer.Option("interpolate", "--trajectory", help="interpolate, orbit, spiral or wander.")
 FRAMES = typer.Option(60, "--frames", help="Fly-through frames.")

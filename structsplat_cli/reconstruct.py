@@ -72,9 +72,9 @@ def reconstruct(
         from structsplat.postprocess import PruneOptions
 
         t0 = time.perf_counter()
-        task = reporter.task("decoding views", total=1)
+        task = reporter.task("structure from motion" if cameras in ("auto", "sfm") else "decoding views", total=1)
         prepared = load_views(input, views=views, strategy=strategy, start=start, end=end, every=every,
-                              skip_bad=skip_bad)
+                              skip_bad=skip_bad, cameras=cameras)
         reporter.done(task)
         rec = run(input, views=views, strategy=strategy, start=start, end=end, every=every, model=model,
                   device=device, dtype=dtype, skip_bad=skip_bad, reporter=reporter, low_memory=low_memory,

@@ -32,7 +32,7 @@ import numpy as np
 from structsplat.io.frames import Frame, FramesError, load_image, with_reason
 from structsplat.io.video import VideoError, iter_frames, keyframe_indices, probe_video
 
-__all__ = ["STRATEGIES", "check_distinct", "sample_views", "sharpness"]
+__all__ = ["STRATEGIES", "check_distinct", "in_range", "sample_views", "sharpness"]
 
 STRATEGIES = ("uniform", "sharp", "spread")
 SHARP_SIDE = 320  # longest side of the grey image the sharpness is measured on
@@ -74,7 +74,7 @@ def _parse_bound(value, name: str) -> tuple[str, float] | None:
         raise FramesError(f"{name}={value!r}: give a frame number ('30') or seconds ('2.5s')") from None
 
 
-def _in_range(frames: list[Frame], start, end) -> list[Frame]:
+def in_range(frames: list[Frame], start, end) -> list[Frame]:
     lo, hi = _parse_bound(start, "start"), _parse_bound(end, "end")
     for bound in (lo, hi):
         if bound is not None and bound[0] == "seconds" and any(f.timestamp is None for f in frames):
@@ -227,7 +227,7 @@ def sample_views(
     if not candidates:
         raise FramesError("no candidate frames to sample from; check the input")
     what = _describe_input(candidates)
-    pool = _in_range(list(candidates), start, end)[::every]
+    pool = in_range(list(candidates), start, end)[::every]
     if len(pool) < n:
         video = candidates[0].video
         noun = "frames" if video else "images"

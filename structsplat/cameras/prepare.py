@@ -1,0 +1,163 @@
+"""Before the model loads: SfM over the frames the input offers, and the model's views chosen among them.
+
+:func:`prepare_views` is the input stage of ``reconstruct`` (and of ``batch``, which runs it ahead):
+
+- ``cameras="network"`` or ``"matched"``: the views are sampled from the input as before (no SfM);
+- ``cameras="sfm"`` or ``"auto"``: up to ``max_frames`` frames, evenly over the range the options keep,
+  are decoded at most ``SfmOptions.max_side`` pixels on the longer side and given to
+  :func:`structsplat.cameras.sfm.run_sfm` (one shared camera for a video, or for photos of one size);
+  the model's views are then chosen among the registered frames (``strategy="auto"``: by overlap,
+  :mod:`structsplat.cameras.views`; ``uniform``, ``sharp`` and ``spread`` sample the registered frames).
+  Where SfM registers fewer frames than the views asked, the views are filled with unregistered
+  frames (they keep the network's camera; a notice names them). Where SfM registers none, ``sfm``
+  fails with one line and ``auto`` falls back to the network's cameras, with a notice.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from structsplat.errors import StructsplatError
+from structsplat.io.frames import DECODE_MIN_SIDE, Frame, gather_frames, load_frames, load_image, with_reason
+from structsplat.io.sampling import check_distinct, in_range, sample_views
+
+from .sfm import SfmError, SfmOptions, SfmResult, run_sfm
+from .views import choose_overlapping
+
+__all__ = ["SFM_CAMERAS", "PreparedViews", "prepare_views"]
+
+#: camera choices that run SfM
+SFM_CAMERAS = ("auto", "sfm")
+#: most frames SfM sees (evenly chosen beyond it)
+MAX_SFM_FRAMES = 60
+
+
+@dataclass
+class PreparedViews:
+    """The model's views, decoded, and the SfM they were chosen from.
+
+    Unpacks as ``frames, images`` (what :func:`structsplat.pipeline.load_views` returned before SfM).
+
+    Args:
+        frames: the model's views, with why each was chosen [S]
+        images: their decoded RGB float32 images [H, W, 3] [S]
+        sfm: SfM over ``sfm_frames`` (None: no SfM ran or it registered nothing)
+        sfm_frames: the frames SfM saw [F]
+        positions: each view's position in ``sfm_frames`` [S]
+        notes: one-line notices for the user (fallbacks, unregistered views)
+        seconds: time of the SfM stage (decode and SfM)
+    """
+
+    frames: list[Frame]
+    images: list[np.ndarray]
+    sfm: SfmResult | None = None
+    sfm_frames: list[Frame] = field(default_factory=list)
+    positions: list[int] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def __iter__(self) -> Iterator:
+        yield self.frames
+        yield self.images
+
+
+def _decode_small(frames: list[Frame], max_side: int) -> list[np.ndarray]:
+    """The frames as uint8 RGB, shrunk to at most ``max_side`` on the longer side (videos in the decoder)."""
+    import cv2
+
+    if frames and frames[0].video:
+        from structsplat.io.video import probe_video
+
+        info = probe_video(frames[0].source)
+        f = min(1.0, max_side / max(info.width, info.height))
+        size = (max(1, round(info.height * f)), max(1, round(info.width * f)))
+        return [(np.clip(im, 0, 1) * 255 + 0.5).astype(np.uint8) for im in load_frames(frames, size=size)]
+    out = []
+    for frame in frames:
+        image = load_image(frame.source, min_side=max_side)
+        h, w = image.shape[:2]
+        f = max_side / max(h, w)
+        if f < 1:
+            image = cv2.resize(image, (max(1, round(w * f)), max(1, round(h * f))), interpolation=cv2.INTER_AREA)
+        out.append((np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8))
+    return out
+
+
+def prepare_views(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "auto",
+                  start: int | float | str | None = None, end: int | float | str | None = None, every: int = 1,
+                  skip_bad: bool = False, cameras: str = "auto", sfm_options: SfmOptions | None = None,
+                  max_frames: int = MAX_SFM_FRAMES) -> PreparedViews:
+    """Gather the input's frames, run SfM where the cameras come from it, choose and decode the views.
+
+    Args:
+        inputs: a folder of images, a glob, a list file, an image or a video
+        views: the model's views
+        strategy: "auto" (by overlap where SfM runs, else uniform), "uniform", "sharp" or "spread"
+        start: first frame or time considered
+        end: last frame or time considered
+        every: consider only every K-th frame
+        skip_bad: skip unreadable images instead of failing
+        cameras: "auto", "sfm", "network" or "matched"
+        sfm_options: SfM settings
+        max_frames: most frames SfM sees
+
+    Returns:
+        The views and the SfM they came from.
+    """
+    candidates = gather_frames(inputs, min_frames=views, skip_bad=skip_bad)
+    if cameras not in SFM_CAMERAS:
+        return _sampled(candidates, views, "uniform" if strategy == "auto" else strategy, start, end, every)
+    t0 = time.perf_counter()
+    opts = sfm_options or SfmOptions()
+    pool = in_range(candidates, start, end)[::every]
+    sfm_frames = sample_views(candidates, min(max_frames, max(len(pool), views)), "uniform", start=start,
+                              end=end, every=every)
+    small = _decode_small(sfm_frames, opts.max_side)
+    video = bool(sfm_frames[0].video)
+    shared = video or len({im.shape[:2] for im in small}) == 1
+    try:
+        sfm = run_sfm(small, [f.name for f in sfm_frames], video=video, shared_camera=shared, options=opts)
+    except SfmError as exc:
+        if cameras == "sfm":
+            raise StructsplatError(f"{os.fspath(inputs)}: {exc}; try --cameras network") from None
+        prepared = _sampled(candidates, views, "uniform" if strategy == "auto" else strategy, start, end, every)
+        prepared.notes.append(f"cameras: {exc}; the views keep the network's cameras")
+        prepared.seconds = time.perf_counter() - t0
+        return prepared
+    registered = [i for i, r in enumerate(sfm.registered) if r]
+    notes: list[str] = []
+    if len(registered) >= views:
+        if strategy == "auto":
+            picks = choose_overlapping(sfm, views)
+            positions = [p.index for p in picks]
+            chosen = [with_reason(sfm_frames[p.index], p.reason, p.score) for p in picks]
+        else:
+            sub = sample_views([sfm_frames[i] for i in registered], views, strategy)
+            where = {(f.source, f.index): i for i, f in enumerate(sfm_frames)}
+            positions = [where[(f.source, f.index)] for f in sub]
+            chosen = sub
+    else:
+        rest = [i for i in range(len(sfm_frames)) if not sfm.registered[i]]
+        extra = [rest[int(k)] for k in np.round(np.linspace(0, len(rest) - 1, views - len(registered)))]
+        positions = sorted(registered + extra)
+        chosen = [with_reason(sfm_frames[i], "registered by SfM" if sfm.registered[i] else
+                              "not registered by SfM: keeps the network's camera") for i in positions]
+        names = [sfm_frames[i].name for i in extra]
+        notes.append(f"cameras: SfM registered {len(registered)} of {len(sfm_frames)} frames; {len(extra)} views "
+                     f"keep the network's camera ({', '.join(names[:3])}{' ...' if len(names) > 3 else ''})")
+    images = load_frames(chosen, min_side=DECODE_MIN_SIDE)
+    check_distinct(chosen, images)
+    return PreparedViews(chosen, images, sfm, sfm_frames, positions, notes, time.perf_counter() - t0)
+
+
+def _sampled(candidates: list[Frame], views: int, strategy: str, start, end, every: int) -> PreparedViews:
+    chosen = sample_views(candidates, views, strategy, start=start, end=end, every=every)
+    images = load_frames(chosen, min_side=DECODE_MIN_SIDE)  # a 12000x9000 photo decodes at 1/4
+    check_distinct(chosen, images)
+    return PreparedViews(chosen, images)
+
