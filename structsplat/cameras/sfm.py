@@ -86,6 +86,10 @@ class SfmResult:
         method: "incremental" or "two-view"
         camera_model: COLMAP's camera model name
         seconds: wall time per step (extract, match, map)
+        pair: the two-view path's frames and matched keypoints ``(i, j, x1 [M, 2], x2 [M, 2])`` (None otherwise)
+        descriptors: per frame, the SIFT descriptors of its observations, in their order, uint8 [k, 128]
+            (for registering other images against the points) [F]
+        kept: the two-view path's matches that became points [P]
     """
 
     names: list[str]
@@ -101,6 +105,8 @@ class SfmResult:
     camera_model: str = "SIMPLE_RADIAL"
     seconds: dict[str, float] = field(default_factory=dict)
     pair: tuple[int, int, np.ndarray, np.ndarray] | None = None
+    descriptors: list[np.ndarray] | None = None
+    kept: np.ndarray | None = None
 
     def with_focal(self, focal: float) -> SfmResult:
         """A two-view result solved again with ``focal`` (pixels at ``sizes``) as the prior (itself otherwise)."""
@@ -109,6 +115,11 @@ class SfmResult:
         i, j, x1, x2 = self.pair
         again = two_view_sfm(x1, x2, self.sizes, i, j, self.names, focal)
         again.seconds = self.seconds
+        if self.descriptors is not None and self.kept is not None:
+            full1 = np.zeros((len(x1), 128), np.uint8)
+            full2 = np.zeros((len(x1), 128), np.uint8)
+            full1[self.kept], full2[self.kept] = self.descriptors[i], self.descriptors[j]
+            again.descriptors = _pair_descriptors(again, i, j, full1, full2)
         return again
 
     @property
@@ -229,31 +240,8 @@ def run_sfm(images: Sequence[np.ndarray], names: Sequence[str], *, video: bool =
     level = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 3  # COLMAP's own log lines (glog) would flood the progress bar; errors raise
     try:
-        t0 = time.perf_counter()
-        image_dir = work / "images"
-        image_dir.mkdir()
-        files, sizes = _write_frames(image_dir, images, opts.max_side)
-        db = work / "database.db"
-        extraction = pycolmap.FeatureExtractionOptions()
-        extraction.max_image_size = opts.max_side
-        extraction.num_threads = opts.threads
-        extraction.sift.max_num_features = opts.max_features
-        mode = pycolmap.CameraMode.SINGLE if shared_camera else pycolmap.CameraMode.PER_IMAGE
-        pycolmap.extract_features(db, image_dir, camera_mode=mode, extraction_options=extraction,
-                                  device=pycolmap.Device.cpu)
-        seconds["extract"] = time.perf_counter() - t0
-        t1 = time.perf_counter()
-        matching = pycolmap.FeatureMatchingOptions()
-        matching.num_threads = opts.threads
-        if video and len(files) > opts.exhaustive_up_to:
-            pairing = pycolmap.SequentialPairingOptions()
-            pairing.overlap = opts.sequential_overlap
-            pairing.loop_detection = False
-            pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing,
-                                      device=pycolmap.Device.cpu)
-        else:
-            pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
-        seconds["match"] = time.perf_counter() - t1
+        db, image_dir, files, sizes = extract_and_match(work, images, opts, video=video, shared_camera=shared_camera,
+                                                        seconds=seconds)
         t2 = time.perf_counter()
         mapping = pycolmap.IncrementalPipelineOptions()
         mapping.min_model_size = opts.min_model_size
@@ -264,6 +252,7 @@ def run_sfm(images: Sequence[np.ndarray], names: Sequence[str], *, video: bool =
         best = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()), default=None)
         if best is not None and best.num_reg_images() >= 2:
             result = _from_reconstruction(best, files, list(names), sizes)
+            result.descriptors = _observed_descriptors(db, files, best)
         else:
             t3 = time.perf_counter()
             result = _two_view_from_database(db, files, list(names), sizes, prior_focal)
@@ -273,6 +262,71 @@ def run_sfm(images: Sequence[np.ndarray], names: Sequence[str], *, video: bool =
     finally:
         pycolmap.logging.minloglevel = level
         shutil.rmtree(work, ignore_errors=True)
+
+
+def extract_and_match(work: Path, images: Sequence[np.ndarray], opts: SfmOptions, *, video: bool, shared_camera: bool,
+                      seconds: dict[str, float] | None = None) -> tuple[Path, Path, list[str], list[tuple[int, int]]]:
+    """Write the frames into ``work/images``, extract SIFT into ``work/database.db`` and match them.
+
+    Args:
+        work: an empty folder
+        images: the frames, RGB float in [0, 1] or uint8 [H, W, 3] each [F]
+        opts: settings
+        video: the frames are a video's, in order
+        shared_camera: one camera for all frames
+        seconds: receives the time of each step ("extract", "match")
+
+    Returns:
+        ``(database, image folder, the frames' file names there, their (width, height))``.
+    """
+    import pycolmap
+
+    seconds = {} if seconds is None else seconds
+    t0 = time.perf_counter()
+    image_dir = work / "images"
+    image_dir.mkdir()
+    files, sizes = _write_frames(image_dir, images, opts.max_side)
+    db = work / "database.db"
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = opts.max_side
+    extraction.num_threads = opts.threads
+    extraction.sift.max_num_features = opts.max_features
+    mode = pycolmap.CameraMode.SINGLE if shared_camera else pycolmap.CameraMode.PER_IMAGE
+    pycolmap.extract_features(db, image_dir, camera_mode=mode, extraction_options=extraction,
+                              device=pycolmap.Device.cpu)
+    seconds["extract"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = opts.threads
+    if video and len(files) > opts.exhaustive_up_to:
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = opts.sequential_overlap
+        pairing.loop_detection = False
+        pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu)
+    else:
+        pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
+    seconds["match"] = time.perf_counter() - t1
+    return db, image_dir, files, sizes
+
+
+def _observed_descriptors(db_path: Path, files: list[str], rec) -> list[np.ndarray]:
+    """Each frame's descriptors of the keypoints that observe a point, in the order of its observations."""
+    import pycolmap
+
+    out = [np.zeros((0, 128), np.uint8)] * len(files)
+    slot = {name: i for i, name in enumerate(files)}
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        for image in rec.images.values():
+            i = slot.get(image.name)
+            if i is None or not image.has_pose:
+                continue
+            desc = np.asarray(db.read_descriptors(image.image_id).data)
+            keep = [k for k, p2d in enumerate(image.points2D) if p2d.has_point3D()]
+            out[i] = desc[keep]
+    finally:
+        db.close()
+    return out
 
 
 def _best_pair(db) -> tuple[int, int, np.ndarray]:
@@ -306,10 +360,22 @@ def _two_view_from_database(db_path: Path, files: list[str], names: list[str], s
         by_id = {img.image_id: img.name for img in db.read_all_images()}
         kp1 = np.asarray(db.read_keypoints(id1))[:, :2].astype(np.float64)
         kp2 = np.asarray(db.read_keypoints(id2))[:, :2].astype(np.float64)
+        d1 = np.asarray(db.read_descriptors(id1).data)[matches[:, 0]]
+        d2 = np.asarray(db.read_descriptors(id2).data)[matches[:, 1]]
     finally:
         db.close()
     i, j = files.index(by_id[id1]), files.index(by_id[id2])
-    return two_view_sfm(kp1[matches[:, 0]], kp2[matches[:, 1]], sizes, i, j, names, prior_focal)
+    result = two_view_sfm(kp1[matches[:, 0]], kp2[matches[:, 1]], sizes, i, j, names, prior_focal)
+    result.pair = (i, j, kp1[matches[:, 0]], kp2[matches[:, 1]])
+    result.descriptors = _pair_descriptors(result, i, j, d1, d2)
+    return result
+
+
+def _pair_descriptors(result: SfmResult, i: int, j: int, d1: np.ndarray, d2: np.ndarray) -> list[np.ndarray]:
+    """Descriptors of a two-view result's observations (``result.kept``: which matches became points)."""
+    out = [np.zeros((0, 128), np.uint8)] * len(result.names)
+    out[i], out[j] = d1[result.kept], d2[result.kept]
+    return out
 
 
 def two_view_sfm(x1: np.ndarray, x2: np.ndarray, sizes: list[tuple[int, int]], i: int, j: int,
@@ -354,6 +420,7 @@ def two_view_sfm(x1: np.ndarray, x2: np.ndarray, sizes: list[tuple[int, int]], i
     if keep.sum() < 10:
         raise SfmError(f"structure from motion: frames {names[i]!r} and {names[j]!r} triangulate {int(keep.sum())} "
                        "points (too little parallax)")
+    kept = inl[:, 0][keep]  # which of the given matches became points
     pts, a, b = pts[keep], a[keep], b[keep]
     f = len(names)
     k_all = np.full((f, 3, 3), np.nan)
@@ -367,7 +434,8 @@ def two_view_sfm(x1: np.ndarray, x2: np.ndarray, sizes: list[tuple[int, int]], i
     obs[i], obs[j] = (idx, a), (idx, b)
     return SfmResult(names=list(names), sizes=sizes, registered=registered, intrinsics=k_all, extrinsics=e_all,
                      distortion=[None] * f, points=pts, colors=np.full((len(pts), 3), 128, np.uint8),
-                     observations=obs, method="two-view", camera_model="PINHOLE", pair=(i, j, x1, x2))
+                     observations=obs, method="two-view", camera_model="PINHOLE", pair=(i, j, x1, x2),
+                     kept=kept)
 
 
 def _good_points(pts: np.ndarray, a: np.ndarray, b: np.ndarray, ks: list[np.ndarray], pose: np.ndarray,
