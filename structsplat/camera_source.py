@@ -34,15 +34,17 @@ def choose_cameras(requested: str, model_name: str, *, sfm: bool = False) -> tup
     """Resolve ``auto`` and check the name.
 
     Args:
-        requested: "auto", "sfm", "network" or "matched"
+        requested: "auto", "sfm", "network", "matched", or a camera file (read into the SfM result)
         model_name: the loaded model's name (preset or path)
         sfm: whether structure from motion registered the views (:mod:`structsplat.cameras.prepare`)
 
     Returns:
-        ``(mode, reason)``: "sfm", "network" or "matched", and why, for the report.
+        ``(mode, reason)``: "sfm", "known", "network" or "matched", and why, for the report.
     """
     if requested not in CAMERA_CHOICES:
-        raise ValueError(f"cameras must be one of {', '.join(CAMERA_CHOICES)}, got {requested!r}")
+        if not sfm:
+            raise ValueError(f"cameras must be one of {', '.join(CAMERA_CHOICES)} or a camera file, got {requested!r}")
+        return "known", f"given: {requested}"
     if requested == "sfm" or (requested == "auto" and sfm):
         if not sfm:
             raise ValueError("cameras 'sfm': structure from motion did not register these views")

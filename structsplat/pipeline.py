@@ -224,8 +224,9 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "a
         The reconstruction; call ``.save(dir)`` to write the files.
     """
     reporter = reporter or Reporter()
-    if cameras not in CAMERA_CHOICES:
-        raise StructsplatError(f"cameras must be one of {', '.join(CAMERA_CHOICES)}, got {cameras!r}")
+    if cameras not in CAMERA_CHOICES and not Path(cameras).exists():
+        raise StructsplatError(f"cameras must be one of {', '.join(CAMERA_CHOICES)} or a camera file or folder, "
+                               f"got {cameras!r}")
     timings: dict[str, float] = {}
     t1 = time.perf_counter()
     task = reporter.task("loading model", total=1)
@@ -271,14 +272,14 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "a
     camera_mode, camera_reason = choose_cameras(cameras, loaded.name, sfm=prepared.sfm is not None)
     extrinsics, intrinsics, depths, solve = pred.extrinsics[0].float(), pred.intrinsics[0].float(), pred.depth[0], None
     camera_sources = ["network"] * s
-    if camera_mode == "sfm":
+    if camera_mode in ("sfm", "known"):
         sfm = prepared.sfm.with_focal(_sfm_focal(pred, prepared, pre)) if prepared.sfm.pair else prepared.sfm
         placed = place_views(pred, sfm, prepared.positions, pre.transposed)
         gaussians = replace(gaussians, means=placed.means.to(gaussians.means), quats=placed.quats.to(gaussians.quats),
                             scales=placed.scales.to(gaussians.scales))
         extrinsics, intrinsics, depths = placed.extrinsics, placed.intrinsics, placed.depth
         own_depth = _depths_in_own_view(gaussians.means, extrinsics.to(gaussians.means), s)
-        camera_sources = placed.camera_sources
+        camera_sources = ["given"] * s if camera_mode == "known" else placed.camera_sources
         solve = {"sfm": sfm.summary(), "depth_fits": placed.fits, "units_per_sfm_unit": placed.units_per_sfm,
                  "seconds": round(prepared.seconds, 3),
                  "distortion": _distortion_note(sfm, prepared.positions)}

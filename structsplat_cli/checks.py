@@ -160,7 +160,10 @@ def device_and_dtype(device: str, dtype: str = "auto") -> None:
 
 def cameras(value: str) -> None:
     """``--cameras``: auto, network or matched (``structsplat.camera_source.CAMERA_CHOICES``, not imported: torch)."""
-    choice("--cameras", value, ("auto", "sfm", "network", "matched"))
+    if value in ("auto", "sfm", "network", "matched"):
+        return
+    if not Path(value).exists():
+        raise UsageError(f"--cameras {value}: not auto, sfm, network or matched, and no such camera file or folder")
 
 
 def rerun(value: str | None) -> None:

@@ -10,7 +10,11 @@
   :mod:`structsplat.cameras.views`; ``uniform``, ``sharp`` and ``spread`` sample the registered frames).
   Where SfM registers fewer frames than the views asked, the views are filled with unregistered
   frames (they keep the network's camera; a notice names them). Where SfM registers none, ``sfm``
-  fails with one line and ``auto`` falls back to the network's cameras, with a notice.
+  fails with one line and ``auto`` falls back to the network's cameras, with a notice;
+- any other value is a camera file or folder (:mod:`structsplat.cameras.known`): the input's images
+  are matched to its cameras by file name before anything is decoded (a missing or extra image, or a
+  size that differs, fails with one line), and points are triangulated with the given cameras
+  (:mod:`structsplat.cameras.triangulate`); the views are then chosen as with SfM.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import os
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -26,13 +31,17 @@ from structsplat.errors import StructsplatError
 from structsplat.io.frames import DECODE_MIN_SIDE, Frame, gather_frames, load_frames, load_image, with_reason
 from structsplat.io.sampling import check_distinct, in_range, sample_views
 
+from .known import match_known_cameras, read_known_cameras
 from .sfm import SfmError, SfmOptions, SfmResult, run_sfm
+from .triangulate import sfm_from_known
 from .views import choose_overlapping
 
 __all__ = ["SFM_CAMERAS", "PreparedViews", "prepare_views"]
 
 #: camera choices that run SfM
 SFM_CAMERAS = ("auto", "sfm")
+#: the camera choices that are not a file
+CAMERA_KEYWORDS = ("auto", "sfm", "network", "matched")
 #: most frames SfM sees (evenly chosen beyond it)
 MAX_SFM_FRAMES = 60
 
@@ -102,7 +111,7 @@ def prepare_views(inputs: str | os.PathLike, *, views: int = 2, strategy: str = 
         end: last frame or time considered
         every: consider only every K-th frame
         skip_bad: skip unreadable images instead of failing
-        cameras: "auto", "sfm", "network" or "matched"
+        cameras: "auto", "sfm", "network", "matched", or a camera file or folder
         sfm_options: SfM settings
         max_frames: most frames SfM sees
 
@@ -110,6 +119,9 @@ def prepare_views(inputs: str | os.PathLike, *, views: int = 2, strategy: str = 
         The views and the SfM they came from.
     """
     candidates = gather_frames(inputs, min_frames=views, skip_bad=skip_bad)
+    if cameras not in CAMERA_KEYWORDS:
+        return _known(candidates, cameras, views=views, strategy=strategy, start=start, end=end, every=every,
+                      opts=sfm_options or SfmOptions(), max_frames=max_frames)
     if cameras not in SFM_CAMERAS:
         return _sampled(candidates, views, "uniform" if strategy == "auto" else strategy, start, end, every)
     t0 = time.perf_counter()
@@ -129,6 +141,11 @@ def prepare_views(inputs: str | os.PathLike, *, views: int = 2, strategy: str = 
         prepared.notes.append(f"cameras: {exc}; the views keep the network's cameras")
         prepared.seconds = time.perf_counter() - t0
         return prepared
+    return _choose(sfm, sfm_frames, views, strategy, t0)
+
+
+def _choose(sfm: SfmResult, sfm_frames: list[Frame], views: int, strategy: str, t0: float) -> PreparedViews:
+    """The model's views among the frames SfM saw (the module doc), decoded."""
     registered = [i for i, r in enumerate(sfm.registered) if r]
     notes: list[str] = []
     if len(registered) >= views:
@@ -153,6 +170,36 @@ def prepare_views(inputs: str | os.PathLike, *, views: int = 2, strategy: str = 
     images = load_frames(chosen, min_side=DECODE_MIN_SIDE)
     check_distinct(chosen, images)
     return PreparedViews(chosen, images, sfm, sfm_frames, positions, notes, time.perf_counter() - t0)
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of a photo as it is read upright (EXIF orientation applied), from its header."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        w, h = im.size
+        orientation = im.getexif().get(0x0112, 1)
+    return (h, w) if orientation in (5, 6, 7, 8) else (w, h)
+
+
+def _known(candidates: list[Frame], cameras: str, *, views: int, strategy: str, start, end, every: int,
+           opts: SfmOptions, max_frames: int) -> PreparedViews:
+    """Views of an input whose cameras a file gives (the module doc)."""
+    t0 = time.perf_counter()
+    if candidates[0].video:
+        raise StructsplatError(f"--cameras {cameras}: the input is a video; cameras from a file need the images "
+                               "they name (extract the frames to a folder first)")
+    known = read_known_cameras(cameras)
+    sizes = [image_size(f.source) for f in candidates]
+    k_all, e_all = match_known_cameras(known, [f.source for f in candidates], sizes)
+    pool = in_range(candidates, start, end)[::every]
+    sfm_frames = sample_views(candidates, min(max_frames, max(len(pool), views)), "uniform", start=start,
+                              end=end, every=every)
+    at = [f.index for f in sfm_frames]  # gather_frames numbers images by their position
+    small = _decode_small(sfm_frames, opts.max_side)
+    sfm = sfm_from_known(small, [f.name for f in sfm_frames], k_all[at], e_all[at], [sizes[i] for i in at],
+                         options=opts)
+    return _choose(sfm, sfm_frames, views, strategy, t0)
 
 
 def _sampled(candidates: list[Frame], views: int, strategy: str, start, end, every: int) -> PreparedViews:
