@@ -1,0 +1,86 @@
+"""SfM through pycolmap on the 12 real fox photos, the two-view path, and its failure on textureless frames.
+
+The fox photos (``examples/fox``) come with the poses COLMAP gave them at full size (instant-ngp's
+``colmap2nerf``); SfM here sees them at 360×640 and must agree on every relative rotation.
+"""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from structsplat.cameras.sfm import SfmError, run_sfm
+from structsplat.io.frames import load_image
+
+FOX = Path(__file__).resolve().parents[2] / "examples" / "fox"
+
+
+def _fox():
+    doc = json.loads((FOX / "cameras.json").read_text())
+    frames = doc["frames"]
+    images = [load_image(FOX / f["file"]) for f in frames]
+    c2w = np.array([f["c2w"] for f in frames], dtype=np.float64)
+    focal = frames[0]["fx"]
+    return images, [Path(f["file"]).stem for f in frames], c2w, focal
+
+
+def _relative_rotation_errors(w2c: np.ndarray, c2w_true: np.ndarray, pairs) -> list[float]:
+    errors = []
+    for i, j in pairs:
+        r_est = w2c[j, :3, :3] @ w2c[i, :3, :3].T
+        r_true = np.linalg.inv(c2w_true[j])[:3, :3] @ c2w_true[i][:3, :3]
+        cos = (np.trace(r_est.T @ r_true) - 1) / 2
+        errors.append(float(np.degrees(np.arccos(np.clip(cos, -1, 1)))))
+    return errors
+
+
+@pytest.fixture(scope="module")
+def fox():
+    return _fox()
+
+
+def test_sfm_registers_every_fox_photo_with_the_true_relative_rotations(fox):
+    images, names, c2w, focal = fox
+    sfm = run_sfm(images, names)
+    assert sfm.method == "incremental"
+    assert sfm.registered == [True] * 12
+    errors = _relative_rotation_errors(sfm.extrinsics, c2w, [(i, j) for i in range(12) for j in range(i + 1, 12)])
+    assert np.mean(errors) < 0.5 and max(errors) < 1.5, errors
+    k = sfm.intrinsics[0]
+    assert abs(k[0, 0] - focal) / focal < 0.03  # one shared camera, its focal length close to COLMAP's at full size
+    # every observation reprojects onto its keypoint
+    for f in range(12):
+        idx, xy = sfm.observations[f]
+        cam = sfm.points[idx] @ sfm.extrinsics[f, :3, :3].T + sfm.extrinsics[f, :3, 3]
+        uv = (cam @ sfm.intrinsics[f].T)[:, :2] / cam[:, 2:3]
+        assert np.median(np.linalg.norm(uv - xy, axis=1)) < 1.5  # SIMPLE_RADIAL's k1 left out: small
+        assert sfm.descriptors[f].shape == (len(idx), 128)
+    cov = sfm.covisibility()
+    assert cov[0, 1] > 0 and (np.diag(cov) == [len(np.unique(o[0])) for o in sfm.observations]).all()
+
+
+def test_two_frames_take_the_two_view_path_with_the_focal_prior(fox):
+    images, names, c2w, focal = fox
+    sfm = run_sfm([images[0], images[3]], [names[0], names[3]], prior_focal=focal)
+    assert sfm.method == "two-view" and sfm.registered == [True, True]
+    assert len(sfm.points) > 100
+    (err,) = _relative_rotation_errors(sfm.extrinsics, c2w[[0, 3]], [(0, 1)])
+    assert err < 2.0, err
+    # solved again with another focal prior: the same frames, other points
+    again = sfm.with_focal(focal * 1.3)
+    assert again.method == "two-view" and len(again.descriptors[0]) == len(again.observations[0][0])
+    assert not np.allclose(again.extrinsics, sfm.extrinsics)
+
+
+def test_textureless_frames_raise_sfm_error():
+    rng = np.random.default_rng(0)
+    flat = [np.full((240, 320, 3), 0.5, np.float32) + rng.normal(0, 0.002, (240, 320, 3)).astype(np.float32)
+            for _ in range(3)]
+    with pytest.raises(SfmError, match="registered no two frames"):
+        run_sfm(flat, ["a", "b", "c"])
+
+
+def test_fewer_than_two_frames_is_an_error(fox):
+    with pytest.raises(SfmError, match="two frames"):
+        run_sfm(fox[0][:1], ["a"])
