@@ -129,11 +129,8 @@ def prepare_views(inputs: str | os.PathLike, *, views: int = 2, strategy: str = 
     pool = in_range(candidates, start, end)[::every]
     sfm_frames = sample_views(candidates, min(max_frames, max(len(pool), views)), "uniform", start=start,
                               end=end, every=every)
-    small = _decode_small(sfm_frames, opts.max_side)
-    video = bool(sfm_frames[0].video)
-    shared = video or len({im.shape[:2] for im in small}) == 1
     try:
-        sfm = run_sfm(small, [f.name for f in sfm_frames], video=video, shared_camera=shared, options=opts)
+        sfm = _cached_sfm(sfm_frames, opts)
     except SfmError as exc:
         if cameras == "sfm":
             raise StructsplatError(f"{os.fspath(inputs)}: {exc}; try --cameras network") from None
@@ -142,6 +139,46 @@ def prepare_views(inputs: str | os.PathLike, *, views: int = 2, strategy: str = 
         prepared.seconds = time.perf_counter() - t0
         return prepared
     return _choose(sfm, sfm_frames, views, strategy, t0)
+
+
+_CACHE: dict[tuple, SfmResult | SfmError] = {}
+_CACHE_SIZE = 4
+
+
+def _frame_key(frames: list[Frame], opts: SfmOptions) -> tuple | None:
+    """What an SfM result depends on: the files (path, size, modification time), the frames, the settings."""
+    try:
+        files = tuple(sorted({(str(f.source.resolve()), f.source.stat().st_size, f.source.stat().st_mtime_ns)
+                              for f in frames}))
+    except OSError:
+        return None
+    return files, tuple((str(f.source), f.index) for f in frames), repr(opts)
+
+
+def _cached_sfm(frames: list[Frame], opts: SfmOptions) -> SfmResult:
+    """:func:`run_sfm` on the frames, remembered for the last few inputs of this process.
+
+    A loop over the same input (the Python API with other ``views``, a test suite, ``batch`` retrying)
+    then pays for SfM once; the key holds each file's size and modification time, so a changed file is
+    solved again. Results are returned as stored: callers must not change them.
+    """
+    key = _frame_key(frames, opts)
+    hit = _CACHE.get(key) if key is not None else None
+    if hit is None:
+        small = _decode_small(frames, opts.max_side)
+        video = bool(frames[0].video)
+        shared = video or len({im.shape[:2] for im in small}) == 1
+        try:
+            hit = run_sfm(small, [f.name for f in frames], video=video, shared_camera=shared, options=opts)
+        except SfmError as exc:
+            hit = exc
+        if key is not None:
+            _CACHE[key] = hit
+            while len(_CACHE) > _CACHE_SIZE:
+                _CACHE.pop(next(iter(_CACHE)))
+    if isinstance(hit, SfmError):
+        raise SfmError(str(hit))
+    return hit
 
 
 def _choose(sfm: SfmResult, sfm_frames: list[Frame], views: int, strategy: str, t0: float) -> PreparedViews:
