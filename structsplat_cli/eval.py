@@ -2,12 +2,15 @@
 
 Without ``--annotations``, each scene gives one case: ``--sources`` sources ``--gap`` frames apart
 from frame 0 and ``--targets`` targets spread evenly between the first and the last source.
-Gaussians from the sources, target cameras by the two-stream alignment (or ``--align anysplat`` /
-``umeyama``), frames resized to the model size as the official loader does (``--resample official``, the
-default; ``area`` for ours), renders and ground truth resized and centre-cropped to 256×256, PSNR / SSIM (and
-LPIPS-VGG when its files are given) on the targets only, ATE of the target cameras (Sim(3) fitted on all
-cameras of a case, centres and orientations). Writes ``metrics.csv`` and ``metrics.json`` to ``--out`` and
-prints a summary table. The numbers are those of :func:`structsplat.train.evaluate`.
+Gaussians from the sources; cameras from SfM on the source photos alone, each target registered against
+it (``--cameras auto``, the default, where SfM registers the sources; ``sfm`` insists), or the model's own
+with the targets by the two-stream alignment (``--cameras network``, or ``--align anysplat`` /
+``umeyama``), or solved from matches (``matched``); frames resized to the model size as the official
+loader does (``--resample official``, the default; ``area`` for ours), renders and ground truth resized
+and centre-cropped to 256×256, PSNR / SSIM (and LPIPS-VGG when its files are given) on the targets only,
+ATE of the target cameras (Sim(3) fitted on all cameras of a case, centres and orientations). Writes
+``metrics.csv`` and ``metrics.json`` to ``--out`` and prints a summary table (with the targets SfM
+registered). The numbers are those of :func:`structsplat.train.evaluate`.
 """
 
 from __future__ import annotations
@@ -35,9 +38,11 @@ def eval_command(
     resample: str = typer.Option("official", "--resample",
                                  help="Resize of the frames to the model size: official (the official evaluation "
                                       "loader: bilinear, align_corners, antialias) or area (ours, as reconstruct)."),
-    cameras: str = typer.Option("network", "--cameras", help="network (the paper: the model's cameras, targets by "
-                                "--align) or matched (sources and targets solved from feature matches on the "
-                                "model's depths; needs --align ours)."),
+    cameras: str = typer.Option("auto", "--cameras", help="auto (sfm where SfM registers a case's sources and "
+                                "--align is ours, network otherwise), sfm (SfM on the source photos alone, the "
+                                "Gaussians placed on it, each target registered against it; needs --align ours), "
+                                "network (the paper: the model's cameras, targets by --align) or matched (sources "
+                                "and targets solved from feature matches on the model's depths; needs --align ours)."),
     refine: bool = typer.Option(False, "--refine", help="Test-time refinement of the target poses."),
     refine_steps: int = typer.Option(100, "--refine-steps", min=1, help="Refinement iterations (Adam)."),
     refine_lr: float = typer.Option(5e-3, "--refine-lr", help="Refinement learning rate."),
@@ -62,8 +67,8 @@ def eval_command(
 
     checks.choice("--align", align, ALIGNMENTS)  # options before LPIPS or the model load
     checks.choice("--cameras", cameras, CAMERA_SOURCES)
-    if cameras == "matched" and align != "ours":
-        raise UsageError(f"--cameras matched solves the target cameras itself: it needs --align ours, not {align}")
+    if cameras in ("matched", "sfm") and align != "ours":
+        raise UsageError(f"--cameras {cameras} solves the target cameras itself: it needs --align ours, not {align}")
     checks.choice("--resample", resample, RESAMPLE_MODES)
     if pose_free and align != "ours":
         raise UsageError(f"--pose-free renders from the model's own cameras: it needs --align ours, not {align}")
@@ -82,7 +87,7 @@ def eval_command(
 
 
 def _run(model, data, weights, annotations, align, refine, refine_steps, refine_lr, gap, targets, lpips_backbone,
-         lpips_linear, backend, device, quiet, resample, pose_free=False, cameras="network", sources=2):
+         lpips_linear, backend, device, quiet, resample, pose_free=False, cameras="auto", sources=2):
     from structsplat.metrics import LPIPS_EVAL_NET, load_lpips, lpips_available, lpips_missing_message
     from structsplat.models.presets import PRESETS, create_model
     from structsplat.train.checkpoint import find_latest
@@ -119,14 +124,20 @@ def _print_table(report) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title=f"structsplat eval (align {report.settings['align']}"
+    table = Table(title=f"structsplat eval (cameras {report.settings['cameras']}, align {report.settings['align']}"
                         f"{', refined' if report.settings['refine'] else ''}, resample "
                         f"{report.settings['resample']}; targets only, 256×256)")
-    for col in ("case", "PSNR", "SSIM", "LPIPS", "ATE rot °", "ATE pos"):
-        table.add_column(col, justify="left" if col == "case" else "right")
-    for c in report.cases:
-        table.add_row(c.name, _fmt(c.psnr, 3), _fmt(c.ssim), _fmt(c.lpips), _fmt(c.ate_rot_deg, 3), _fmt(c.ate_pos))
     s = report.summary
-    table.add_row(f"mean ({s['cases']} cases)", _fmt(s["psnr"], 3), _fmt(s["ssim"]), _fmt(s["lpips"]),
-                  _fmt(s["ate_rot_deg"], 3), _fmt(s["ate_pos"]), style="bold")
+    registration = "targets_registered" in s
+    cols = ("case", "cams", "PSNR", "SSIM", "LPIPS", "ATE rot °", "ATE pos", "rot err °") + \
+        (("reg.",) if registration else ())
+    for col in cols:
+        table.add_column(col, justify="left" if col in ("case", "cams") else "right")
+    for c in report.cases:
+        reg = ("n/a" if c.targets_registered is None else f"{c.targets_registered}/{len(c.targets)}",)
+        table.add_row(c.name, c.cameras, _fmt(c.psnr, 3), _fmt(c.ssim), _fmt(c.lpips), _fmt(c.ate_rot_deg, 3),
+                      _fmt(c.ate_pos), _fmt(c.rot_err_deg, 3), *(reg if registration else ()))
+    total = (f"{s['targets_registered']}/{s['targets_sfm']}",) if registration else ()
+    table.add_row(f"mean ({s['cases']} cases)", "", _fmt(s["psnr"], 3), _fmt(s["ssim"]), _fmt(s["lpips"]),
+                  _fmt(s["ate_rot_deg"], 3), _fmt(s["ate_pos"]), _fmt(s["rot_err_deg"], 3), *total, style="bold")
     Console().print(table)

@@ -37,6 +37,28 @@ depth AbsRel of the sources where ground-truth depth exists (synthetic scenes; t
 median-scaled to the truth per case, since the model is scale-free), and the PSNR/SSIM of the
 trivial baseline that shows the nearest source image (by frame index) at each target.
 
+Camera sources (``cameras``):
+
+- ``network``: the paper's: the model's source cameras, the targets by ``align``;
+- ``matched``: sources and targets solved from feature matches on the model's depths
+  (:mod:`structsplat.camera_source`);
+- ``sfm``: COLMAP's SfM (:func:`structsplat.cameras.sfm.run_sfm`) on the **source photos alone**,
+  decoded at their own size (``run_sfm`` shrinks them to ``SfmOptions.max_side``); the model runs on the
+  sources as for ``network`` and :func:`structsplat.cameras.place.place_views` moves its Gaussians onto
+  the SfM cameras, depths fitted to the SfM points (two sources take the two-view path, solved again
+  with the network's focal length as the prior, as ``reconstruct`` does). Each target photo is then
+  registered against that SfM alone (:func:`structsplat.cameras.register.register_image`: its SIFT
+  matched to the sources' observed points, an absolute pose with its focal length estimated), never
+  against other targets, and nothing flows back: the Gaussians of a case are the same, bit for bit,
+  whatever its targets are. A registered target's camera is expressed as ``place_views`` expresses the
+  sources' (the reference source's camera as the world, translations times
+  ``PlacedScene.units_per_sfm``, K scaled per axis to the model size, x and y swapped for a transposed
+  set); a target that does not register keeps the camera ``align`` gives it, relative to the
+  reference source. ``CaseResult.targets_registered`` counts the registered ones. Needs ``align="ours"``
+  and photos (scenes from disk or pose-free inputs, not procedural scenes);
+- ``auto`` (the default): ``sfm`` for a case whose sources SfM registers, all of them, with
+  ``align="ours"`` on photos; ``network`` otherwise (``CaseResult.cameras`` says which).
+
 Cases may come from scenes on disk or from procedural scenes (``synthetic:FIRST+COUNT`` roots,
 :mod:`structsplat.data.synthetic`).
 
@@ -54,12 +76,22 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from structsplat.camera_source import matched_scene
+from structsplat.cameras.place import PlacedScene, model_space_cameras, place_views
+from structsplat.cameras.register import register_image
+from structsplat.cameras.sfm import SfmError, SfmOptions, SfmResult, run_sfm
 from structsplat.data.eval_crop import EvalSummary, target_metrics
 from structsplat.data.posefree import PoseFreeScene, read_pose_free
-from structsplat.data.sampling import ViewSample, evaluation_views, load_views, views_for_entry
+from structsplat.data.sampling import (
+    ViewSample,
+    evaluation_views,
+    load_views,
+    rebase_on_first,
+    views_for_entry,
+)
 from structsplat.data.scenes import Scene, read_eval_annotations, read_scene
 from structsplat.data.synthetic import SPEC_PREFIX, SyntheticConfig, SyntheticScene, parse_synthetic_spec
 from structsplat.geometry.alignment import ate, umeyama_sim3
@@ -67,22 +99,30 @@ from structsplat.geometry.pose_encoding import camera_centers, pose_encoding_to_
 from structsplat.geometry.quaternions import matrix_to_quat, quat_angle
 from structsplat.geometry.target_cameras import solve_target_cameras
 from structsplat.io.atomic import write_json_atomic
+from structsplat.io.frames import load_frames, load_image
+from structsplat.io.preprocess import preprocess_images
 from structsplat.metrics import LPIPS
 from structsplat.models.structsplat import StructSplat
 from structsplat.render import rasterize
 from structsplat.train.step import gaussians_in_camera, render_views
 
-__all__ = ["ALIGNMENTS", "RESAMPLE_MODES", "CaseResult", "EvalCase", "EvalReport", "RefineConfig", "RefineResult", "camera_errors",
-           "cases_from_data", "depth_absrel", "evaluate", "identity_rotation_error", "refine_target_poses", "rotation_6d_to_matrix",
-           "write_report"]
+__all__ = ["ALIGNMENTS", "CAMERA_SOURCES", "RESAMPLE_MODES", "CaseResult", "EvalCase", "EvalReport", "RefineConfig",
+           "RefineResult", "SfmCameras", "camera_errors", "cases_from_data", "depth_absrel", "evaluate",
+           "identity_rotation_error", "place_sources", "refine_target_poses", "register_targets",
+           "rotation_6d_to_matrix", "write_report"]
 
 ALIGNMENTS = ("ours", "anysplat", "umeyama")
-CAMERA_SOURCES = ("network", "matched")
+#: where the cameras come from (the module doc); "auto" is the default
+CAMERA_SOURCES = ("network", "matched", "sfm", "auto")
 MATCH_DETAIL = 2  # cameras="matched": keypoints on the views at twice the model size
 #: how the frames are resized to the model size: the official loader's resize (default) or ours
 RESAMPLE_MODES = ("official", "area")
 #: cases with fewer targets report no ATE (None)
 MIN_ATE_TARGETS = 3
+#: SfM settings of ``cameras="sfm"``: one thread, since COLMAP's match verification and two-view RANSAC
+#: draw from per-thread random generators, so that on several threads the verified matches (and every
+#: number after them) change from run to run; on one they repeat
+SFM_OPTIONS = SfmOptions(threads=1)
 
 
 @dataclass
@@ -129,6 +169,9 @@ class CaseResult:
         rot_identity_deg: the rotation error a model would have that predicts no rotation at all
             (every target as the first source; see :func:`identity_rotation_error`): the baseline
             for ``rot_err_deg``
+        cameras: the camera source the case used ("network", "matched" or "sfm")
+        targets_registered: with ``sfm`` cameras, the targets registered against the sources' SfM
+            (the others keep the alignment's camera); None otherwise
     """
 
     name: str
@@ -147,6 +190,8 @@ class CaseResult:
     nearest_ssim: float | None = None
     rot_identity_deg: float | None = None
     depth_absrel_all: float | None = None
+    cameras: str = "network"
+    targets_registered: int | None = None
 
 
 @dataclass
@@ -454,6 +499,156 @@ def _matched(pred, src: torch.Tensor, tar: torch.Tensor, tar_ext: torch.Tensor, 
     return g, scene.extrinsics, targets.extrinsics, targets.intrinsics, counts, scene.depth
 
 
+@dataclass
+class SfmCameras:
+    """A case's sources placed on their own SfM and its targets registered against it (``cameras="sfm"``).
+
+    Args:
+        sfm: SfM over the source photos (on two sources solved again with the network's focal prior)
+        placed: the sources' Gaussians, cameras and depths on the SfM cameras
+        target_extrinsics: targets' world-to-camera in the placed world (NaN where not registered) [T, 3, 4]
+        target_intrinsics: their pixel intrinsics at the model size (NaN where not registered) [T, 3, 3]
+        registered: whether each target registered [T]
+        inliers: each target's RANSAC inliers (0 where not registered) [T]
+    """
+
+    sfm: SfmResult
+    placed: PlacedScene
+    target_extrinsics: torch.Tensor
+    target_intrinsics: torch.Tensor
+    registered: list[bool]
+    inliers: list[int]
+
+    @property
+    def reference(self) -> int:
+        """The source whose camera is the placed world (the first registered)."""
+        return self.sfm.registered.index(True)
+
+
+def _network_focal(pred, sfm: SfmResult, transposed: bool) -> float | None:
+    """The network's focal length of the first source in pixels of that photo as SfM saw it (None: not usable)."""
+    k = pred.intrinsics[0, 0].float().cpu()
+    ws, hs = sfm.sizes[0]
+    if transposed:
+        ws, hs = hs, ws
+    h, w = pred.depth.shape[-2:]
+    f = float(0.5 * (k[0, 0] * ws / w + k[1, 1] * hs / h))
+    return f if np.isfinite(f) and f > 0 else None
+
+
+def place_sources(pred, sfm: SfmResult, transposed: bool) -> tuple[SfmResult, PlacedScene]:
+    """The sources' prediction placed on the SfM of their photos (``reconstruct``'s SfM placement).
+
+    A two-view result is solved again with the network's focal length as the prior (kept as it is
+    where that fails or the focal length is not positive).
+
+    Args:
+        pred: the model's prediction on the S sources, batch size 1
+        sfm: SfM over the S source photos, in source order
+        transposed: the sources were transposed to landscape for the model
+
+    Returns:
+        ``(the SfM the sources were placed with, the placed scene)``.
+    """
+    if sfm.pair is not None:
+        focal = _network_focal(pred, sfm, transposed)
+        if focal is not None:
+            try:
+                sfm = sfm.with_focal(focal)
+            except SfmError:
+                pass
+    return sfm, place_views(pred, sfm, list(range(pred.depth.shape[1])), transposed)
+
+
+def _registered_size(shape: tuple[int, ...], max_side: int) -> tuple[int, int]:
+    """(width, height) of a photo of ``shape`` once shrunk to at most ``max_side`` (as ``run_sfm`` does)."""
+    h, w = shape[:2]
+    f = max_side / max(h, w)
+    return (max(1, round(w * f)), max(1, round(h * f))) if f < 1 else (w, h)
+
+
+def register_targets(sfm: SfmResult, placed: PlacedScene, photos: Sequence[np.ndarray], size: tuple[int, int],
+                     transposed: bool, options: SfmOptions | None = None,
+                     ) -> tuple[torch.Tensor, torch.Tensor, list[bool], list[int]]:
+    """Each target photo registered against the sources' SfM alone, its camera in the placed scene.
+
+    The camera is expressed as :func:`~structsplat.cameras.place.place_views` expresses a source's
+    (:func:`~structsplat.cameras.place.model_space_cameras`: K scaled per axis to the model size, x and
+    y swapped where transposed; the reference source's camera as the world; translation times
+    ``placed.units_per_sfm``). The initial focal length is the reference source's SfM focal length,
+    scaled to the target's size. ``sfm`` and ``placed`` are read, never changed.
+
+    Args:
+        sfm: SfM over the source photos (the one the sources were placed with)
+        placed: the placed sources
+        photos: the target photos, RGB float in [0, 1] or uint8 [H, W, 3] each [T]
+        size: the model's (height, width)
+        transposed: the views were transposed to landscape for the model
+        options: SfM settings (``max_side``, feature count, threads, seed)
+
+    Returns:
+        ``(w2c [T, 3, 4], K [T, 3, 3], registered [T], inliers [T])``, NaN where not registered.
+    """
+    opts = options or SfmOptions()
+    ref = sfm.registered.index(True)
+    k_ref = sfm.intrinsics[ref]
+    f_ref = float(np.sqrt(k_ref[0, 0] * k_ref[1, 1]))
+    ext = torch.full((len(photos), 3, 4), float("nan"))
+    intr = torch.full((len(photos), 3, 3), float("nan"))
+    registered, inliers = [False] * len(photos), [0] * len(photos)
+    for t, photo in enumerate(photos):
+        prior = f_ref * max(_registered_size(photo.shape, opts.max_side)) / max(sfm.sizes[ref])
+        reg = register_image(sfm, photo, prior_focal=prior, max_side=opts.max_side, options=opts)
+        if reg is None:
+            continue
+        pair = replace(sfm, intrinsics=np.stack([k_ref, reg.intrinsics]),
+                       extrinsics=np.stack([sfm.extrinsics[ref], reg.extrinsics]), sizes=[sfm.sizes[ref], reg.size])
+        ks, es = model_space_cameras(pair, [0, 1], size, transposed)
+        e = es[1] @ np.linalg.inv(es[0])
+        e[:3, 3] *= placed.units_per_sfm
+        ext[t], intr[t] = torch.from_numpy(e[:3]).float(), torch.from_numpy(ks[1]).float()
+        registered[t], inliers[t] = True, reg.inliers
+    return ext, intr, registered, inliers
+
+
+def _photos(case: EvalCase) -> list[np.ndarray]:
+    """The case's photos (sources then targets) decoded at their own size."""
+    if isinstance(case.scene, PoseFreeScene):
+        return load_frames([case.scene.frames[i] for i in case.views.indices])
+    return [load_image(case.scene.frame_paths[i]) for i in case.views.indices]
+
+
+def _sfm_cameras(case: EvalCase, pred, photos: list[np.ndarray], size: tuple[int, int], transposed: bool,
+                 strict: bool) -> SfmCameras | None:
+    """SfM on the case's source photos, the sources placed, the targets registered (None: ``auto`` falls
+    back to the network's cameras)."""
+    n_src = len(case.views.sources)
+    names = [case.scene.names[i] for i in case.views.sources]
+    src = photos[:n_src]
+    try:
+        sfm = run_sfm(src, names, shared_camera=len({im.shape[:2] for im in src}) == 1, options=SFM_OPTIONS)
+    except SfmError as exc:
+        if strict:
+            raise ValueError(f"case {case.name!r}: {exc}; use cameras 'auto' or 'network'") from None
+        return None
+    if not strict and not all(sfm.registered):
+        return None
+    sfm, placed = place_sources(pred, sfm, transposed)
+    ext, k, registered, inliers = register_targets(sfm, placed, photos[n_src:], size, transposed, SFM_OPTIONS)
+    return SfmCameras(sfm, placed, ext, k, registered, inliers)
+
+
+def _with_fallback(on_sfm: SfmCameras, pred, ext: torch.Tensor, k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Registered targets' cameras; the others the alignment's, relative to the reference source
+    (as ``place_views`` keeps an unregistered view's network camera)."""
+    ref4 = _extrinsics_4x4(pred.extrinsics[0, on_sfm.reference].double().cpu())
+    fallback = (_extrinsics_4x4(ext.double().cpu()) @ torch.linalg.inv(ref4))[:, :3].float()
+    keep = torch.tensor(on_sfm.registered)
+    out_ext = torch.where(keep[:, None, None], on_sfm.target_extrinsics, fallback)
+    out_k = torch.where(keep[:, None, None], on_sfm.target_intrinsics, k.float().cpu())
+    return out_ext.to(ext.device), out_k.to(ext.device)
+
+
 @torch.no_grad()
 def _target_cameras(model: StructSplat, src: torch.Tensor, tar: torch.Tensor, pred, order: list[int], align: str,
                     gt: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -476,7 +671,7 @@ def _target_cameras(model: StructSplat, src: torch.Tensor, tar: torch.Tensor, pr
 
 def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "ours", refine: RefineConfig | None = None,
              lpips: LPIPS | None = None, render_backend: str = "auto", device: str | torch.device = "cpu",
-             progress=None, resample: str = "official", cameras: str = "network") -> EvalReport:
+             progress=None, resample: str = "official", cameras: str = "auto") -> EvalReport:
     """Evaluate a model on cases with the paper's protocol (see the module doc).
 
     Args:
@@ -491,14 +686,16 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         resample: resize of the frames to the model size: "official" (the official evaluation loader's
             bilinear, align_corners, antialias) or "area" (our preprocessing); the 256×256 metric crop is
             the official ``rescale_and_crop`` either way
-        cameras: "network" (the paper: the predicted cameras, targets by ``align``) or "matched"
-            (:mod:`structsplat.geometry.matched_cameras`: the sources' cameras and depth scales solved
-            from feature matches on the predicted depths, each target's camera from its matches to
-            the sources, else turned from a placed target it overlaps; views that do not solve keep the
-            network's camera; needs ``align="ours"``). The
-            depth AbsRel is then that of the depths the Gaussians are placed with (each source's
-            times its solved scale). Keypoints are detected on the views at twice the model size
-            (:func:`_match_views`)
+        cameras: "auto" (the default: "sfm" where SfM registers every source of a case of photos
+            with ``align="ours"``, "network" otherwise), "sfm" (the module doc: the sources' SfM, the
+            targets registered against it; needs ``align="ours"`` and photos; a case whose sources SfM
+            cannot register is an error), "network" (the paper: the predicted cameras, targets by
+            ``align``) or "matched" (:mod:`structsplat.geometry.matched_cameras`: the sources' cameras
+            and depth scales solved from feature matches on the predicted depths, each target's camera
+            from its matches to the sources, else turned from a placed target it overlaps; views that
+            do not solve keep the network's camera; needs ``align="ours"``; keypoints are detected on
+            the views at twice the model size, :func:`_match_views`). With "matched" and "sfm" the
+            depth AbsRel is that of the depths the Gaussians are placed with
 
     Returns:
         The :class:`EvalReport`.
@@ -513,6 +710,8 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         raise ValueError(f"cameras must be one of {', '.join(CAMERA_SOURCES)}, got {cameras!r}")
     if cameras == "matched" and align != "ours":
         raise ValueError("cameras 'matched' solves the target cameras itself: use align 'ours'")
+    if cameras == "sfm" and align != "ours":
+        raise ValueError("cameras 'sfm' registers the target cameras itself: use align 'ours'")
     device = torch.device(device)
     model = model.eval().to(device)
     summary = EvalSummary()
@@ -522,16 +721,27 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         n_src = len(case.views.sources)
         if not case.views.targets:
             raise ValueError(f"case {case.name!r} has no target views")
+        synthetic = isinstance(case.scene, SyntheticScene)
+        if cameras == "sfm" and synthetic:
+            raise ValueError(f"case {case.name!r}: a procedural scene has no photos for SfM; use cameras 'network'")
+        use_sfm = cameras == "sfm" or (cameras == "auto" and align == "ours" and not synthetic)
+        photos = _photos(case) if use_sfm else None
         gt_depth = gt = sky_near = None
+        transposed = False
         if isinstance(case.scene, PoseFreeScene):
             if align != "ours":
                 raise ValueError(f"case {case.name!r} has no ground-truth cameras: only align 'ours' can run")
-            images = case.scene.images(case.views.indices, model.image_size).to(device)
+            if photos is None:
+                images = case.scene.images(case.views.indices, model.image_size).to(device)
+            else:  # what PoseFreeScene.images gives, from the photos already decoded
+                pre = preprocess_images(photos, model.image_size)
+                images, transposed = pre.images.to(device), pre.transposed
         else:
-            if isinstance(case.scene, SyntheticScene):
+            if synthetic:
                 views, gt_depth, sky_near = case.scene.views(case.views, model.image_size, with_sky=True)
             else:
                 views = load_views(case.scene, case.views, model.image_size, resample=resample)
+                transposed = views.transposed
             images = views.images.to(device)
             gt = views.cameras.extrinsics.to(device)
         src, tar = images[None, :n_src], images[None, n_src:]
@@ -540,6 +750,15 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         ext, k = _target_cameras(model, src, tar, pred, case.views.frame_order, align, gt)
         g = (pred.means[0], pred.quats[0], pred.scales[0], pred.opacities[0], pred.colors[0])
         src_ext, src_depth = pred.extrinsics[0], pred.depth[0]
+        on_sfm = None
+        if photos is not None:
+            on_sfm = _sfm_cameras(case, pred, photos, model.image_size, transposed, strict=cameras == "sfm")
+        if on_sfm is not None:
+            placed = on_sfm.placed
+            g = (placed.means.to(device), placed.quats.to(device), placed.scales.to(device), pred.opacities[0],
+                 pred.colors[0])
+            src_ext, src_depth = placed.extrinsics.to(device), placed.depth.to(device)
+            ext, k = _with_fallback(on_sfm, pred, ext, k)
         if cameras == "matched":
             detail = _match_views(case, model.image_size, resample).to(src.device)
             g, src_ext, ext, k, solve_counts, src_depth = _matched(pred, src[0], tar[0], ext, k, detail)
@@ -555,10 +774,12 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
             m = target_metrics(rgb, tar[0], lpips)
         means = summary.add(case.name, m)
         rot_err = pos_err = None
+        used = torch.cat([src_ext, ext]).double()
+        if on_sfm is not None and on_sfm.reference != 0:  # the camera errors' world: the first source's camera, as gt's
+            used = rebase_on_first(used.cpu()).to(used.device)
         if gt is not None and len(case.views.targets) >= MIN_ATE_TARGETS:
             # fitted on all cameras (centres and orientations), reported on the targets
-            errors = ate(torch.cat([src_ext, ext]).double(), gt.double(), report=slice(n_src, None),
-                         fit_orientations=True)
+            errors = ate(used, gt.double(), report=slice(n_src, None), fit_orientations=True)
             rot_err, pos_err = float(errors.rotation_deg), float(errors.position)
         names = case.scene.names
         nearest = [min(range(n_src), key=lambda j, f=f: abs(case.views.sources[j] - f)) for f in case.views.targets]
@@ -568,11 +789,13 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
             absrel_all = depth_absrel(src_depth.float().cpu(), gt_depth[:n_src])
             absrel = depth_absrel(src_depth.float().cpu(), gt_depth[:n_src], sky_near[:n_src] == 0)
         size = None if gt_depth is None else float(gt_depth[:n_src].median())
-        geo = (None, None) if gt is None else camera_errors(torch.cat([src_ext, ext]), gt, n_src, size)
+        geo = (None, None) if gt is None else camera_errors(used, gt, n_src, size)
+        used_cameras = "sfm" if on_sfm is not None else "matched" if cameras == "matched" else "network"
         res = CaseResult(case.name, [names[i] for i in case.views.sources], [names[i] for i in case.views.targets],
                          means["psnr"], means["ssim"], means["lpips"], rot_err, pos_err, refine_loss,
                          geo[0], geo[1], absrel, base["psnr"], base["ssim"],
-                         None if gt is None else identity_rotation_error(gt, n_src), absrel_all)
+                         None if gt is None else identity_rotation_error(gt, n_src), absrel_all, used_cameras,
+                         None if on_sfm is None else sum(on_sfm.registered))
         results.append(res)
         if progress is not None:
             progress(ci, res)
@@ -587,11 +810,17 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
                 "render_backend": render_backend, "cameras": cameras}
     if cameras == "matched":
         totals["matched_solved"] = matched_solved[0] / max(matched_solved[1], 1)
+    if cameras in ("sfm", "auto"):
+        on = [r for r in results if r.cameras == "sfm"]
+        totals["cases_sfm"] = len(on)
+        totals["targets_registered"] = sum(r.targets_registered or 0 for r in on)
+        totals["targets_sfm"] = sum(len(r.targets) for r in on)
     return EvalReport(results, totals, settings)
 
 
 _CSV_FIELDS = ("name", "sources", "targets", "psnr", "ssim", "lpips", "ate_rot_deg", "ate_pos", "rot_err_deg",
-               "trans_err_rel", "depth_absrel", "depth_absrel_all", "nearest_psnr", "nearest_ssim", "rot_identity_deg")
+               "trans_err_rel", "depth_absrel", "depth_absrel_all", "nearest_psnr", "nearest_ssim", "rot_identity_deg",
+               "cameras", "targets_registered")
 
 
 def write_report(report: EvalReport, folder: str | os.PathLike[str]) -> tuple[Path, Path]:
