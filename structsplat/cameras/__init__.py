@@ -10,6 +10,12 @@ Modules:
 - :mod:`structsplat.cameras.depth_fit`: each view's network depth corrected to the SfM points it sees;
 - :mod:`structsplat.cameras.views`: the model's views chosen among the registered frames by overlap.
 
+OpenCV is imported here, before any module imports pycolmap: with pycolmap loaded first, OpenCV's
+PNG writer aborts with a double free (pycolmap 4.2.1's wheel and opencv-python-headless 4.x share
+libpng symbols). A program that imports pycolmap itself should import cv2 (or structsplat) first.
+
 This package may import :mod:`structsplat.geometry`, :mod:`structsplat.io` and :mod:`structsplat.types`;
 it never imports the pipeline.
 """
+
+import cv2  # noqa: F401  (before pycolmap, see above)

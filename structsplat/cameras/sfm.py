@@ -51,6 +51,8 @@ class SfmOptions:
     Args:
         max_side: frames are shrunk to at most this many pixels on the longer side
         max_features: SIFT features per frame
+        first_octave: SIFT's first octave (-1: the image doubled first, COLMAP's default; 0: as it is,
+            several times faster on frames this small)
         exhaustive_up_to: match every pair up to this many frames, sequentially beyond (videos only;
             photos are always matched exhaustively)
         sequential_overlap: sequential matching pairs each frame with this many following ones
@@ -61,6 +63,7 @@ class SfmOptions:
 
     max_side: int = 640
     max_features: int = 4096
+    first_octave: int = -1
     exhaustive_up_to: int = 40
     sequential_overlap: int = 10
     min_model_size: int = 2
@@ -291,6 +294,7 @@ def extract_and_match(work: Path, images: Sequence[np.ndarray], opts: SfmOptions
     extraction.max_image_size = opts.max_side
     extraction.num_threads = opts.threads
     extraction.sift.max_num_features = opts.max_features
+    extraction.sift.first_octave = opts.first_octave
     mode = pycolmap.CameraMode.SINGLE if shared_camera else pycolmap.CameraMode.PER_IMAGE
     pycolmap.extract_features(db, image_dir, camera_mode=mode, extraction_options=extraction,
                               device=pycolmap.Device.cpu)
@@ -298,13 +302,17 @@ def extract_and_match(work: Path, images: Sequence[np.ndarray], opts: SfmOptions
     t1 = time.perf_counter()
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = opts.threads
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = opts.seed  # -1 (COLMAP's default) seeds from the clock: runs would differ
     if video and len(files) > opts.exhaustive_up_to:
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = opts.sequential_overlap
         pairing.loop_detection = False
-        pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu)
+        pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing,
+                                  verification_options=verification, device=pycolmap.Device.cpu)
     else:
-        pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
+        pycolmap.match_exhaustive(db, matching_options=matching, verification_options=verification,
+                                  device=pycolmap.Device.cpu)
     seconds["match"] = time.perf_counter() - t1
     return db, image_dir, files, sizes
 
@@ -401,6 +409,7 @@ def two_view_sfm(x1: np.ndarray, x2: np.ndarray, sizes: list[tuple[int, int]], i
         ks.append(np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]]))
     geo_opts = pycolmap.TwoViewGeometryOptions()
     geo_opts.compute_relative_pose = True
+    geo_opts.ransac.random_seed = 0
     m = np.stack([np.arange(len(x1)), np.arange(len(x1))], axis=1).astype(np.uint32)
     geo = pycolmap.estimate_two_view_geometry(cams[0], x1, cams[1], x2, m, geo_opts)
     inl = np.asarray(geo.inlier_matches)

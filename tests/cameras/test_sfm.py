@@ -84,3 +84,14 @@ def test_textureless_frames_raise_sfm_error():
 def test_fewer_than_two_frames_is_an_error(fox):
     with pytest.raises(SfmError, match="two frames"):
         run_sfm(fox[0][:1], ["a"])
+
+
+def test_png_writing_works_after_pycolmap_is_loaded_through_the_package(tmp_path):
+    """pycolmap loaded before OpenCV makes OpenCV's PNG writer abort (a zlib clash); the package imports cv2 first."""
+    import subprocess
+    import sys
+
+    code = ("import structsplat.cameras.sfm, pycolmap, cv2, numpy as np; "
+            f"assert cv2.imwrite({str(tmp_path / 'x.png')!r}, np.zeros((8, 8, 3), np.uint8))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]

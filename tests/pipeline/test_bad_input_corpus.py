@@ -440,7 +440,7 @@ def exif_rotated_phone_photos(t):
 def exif_rotated_large_photos(t):
     """Photos decoded reduced (1/2 inside libjpeg) with EXIF orientation 8: still upright. The reduction
     threshold is lowered to 256 pixels so that 600x450 photos take that path."""
-    t.monkeypatch.setattr("structsplat.pipeline.DECODE_MIN_SIDE", 256)
+    t.monkeypatch.setattr("structsplat.cameras.prepare.DECODE_MIN_SIDE", 256)  # where the views are decoded
     refs = {}
     for k in range(2):
         upright = texture(600, 450, k)
@@ -611,7 +611,8 @@ def variable_frame_rate(t):
         assert [f["index"] for f in frames] == [5, 9]  # uniform over the frames from 0.5 s: 5..9
         assert [f["timestamp"] for f in frames] == pytest.approx([0.7, 1.6])
 
-    return ["reconstruct", t.src / "phone.mp4", "--out", t.out, "--start", "0.5s", *LITE], check
+    # the network's cameras: uniform sampling over the range, no SfM choosing among its frames
+    return ["reconstruct", t.src / "phone.mp4", "--out", t.out, "--start", "0.5s", "--cameras", "network", *LITE], check
 
 
 # --- models and checkpoints ----------------------------------------------------------------------------
