@@ -29,7 +29,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("inputs", nargs="+")
     parser.add_argument("--features", type=int, nargs="+", default=[SfmOptions().max_features])
-    parser.add_argument("--octave", type=int, nargs="+", default=[SfmOptions().first_octave])
+    parser.add_argument("--octave", type=lambda v: None if v == "auto" else int(v), nargs="+",
+                        default=[SfmOptions().first_octave], help="-1, 0 or auto (the default's rule)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--max-frames", type=int, default=MAX_SFM_FRAMES)
     args = parser.parse_args()

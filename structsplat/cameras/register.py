@@ -168,7 +168,7 @@ def register_image(sfm: SfmResult, image: np.ndarray, *, prior_focal: float | No
         prior_focal: initial focal length in pixels of the image as registered (at most ``max_side`` on
             the longer side; None: 1.2× the longer side)
         max_side: the image is shrunk to at most this many pixels on the longer side (``SfmOptions.max_side``)
-        options: the SfM's settings: feature count, SIFT's first octave, threads, RANSAC seed (None: the
+        options: the SfM's settings: feature count, threads, RANSAC seed (None: the
             defaults)
         camera_model: "SIMPLE_RADIAL" or "SIMPLE_PINHOLE" (None: SIMPLE_RADIAL where ``sfm``'s camera
             model is, SIMPLE_PINHOLE otherwise)
@@ -183,7 +183,7 @@ def register_image(sfm: SfmResult, image: np.ndarray, *, prior_focal: float | No
     if model not in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE"):
         raise ValueError(f"camera_model must be SIMPLE_RADIAL or SIMPLE_PINHOLE, got {model!r}")
     xy, desc, (w, h) = extract_sift(image, max_side=max_side, max_features=opts.max_features,
-                                    first_octave=getattr(opts, "first_octave", -1), threads=opts.threads)
+                                    first_octave=sfm.first_octave, threads=opts.threads)
     pairs = match_to_points(sfm, desc)
     if len(pairs) < MIN_INLIERS:
         return None

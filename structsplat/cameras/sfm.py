@@ -51,8 +51,10 @@ class SfmOptions:
     Args:
         max_side: frames are shrunk to at most this many pixels on the longer side
         max_features: SIFT features per frame
-        first_octave: SIFT's first octave (-1: the image doubled first, COLMAP's default; 0: as it is,
-            several times faster on frames this small)
+        first_octave: SIFT's first octave: -1 (the image doubled first, COLMAP's default: about 2.5× the
+            points), 0 (as it is: extraction about 7× and the whole SfM about 4× faster on 50 video
+            frames, ``bench/sfm.py``), or None: -1 up to ``upsample_up_to`` frames, 0 beyond
+        upsample_up_to: the most frames for which ``first_octave=None`` doubles the images
         exhaustive_up_to: match every pair up to this many frames, sequentially beyond (videos only;
             photos are always matched exhaustively)
         sequential_overlap: sequential matching pairs each frame with this many following ones
@@ -63,7 +65,14 @@ class SfmOptions:
 
     max_side: int = 640
     max_features: int = 4096
-    first_octave: int = -1
+    first_octave: int | None = None
+    upsample_up_to: int = 16
+
+    def octave_for(self, frames: int) -> int:
+        """SIFT's first octave for a set of ``frames`` frames (see ``first_octave``)."""
+        if self.first_octave is not None:
+            return self.first_octave
+        return -1 if frames <= self.upsample_up_to else 0
     exhaustive_up_to: int = 40
     sequential_overlap: int = 10
     min_model_size: int = 2
@@ -93,6 +102,8 @@ class SfmResult:
         descriptors: per frame, the SIFT descriptors of its observations, in their order, uint8 [k, 128]
             (for registering other images against the points) [F]
         kept: the two-view path's matches that became points [P]
+        first_octave: SIFT's first octave the frames were extracted with (images registered against
+            the result use the same)
     """
 
     names: list[str]
@@ -110,6 +121,7 @@ class SfmResult:
     pair: tuple[int, int, np.ndarray, np.ndarray] | None = None
     descriptors: list[np.ndarray] | None = None
     kept: np.ndarray | None = None
+    first_octave: int = -1
 
     def with_focal(self, focal: float) -> SfmResult:
         """A two-view result solved again with ``focal`` (pixels at ``sizes``) as the prior (itself otherwise)."""
@@ -117,7 +129,7 @@ class SfmResult:
             return self
         i, j, x1, x2 = self.pair
         again = two_view_sfm(x1, x2, self.sizes, i, j, self.names, focal)
-        again.seconds = self.seconds
+        again.seconds, again.first_octave = self.seconds, self.first_octave
         if self.descriptors is not None and self.kept is not None:
             full1 = np.zeros((len(x1), 128), np.uint8)
             full2 = np.zeros((len(x1), 128), np.uint8)
@@ -261,6 +273,7 @@ def run_sfm(images: Sequence[np.ndarray], names: Sequence[str], *, video: bool =
             result = _two_view_from_database(db, files, list(names), sizes, prior_focal)
             seconds["two_view"] = time.perf_counter() - t3
         result.seconds = seconds
+        result.first_octave = opts.octave_for(len(files))
         return result
     finally:
         pycolmap.logging.minloglevel = level
@@ -294,7 +307,7 @@ def extract_and_match(work: Path, images: Sequence[np.ndarray], opts: SfmOptions
     extraction.max_image_size = opts.max_side
     extraction.num_threads = opts.threads
     extraction.sift.max_num_features = opts.max_features
-    extraction.sift.first_octave = opts.first_octave
+    extraction.sift.first_octave = opts.octave_for(len(files))
     mode = pycolmap.CameraMode.SINGLE if shared_camera else pycolmap.CameraMode.PER_IMAGE
     pycolmap.extract_features(db, image_dir, camera_mode=mode, extraction_options=extraction,
                               device=pycolmap.Device.cpu)

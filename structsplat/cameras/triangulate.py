@@ -113,7 +113,8 @@ def sfm_from_known(images: Sequence[np.ndarray], names: Sequence[str], intrinsic
     return SfmResult(names=list(names), sizes=list(small), registered=[True] * f, intrinsics=ks,
                      extrinsics=np.asarray(extrinsics, dtype=np.float64).copy(), distortion=[None] * f,
                      points=pts_all, colors=np.full((len(pts_all), 3), 128, np.uint8), observations=observations,
-                     method="known", camera_model="given", seconds=seconds, descriptors=desc)
+                     method="known", camera_model="given", seconds=seconds, descriptors=desc,
+                     first_octave=opts.octave_for(f))
 
 
 def _triangulate(a: np.ndarray, b: np.ndarray, k1: np.ndarray, k2: np.ndarray, e1: np.ndarray, e2: np.ndarray,
