@@ -159,7 +159,8 @@ def device_and_dtype(device: str, dtype: str = "auto") -> None:
 
 
 def cameras(value: str) -> None:
-    """``--cameras``: auto, network or matched (``structsplat.camera_source.CAMERA_CHOICES``, not imported: torch)."""
+    """``--cameras``: auto, sfm, network, matched (``structsplat.camera_source.CAMERA_CHOICES``, not imported: torch)
+    or an existing camera file or folder (read once the input is found)."""
     if value in ("auto", "sfm", "network", "matched"):
         return
     if not Path(value).exists():

@@ -1,4 +1,4 @@
-"""Which cameras a reconstruction uses: auto, network or matched (structsplat.camera_source)."""
+"""Which cameras a reconstruction uses: auto, sfm, network, matched or a file (structsplat.camera_source)."""
 
 from __future__ import annotations
 
@@ -16,12 +16,17 @@ from structsplat.models.presets import LITE_PRESET
 FOX = Path(__file__).resolve().parents[2] / "examples" / "fox"
 
 
-def test_auto_solves_the_lite_models_cameras_and_keeps_every_other_models_own():
-    assert choose_cameras("auto", LITE_PRESET)[0] == "matched"
-    assert choose_cameras("auto", "structsplat-dl3dv")[0] == "network"
-    assert choose_cameras("auto", "/some/checkpoint")[0] == "network"
-    assert choose_cameras("network", LITE_PRESET) == ("network", "asked for")
+def test_auto_is_sfm_where_it_registers_and_the_network_elsewhere_for_every_model():
+    for model in (LITE_PRESET, "structsplat-dl3dv", "/some/checkpoint"):
+        assert choose_cameras("auto", model, sfm=True)[0] == "sfm"
+        mode, reason = choose_cameras("auto", model, sfm=False)
+        assert mode == "network" and "registered no two frames" in reason
+    assert choose_cameras("sfm", LITE_PRESET, sfm=True) == ("sfm", "asked for")
+    assert choose_cameras("network", LITE_PRESET, sfm=True) == ("network", "asked for")
     assert choose_cameras("matched", "structsplat-dl3dv") == ("matched", "asked for")
+    assert choose_cameras("scene/transforms.json", LITE_PRESET, sfm=True) == ("known", "given: scene/transforms.json")
+    with pytest.raises(ValueError, match="did not register"):
+        choose_cameras("sfm", LITE_PRESET, sfm=False)
     with pytest.raises(ValueError, match="cameras must be one of"):
         choose_cameras("colmap", LITE_PRESET)
 
@@ -53,9 +58,9 @@ def walk(tmp_path_factory):
 
 def test_matched_cameras_move_the_gaussians_along_their_own_pixels_rays(tmp_path, walk):
     net = structsplat.reconstruct(walk, views=2, model=LITE_PRESET, cameras="network")
-    auto = structsplat.reconstruct(walk, views=2, model=LITE_PRESET)
+    auto = structsplat.reconstruct(walk, views=2, model=LITE_PRESET, cameras="matched")
     assert net.settings["cameras"] == "network" and net.settings["camera_solve"] is None
-    assert auto.settings["cameras"] == "matched" and "feature matches" in auto.settings["cameras_reason"]
+    assert auto.settings["cameras"] == "matched" and auto.settings["cameras_reason"] == "asked for"
     solve = auto.settings["camera_solve"]
     assert solve["solved"] == [True, True] and solve["inliers"][1] >= 15 and solve["depth_scale"][0] == 1.0
     assert solve["method"][0] == "reference" and solve["method"][1] in ("pnp", "essential")
@@ -95,7 +100,7 @@ def test_views_without_matches_keep_the_network_camera_and_say_so(tmp_path):
             notes.append(text)
 
     net = structsplat.reconstruct(tmp_path, views=2, model=LITE_PRESET, cameras="network")
-    auto = structsplat.reconstruct(tmp_path, views=2, model=LITE_PRESET, reporter=Notes())
+    auto = structsplat.reconstruct(tmp_path, views=2, model=LITE_PRESET, cameras="matched", reporter=Notes())
     assert auto.settings["camera_solve"]["solved"] == [True, False]
     torch.testing.assert_close(auto.cameras.extrinsics, net.cameras.extrinsics)
     assert auto.settings["camera_solve"]["method"] == ["reference", "network"]
@@ -110,7 +115,7 @@ def test_a_bad_cameras_option_is_one_line_before_anything_runs(tmp_path):
     for command in (["reconstruct", str(FOX), "--out", str(tmp_path / "a")], ["batch", str(FOX), "--out", str(tmp_path / "b")]):
         result = CliRunner().invoke(app, [*command, "--cameras", "colmap"])
         assert result.exit_code == 2, result.output
-        assert "--cameras must be one of auto, network, matched, got 'colmap'" in result.stderr
+        assert "--cameras colmap: not auto, sfm, network or matched, and no such camera file or folder" in result.stderr
         assert "Traceback" not in result.output and not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
