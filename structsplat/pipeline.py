@@ -357,14 +357,16 @@ def load_views(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "au
                          skip_bad=skip_bad, cameras=cameras)
 
 
-def _sfm_focal(pred, prepared: PreparedViews, pre) -> float:
-    """The network's focal length of the first view, in pixels of the frame as SfM saw it (the two-view prior)."""
+def _sfm_focal(pred, prepared: PreparedViews, pre) -> float | None:
+    """The network's focal length of the first view, in pixels of the frame as SfM saw it (the two-view
+    prior; None where the network's is not a focal length, and the two-view solve keeps COLMAP's prior)."""
     k = pred.intrinsics[0, 0].float().cpu()
     ws, hs = prepared.sfm.sizes[prepared.positions[0]]
     if pre.transposed:
         ws, hs = hs, ws
     h, w = pre.size
-    return float(0.5 * (k[0, 0] * ws / w + k[1, 1] * hs / h))
+    focal = float(0.5 * (k[0, 0] * ws / w + k[1, 1] * hs / h))
+    return focal if np.isfinite(focal) and focal > 0 else None
 
 
 def _depths_in_own_view(means: torch.Tensor, extrinsics: torch.Tensor, s: int) -> torch.Tensor:

@@ -123,9 +123,10 @@ class SfmResult:
     kept: np.ndarray | None = None
     first_octave: int = -1
 
-    def with_focal(self, focal: float) -> SfmResult:
-        """A two-view result solved again with ``focal`` (pixels at ``sizes``) as the prior (itself otherwise)."""
-        if self.pair is None:
+    def with_focal(self, focal: float | None) -> SfmResult:
+        """A two-view result solved again with ``focal`` (pixels at ``sizes``) as the prior (itself otherwise,
+        and for None)."""
+        if self.pair is None or focal is None:
             return self
         i, j, x1, x2 = self.pair
         again = two_view_sfm(x1, x2, self.sizes, i, j, self.names, focal)

@@ -151,7 +151,8 @@ def test_offline_official_model_says_what_to_place(fox, out, monkeypatch, tmp_pa
 
 
 def test_cameras_no_reader_accepts_are_refused(fox, small_checkpoint):
-    """Weights that predict a field of view past 180 degrees fail with one line, before anything is written."""
+    """Weights that predict a field of view past 180 degrees fail with one line, before anything is written,
+    where the predicted cameras are used (with SfM's cameras the network's are not)."""
     import torch
 
     import structsplat
@@ -163,4 +164,4 @@ def test_cameras_no_reader_accepts_are_refused(fox, small_checkpoint):
         fc2.weight.zero_()
         fc2.bias.copy_(torch.tensor([0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 0.25, 1.0, 1.0]))  # 4 iterations: FoV 4 rad
     with pytest.raises(StructsplatError, match=r"predicted camera '\w+' has focal lengths fx=-.*180 degrees"):
-        structsplat.reconstruct(fox, views=2, model=model)
+        structsplat.reconstruct(fox, views=2, model=model, cameras="network")

@@ -99,7 +99,7 @@ BAD_OPTIONS = [
     (["--size", "960"], "--size '960'"),
     (["--size", "0x540"], "--size '0x540'"),
     (["--backend", "vulkan"], "--backend must be one of"),
-    (["--strategy", "best"], "--strategy must be one of uniform, sharp, spread, got 'best'"),
+    (["--strategy", "best"], "--strategy must be one of auto, uniform, sharp, spread, got 'best'"),
     (["--views", "0"], "--views 0"),
     (["--start", "ten"], "--start 'ten'"),
     (["--start", "-3"], "--start '-3'"),
