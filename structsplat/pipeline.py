@@ -37,6 +37,7 @@ from structsplat.io.nerfstudio import write_transforms_json
 from structsplat.io.preprocess import preprocess_images
 from structsplat.io.video import VideoError
 from structsplat.models.presets import AUTO_MODEL, LoadedModel, create_model
+from structsplat.models.view_budget import auto_views
 from structsplat.outputs import (
     OutputWriteError,
     first_line,
@@ -185,7 +186,7 @@ def _as_loaded(model: str | os.PathLike | LoadedModel | None, weights, progress:
     return create_model(model if model is not None else AUTO_MODEL, weights=weights, progress=progress)
 
 
-def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "auto",
+def reconstruct(inputs: str | os.PathLike, *, views: int | str = 2, strategy: str = "auto",
                 start: int | float | str | None = None, end: int | float | str | None = None, every: int = 1,
                 model: str | os.PathLike | LoadedModel | None = None, weights=None, device: str = "auto",
                 dtype: str = "auto", prune: PruneOptions | None = None, skip_bad: bool = False,
@@ -197,7 +198,8 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "a
 
     Args:
         inputs: a folder of images, a glob, a text file of paths, an image list, or a video
-        views: number of views fed to the model (the paper uses 2)
+        views: number of views fed to the model (the paper uses 2), or "auto": as many as SfM registered,
+            up to what the model and the machine take (:mod:`structsplat.models.view_budget`)
         strategy: view sampling: "auto" (by overlap among the frames SfM registered,
             :mod:`structsplat.cameras.views`; uniform where SfM does not run), "uniform", "sharp" or "spread"
         start: first frame or time considered ("2.5s" or 2.5 seconds, or an int frame number)
@@ -239,8 +241,12 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "a
     if prepared is None:
         stage = "structure from motion" if cameras in SFM_CAMERAS else "decoding views"
         task = reporter.task(stage, total=1)
-        prepared = load_views(inputs, views=views, strategy=strategy, start=start, end=end, every=every,
-                              skip_bad=skip_bad, cameras=cameras)
+        budget = 8
+        if views == "auto":
+            dev_guess = resolve_device(device)
+            budget = auto_views(loaded.name, str(dev_guess), str(dtype_choice(dtype, dev_guess)[0]).removeprefix("torch."))[0]
+        prepared = prepare_views(inputs, views=views, strategy=strategy, start=start, end=end, every=every,
+                                 skip_bad=skip_bad, cameras=cameras, max_views=budget)
         reporter.done(task)
     if not isinstance(prepared, PreparedViews):
         prepared = PreparedViews(*prepared)
@@ -259,7 +265,7 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "a
     t2 = time.perf_counter()
     task = reporter.task(f"inference ({len(chosen)} views, {dev.type}, {str(dt).removeprefix('torch.')})", total=1)
     per_view = head_view_by_view(dev, dt, low_memory)
-    pred = run_model(net, pre.images, dev, dt, views, low_memory=per_view)
+    pred = run_model(net, pre.images, dev, dt, len(chosen), low_memory=per_view)
     reporter.done(task)
     timings["inference"] = time.perf_counter() - t2
 
@@ -311,7 +317,7 @@ def reconstruct(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "a
         gaussians, cameras = transpose_scene(gaussians, cameras)
         depths = depths.transpose(1, 2).contiguous()
         views_t = views_t.transpose(2, 3).contiguous()
-    settings = {"views": views, "strategy": strategy, "start": start, "end": end, "every": every,
+    settings = {"views": len(chosen), "views_asked": views, "strategy": strategy, "start": start, "end": end, "every": every,
                 "device": str(dev), "dtype": str(dt).removeprefix("torch."),
                 "dtype_reason": dtype_reason, "prune": prune.__dict__,
                 "preprocess": pre.as_dict(), "gaussians_predicted": int(pred.means.shape[1]),
@@ -344,9 +350,9 @@ def _check_cameras(cameras: Cameras, model_name: str) -> None:
                                    "pose; are these the model's trained weights?")
 
 
-def load_views(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "auto",
+def load_views(inputs: str | os.PathLike, *, views: int | str = 2, strategy: str = "auto",
                start: int | float | str | None = None, end: int | float | str | None = None, every: int = 1,
-               skip_bad: bool = False, cameras: str = "auto") -> PreparedViews:
+               skip_bad: bool = False, cameras: str = "auto", max_views: int = 8) -> PreparedViews:
     """Gather candidate frames, run SfM where the cameras come from it, choose and decode the views
     (arguments as ``reconstruct``; :func:`structsplat.cameras.prepare.prepare_views`).
 
@@ -354,7 +360,7 @@ def load_views(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "au
         The views (unpacks as ``frames, images``: RGB float32 [H, W, 3] in [0, 1]) and their SfM.
     """
     return prepare_views(inputs, views=views, strategy=strategy, start=start, end=end, every=every,
-                         skip_bad=skip_bad, cameras=cameras)
+                         skip_bad=skip_bad, cameras=cameras, max_views=max_views)
 
 
 def _sfm_focal(pred, prepared: PreparedViews, pre) -> float | None:

@@ -17,7 +17,7 @@ from structsplat_cli.errors import EXIT_FAILURE, EXIT_PARTIAL, UsageError, fail,
 def batch(
     inputs: list[str] = typer.Argument(..., help="Folders, videos, globs, or manifest files listing inputs."),
     out: Path = typer.Option(..., "--out", "-o", help="Output root: one folder per input."),
-    views: int = opt.VIEWS,
+    views: str = opt.VIEWS,
     strategy: str = opt.STRATEGY,
     model: str = opt.MODEL,
     device: str = opt.DEVICE,
@@ -47,6 +47,7 @@ def batch(
     """Reconstruct many inputs; finished ones are skipped, failures are recorded and the rest go on."""
     checks.at_least("--workers", workers, 0, "background threads")
     checks.sampling(views, strategy)
+    views = checks.views(views)
     checks.at_least("--frames", frames, 1, "frame")
     checks.device_and_dtype(device, dtype)
     checks.cameras(cameras)
@@ -128,7 +129,7 @@ def _ray_options(ray: str | None, cpus: int | None, workers: int | None, retries
         raise UsageError('--ray needs Ray, which is not installed; install the extra: pip install "structsplat[ray]"')
 
 
-def _unusable_inputs(inputs: list[str], out: Path, views: int) -> list[str]:
+def _unusable_inputs(inputs: list[str], out: Path, views: int | str) -> list[str]:
     """One line per input when every input is still to do and none can give ``views`` views, else [].
 
     The inputs are found and read without decoding pixels (``gather_frames``: image signatures and
@@ -144,7 +145,7 @@ def _unusable_inputs(inputs: list[str], out: Path, views: int) -> list[str]:
     reasons = []
     for item in expanded:
         try:
-            gather_frames(item, min_frames=views)
+            gather_frames(item, min_frames=2 if views == "auto" else views)
         except (ValueError, OSError) as exc:  # FramesError, VideoError: the input's own message
             reasons.append((str(exc).splitlines() or [f"{item}: {type(exc).__name__}"])[0])
         else:

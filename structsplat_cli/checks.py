@@ -124,12 +124,27 @@ def _bound(option: str, value: str | None) -> tuple[str, float] | None:
     return bound
 
 
-def sampling(views: int, strategy: str, start: str | None = None, end: str | None = None,
+def views(value: str | int) -> int | str:
+    """``--views``: a whole number of at least 1, or "auto" -> the number, or "auto"."""
+    if isinstance(value, int):
+        at_least("--views", value, 1, "view")
+        return value
+    if value.strip().lower() == "auto":
+        return "auto"
+    try:
+        n = int(value)
+    except ValueError:
+        raise UsageError(f"--views {value}: give a whole number of views or auto") from None
+    at_least("--views", n, 1, "view")
+    return n
+
+
+def sampling(views_value: int | str, strategy: str, start: str | None = None, end: str | None = None,
              every: int = 1) -> None:
     """``--views``, ``--strategy``, ``--start``/``--end`` and ``--every``."""
     from structsplat.io.sampling import STRATEGIES
 
-    at_least("--views", views, 1, "view")
+    views(views_value)
     choice("--strategy", strategy, ("auto", *STRATEGIES))
     at_least("--every", every, 1, "(keep every K-th frame)")
     lo, hi = _bound("--start", start), _bound("--end", end)

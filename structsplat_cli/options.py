@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import typer
 
-VIEWS = typer.Option(2, "--views", help="Number of views fed to the model (the paper uses 2).")
+VIEWS = typer.Option("2", "--views", help="Views fed to the model (the paper uses 2), or auto: as many as "
+                     "structure from motion registered, up to what the model and the memory take.")
 STRATEGY = typer.Option("auto", "--strategy", help="View sampling: auto (by overlap among the frames SfM registered; uniform without SfM), uniform, sharp or spread.")
 MODEL = typer.Option("auto", "--model", help="auto (the official model when its weights are on this machine, "
                      "else the bundled structsplat-lite), a preset name, a checkpoint folder or file, or hf://.")

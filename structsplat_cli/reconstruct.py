@@ -17,7 +17,7 @@ from structsplat_cli.errors import guarded, run_guarded
 def reconstruct(
     input: str = typer.Argument(..., help="A folder of images, a glob, a text file listing paths, or a video."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder (must not exist unless --force)."),
-    views: int = opt.VIEWS,
+    views: str = opt.VIEWS,
     strategy: str = opt.STRATEGY,
     start: str = typer.Option(None, "--start", help="First frame: a frame number, or seconds such as 2.5s."),
     end: str = typer.Option(None, "--end", help="Last frame: a frame number, or seconds such as 10s."),
@@ -57,6 +57,7 @@ def reconstruct(
     # every option, then the output folder, then the input (in the job): all before the model loads
     fly_size = checks.flythrough(trajectory, frames, fps, size, backend, device)
     checks.sampling(views, strategy, start, end, every)
+    views = checks.views(views)
     checks.prune(min_opacity, border, far_percentile, max_gaussians)
     checks.device_and_dtype(device, dtype)
     checks.cameras(cameras)
@@ -73,8 +74,15 @@ def reconstruct(
 
         t0 = time.perf_counter()
         task = reporter.task("structure from motion" if cameras in ("auto", "sfm") else "decoding views", total=1)
+        budget = 8
+        if views == "auto":
+            from structsplat.models.view_budget import auto_views
+            from structsplat.pipeline import dtype_choice, resolve_device
+
+            dev = resolve_device(device)
+            budget = auto_views(model, str(dev), str(dtype_choice(dtype, dev)[0]).removeprefix("torch."))[0]
         prepared = load_views(input, views=views, strategy=strategy, start=start, end=end, every=every,
-                              skip_bad=skip_bad, cameras=cameras)
+                              skip_bad=skip_bad, cameras=cameras, max_views=budget)
         reporter.done(task)
         rec = run(input, views=views, strategy=strategy, start=start, end=end, every=every, model=model,
                   device=device, dtype=dtype, skip_bad=skip_bad, reporter=reporter, low_memory=low_memory,

@@ -97,15 +97,15 @@ def _decode_small(frames: list[Frame], max_side: int) -> list[np.ndarray]:
     return out
 
 
-def prepare_views(inputs: str | os.PathLike, *, views: int = 2, strategy: str = "auto",
+def prepare_views(inputs: str | os.PathLike, *, views: int | str = 2, strategy: str = "auto",
                   start: int | float | str | None = None, end: int | float | str | None = None, every: int = 1,
                   skip_bad: bool = False, cameras: str = "auto", sfm_options: SfmOptions | None = None,
-                  max_frames: int = MAX_SFM_FRAMES) -> PreparedViews:
+                  max_frames: int = MAX_SFM_FRAMES, max_views: int = 8) -> PreparedViews:
     """Gather the input's frames, run SfM where the cameras come from it, choose and decode the views.
 
     Args:
         inputs: a folder of images, a glob, a list file, an image or a video
-        views: the model's views
+        views: the model's views, or "auto": as many as SfM registered, up to ``max_views`` (2 without SfM)
         strategy: "auto" (by overlap where SfM runs, else uniform), "uniform", "sharp" or "spread"
         start: first frame or time considered
         end: last frame or time considered
@@ -114,14 +114,20 @@ def prepare_views(inputs: str | os.PathLike, *, views: int = 2, strategy: str = 
         cameras: "auto", "sfm", "network", "matched", or a camera file or folder
         sfm_options: SfM settings
         max_frames: most frames SfM sees
+        max_views: the most views "auto" gives (:func:`structsplat.models.view_budget.auto_views`)
 
     Returns:
         The views and the SfM they came from.
     """
+    auto = views == "auto"
+    if auto:
+        views = 2  # at least; resolved once SfM says how many frames it placed
+    elif not isinstance(views, int) or isinstance(views, bool):
+        raise StructsplatError(f"views must be a whole number or 'auto', got {views!r}")
     candidates = gather_frames(inputs, min_frames=views, skip_bad=skip_bad)
     if cameras not in CAMERA_KEYWORDS:
         return _known(candidates, cameras, views=views, strategy=strategy, start=start, end=end, every=every,
-                      opts=sfm_options or SfmOptions(), max_frames=max_frames)
+                      opts=sfm_options or SfmOptions(), max_frames=max_frames, auto_max=max_views if auto else None)
     if cameras not in SFM_CAMERAS:
         return _sampled(candidates, views, "uniform" if strategy == "auto" else strategy, start, end, every)
     t0 = time.perf_counter()
@@ -138,7 +144,7 @@ def prepare_views(inputs: str | os.PathLike, *, views: int = 2, strategy: str = 
         prepared.notes.append(f"cameras: {exc}; the views keep the network's cameras")
         prepared.seconds = time.perf_counter() - t0
         return prepared
-    return _choose(sfm, sfm_frames, views, strategy, t0)
+    return _choose(sfm, sfm_frames, views, strategy, t0, max_views if auto else None)
 
 
 _CACHE: dict[tuple, SfmResult | SfmError] = {}
@@ -181,10 +187,14 @@ def _cached_sfm(frames: list[Frame], opts: SfmOptions) -> SfmResult:
     return hit
 
 
-def _choose(sfm: SfmResult, sfm_frames: list[Frame], views: int, strategy: str, t0: float) -> PreparedViews:
-    """The model's views among the frames SfM saw (the module doc), decoded."""
+def _choose(sfm: SfmResult, sfm_frames: list[Frame], views: int, strategy: str, t0: float,
+            auto_max: int | None = None) -> PreparedViews:
+    """The model's views among the frames SfM saw (the module doc), decoded; ``auto_max``: ``--views auto``'s
+    limit (the views are then as many registered frames as it allows)."""
     registered = [i for i, r in enumerate(sfm.registered) if r]
     notes: list[str] = []
+    if auto_max is not None:
+        views = max(views, min(auto_max, len(registered)))
     if len(registered) >= views:
         if strategy == "auto":
             picks = choose_overlapping(sfm, views)
@@ -220,7 +230,7 @@ def image_size(path: Path) -> tuple[int, int]:
 
 
 def _known(candidates: list[Frame], cameras: str, *, views: int, strategy: str, start, end, every: int,
-           opts: SfmOptions, max_frames: int) -> PreparedViews:
+           opts: SfmOptions, max_frames: int, auto_max: int | None) -> PreparedViews:
     """Views of an input whose cameras a file gives (the module doc)."""
     t0 = time.perf_counter()
     if candidates[0].video:
@@ -236,7 +246,7 @@ def _known(candidates: list[Frame], cameras: str, *, views: int, strategy: str, 
     small = _decode_small(sfm_frames, opts.max_side)
     sfm = sfm_from_known(small, [f.name for f in sfm_frames], k_all[at], e_all[at], [sizes[i] for i in at],
                          options=opts)
-    return _choose(sfm, sfm_frames, views, strategy, t0)
+    return _choose(sfm, sfm_frames, views, strategy, t0, auto_max)
 
 
 def _sampled(candidates: list[Frame], views: int, strategy: str, start, end, every: int) -> PreparedViews:
