@@ -31,7 +31,7 @@ def main() -> None:
     parser.add_argument("--features", type=int, nargs="+", default=[SfmOptions().max_features])
     parser.add_argument("--octave", type=lambda v: None if v == "auto" else int(v), nargs="+",
                         default=[SfmOptions().first_octave], help="-1, 0 or auto (the default's rule)")
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=SfmOptions().threads)
     parser.add_argument("--max-frames", type=int, default=MAX_SFM_FRAMES)
     args = parser.parse_args()
     print("| input | features | first octave | frames | registered | points | extract s | match s | map s | total s | load |")

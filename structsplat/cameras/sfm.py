@@ -26,7 +26,6 @@ OpenCV axes, in SfM's arbitrary world and scale.
 
 from __future__ import annotations
 
-import os
 import shutil
 import tempfile
 import time
@@ -60,7 +59,11 @@ class SfmOptions:
         sequential_overlap: sequential matching pairs each frame with this many following ones
         min_model_size: fewest registered frames for COLMAP to keep a model
         seed: random seed of the mapper's RANSAC (with the thread count, a run is repeatable)
-        threads: threads for extraction, matching and mapping (-1: all cores)
+        threads: threads of extraction, matching and mapping. 1 by default: with more, COLMAP's results
+            change from run to run (the fox photos' poses by about 1e-4: features, pairs and RANSAC draws
+            are ordered as the threads finish), and a scene must come out the same wherever it runs (a
+            local batch and a Ray worker, bit for bit); on the 12 fox photos 2 threads save 1.4 s of 10 s
+            on a busy 2-core machine (``bench/sfm.py --threads``)
     """
 
     max_side: int = 640
@@ -77,7 +80,7 @@ class SfmOptions:
     sequential_overlap: int = 10
     min_model_size: int = 2
     seed: int = 0
-    threads: int = -1
+    threads: int = 1
 
 
 @dataclass
@@ -478,7 +481,3 @@ def _good_points(pts: np.ndarray, a: np.ndarray, b: np.ndarray, ks: list[np.ndar
     angle = np.degrees(np.arccos(np.clip((r1 * r2).sum(1), -1, 1)))
     return ok & (angle >= min_angle_deg)
 
-
-def default_threads() -> int:
-    """The threads SfM uses by default: every core this process may run on."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
