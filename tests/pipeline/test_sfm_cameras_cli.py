@@ -149,3 +149,29 @@ def test_sfm_that_registers_nothing_falls_back_to_the_network_or_fails_when_aske
     line = result.output.strip().splitlines()[-1]
     assert line.startswith("structsplat: error:") and "structure from motion" in line and "--cameras network" in line
     shutil.rmtree(out)
+
+
+def test_views_auto_takes_as_many_registered_frames_as_the_model_allows(tmp_path, fox):
+    out = tmp_path / "auto"
+    result = _run(fox, "--out", out, "--model", "structsplat-lite", "--views", "auto", "--no-flythrough",
+                  "--no-viewer", "--quiet")
+    assert result.exit_code == 0, result.output
+    report = json.loads((out / "report.json").read_text())
+    assert report["settings"]["views_asked"] == "auto" and report["settings"]["views"] == 8  # lite's limit
+    assert len({f["name"] for f in report["frames"]}) == 8
+    result = _run(fox, "--out", tmp_path / "bad", "--views", "many")
+    assert result.exit_code == 2 and "--views many: give a whole number of views or auto" in result.output
+
+
+def test_auto_view_budget_by_model_and_memory(monkeypatch):
+    from structsplat.models import view_budget
+
+    assert view_budget.auto_views("structsplat-lite")[0] == view_budget.LITE_MAX_VIEWS
+    assert view_budget.auto_views("/a/checkpoint")[0] == 2
+    monkeypatch.setattr(view_budget, "free_memory_gb", lambda device="cpu": 20.0)
+    n, reason = view_budget.auto_views("structsplat-dl3dv", "cpu", "float32")
+    assert n == int((20.0 - 5.0) // 3.8) == 3 and "20.0 GB free" in reason
+    monkeypatch.setattr(view_budget, "free_memory_gb", lambda device="cpu": 4.0)
+    assert view_budget.auto_views("structsplat-dl3dv")[0] == 2  # never below the paper's two
+    monkeypatch.setattr(view_budget, "free_memory_gb", lambda device="cpu": 500.0)
+    assert view_budget.auto_views("structsplat-dl3dv")[0] == view_budget.OFFICIAL_MAX_VIEWS
