@@ -279,7 +279,9 @@ def reconstruct(inputs: str | os.PathLike, *, views: int | str = 2, strategy: st
     extrinsics, intrinsics, depths, solve = pred.extrinsics[0].float(), pred.intrinsics[0].float(), pred.depth[0], None
     camera_sources = ["network"] * s
     if camera_mode in ("sfm", "known"):
-        sfm = prepared.sfm.with_focal(_sfm_focal(pred, prepared, pre)) if prepared.sfm.pair else prepared.sfm
+        sfm = prepared.sfm
+        if sfm.pair is not None and sfm.focal_prior != "exif":  # two views without EXIF: the network's focal
+            sfm = sfm.with_focal(_sfm_focal(pred, prepared, pre))
         placed = place_views(pred, sfm, prepared.positions, pre.transposed)
         gaussians = replace(gaussians, means=placed.means.to(gaussians.means), quats=placed.quats.to(gaussians.quats),
                             scales=placed.scales.to(gaussians.scales))

@@ -174,8 +174,12 @@ def _cached_sfm(frames: list[Frame], opts: SfmOptions) -> SfmResult:
         small = _decode_small(frames, opts.max_side)
         video = bool(frames[0].video)
         shared = video or len({im.shape[:2] for im in small}) == 1
+        focal = None if video or not shared else exif_focal(frames, small[0].shape[:2])
         try:
-            hit = run_sfm(small, [f.name for f in frames], video=video, shared_camera=shared, options=opts)
+            hit = run_sfm(small, [f.name for f in frames], video=video, shared_camera=shared, options=opts,
+                          prior_focal=focal)
+            if focal is not None:
+                hit.focal_prior = "exif"
         except SfmError as exc:
             hit = exc
         if key is not None:
@@ -185,6 +189,36 @@ def _cached_sfm(frames: list[Frame], opts: SfmOptions) -> SfmResult:
     if isinstance(hit, SfmError):
         raise SfmError(str(hit))
     return hit
+
+
+#: the diagonal of a 35 mm film frame (36 × 24 mm), which EXIF's 35-mm-equivalent focal length refers to
+FILM_DIAGONAL_MM = 43.2666
+
+
+def exif_focal(frames: list[Frame], size: tuple[int, int]) -> float | None:
+    """The photos' shared focal length in pixels at ``size`` (height, width), from EXIF, or None.
+
+    Read from ``FocalLengthIn35mmFilm`` (the 35-mm-equivalent focal length: pixels = f35 · diagonal /
+    43.27 mm, whatever the sensor), as phones and most cameras write it; None where a photo lacks it or
+    the photos disagree (zoom, another camera): SfM then starts from COLMAP's guess.
+    """
+    from PIL import Image
+
+    values = set()
+    for frame in frames:
+        try:
+            with Image.open(frame.source) as im:
+                exif = im.getexif().get_ifd(0x8769)  # the Exif sub-IFD
+                f35 = exif.get(0xA405)
+        except (OSError, ValueError, SyntaxError):
+            return None
+        if not f35:
+            return None
+        values.add(float(f35))
+    if len(values) != 1:
+        return None
+    h, w = size
+    return values.pop() * float(np.hypot(h, w)) / FILM_DIAGONAL_MM
 
 
 def _choose(sfm: SfmResult, sfm_frames: list[Frame], views: int, strategy: str, t0: float,

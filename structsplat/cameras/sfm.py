@@ -107,6 +107,8 @@ class SfmResult:
         kept: the two-view path's matches that became points [P]
         first_octave: SIFT's first octave the frames were extracted with (images registered against
             the result use the same)
+        focal_prior: where the focal length SfM started from came from: "exif", "network" (the
+            two-view path solved again with the network's) or "default" (1.2× the longer side)
     """
 
     names: list[str]
@@ -125,6 +127,7 @@ class SfmResult:
     descriptors: list[np.ndarray] | None = None
     kept: np.ndarray | None = None
     first_octave: int = -1
+    focal_prior: str = "default"
 
     def with_focal(self, focal: float | None) -> SfmResult:
         """A two-view result solved again with ``focal`` (pixels at ``sizes``) as the prior (itself otherwise,
@@ -133,7 +136,7 @@ class SfmResult:
             return self
         i, j, x1, x2 = self.pair
         again = two_view_sfm(x1, x2, self.sizes, i, j, self.names, focal)
-        again.seconds, again.first_octave = self.seconds, self.first_octave
+        again.seconds, again.first_octave, again.focal_prior = self.seconds, self.first_octave, "network"
         if self.descriptors is not None and self.kept is not None:
             full1 = np.zeros((len(x1), 128), np.uint8)
             full2 = np.zeros((len(x1), 128), np.uint8)
@@ -156,7 +159,7 @@ class SfmResult:
     def summary(self) -> dict:
         """JSON-ready record for ``report.json``."""
         return {"method": self.method, "frames": len(self.names), "registered": self.num_registered,
-                "points": int(len(self.points)), "camera_model": self.camera_model,
+                "points": int(len(self.points)), "camera_model": self.camera_model, "focal_prior": self.focal_prior,
                 "unregistered": [n for n, r in zip(self.names, self.registered, strict=True) if not r],
                 "seconds": {k: round(v, 3) for k, v in self.seconds.items()}}
 
@@ -240,8 +243,8 @@ def run_sfm(images: Sequence[np.ndarray], names: Sequence[str], *, video: bool =
         video: the frames are a video's, in order (sequential matching beyond ``exhaustive_up_to``)
         shared_camera: one camera for all frames (a video, or photos of one camera and size)
         options: settings
-        prior_focal: the focal length in pixels of the frames as given, for the two-view path (None:
-            1.2× the longer side)
+        prior_focal: the focal length in pixels of the frames as given (e.g. from EXIF): the shared
+            camera's starting value for the mapper, and the two-view path's (None: 1.2× the longer side)
 
     Returns:
         The largest model, or the two-view result where the mapper keeps none.
@@ -260,7 +263,7 @@ def run_sfm(images: Sequence[np.ndarray], names: Sequence[str], *, video: bool =
     pycolmap.logging.minloglevel = 3  # COLMAP's own log lines (glog) would flood the progress bar; errors raise
     try:
         db, image_dir, files, sizes = extract_and_match(work, images, opts, video=video, shared_camera=shared_camera,
-                                                        seconds=seconds)
+                                                        seconds=seconds, prior_focal=prior_focal)
         t2 = time.perf_counter()
         mapping = pycolmap.IncrementalPipelineOptions()
         mapping.min_model_size = opts.min_model_size
@@ -285,7 +288,8 @@ def run_sfm(images: Sequence[np.ndarray], names: Sequence[str], *, video: bool =
 
 
 def extract_and_match(work: Path, images: Sequence[np.ndarray], opts: SfmOptions, *, video: bool, shared_camera: bool,
-                      seconds: dict[str, float] | None = None) -> tuple[Path, Path, list[str], list[tuple[int, int]]]:
+                      seconds: dict[str, float] | None = None,
+                      prior_focal: float | None = None) -> tuple[Path, Path, list[str], list[tuple[int, int]]]:
     """Write the frames into ``work/images``, extract SIFT into ``work/database.db`` and match them.
 
     Args:
@@ -295,6 +299,8 @@ def extract_and_match(work: Path, images: Sequence[np.ndarray], opts: SfmOptions
         video: the frames are a video's, in order
         shared_camera: one camera for all frames
         seconds: receives the time of each step ("extract", "match")
+        prior_focal: the shared camera's focal length in pixels, as COLMAP takes an EXIF focal length
+            (a prior the mapper refines; None: COLMAP's 1.2× the longer side)
 
     Returns:
         ``(database, image folder, the frames' file names there, their (width, height))``.
@@ -313,7 +319,11 @@ def extract_and_match(work: Path, images: Sequence[np.ndarray], opts: SfmOptions
     extraction.sift.max_num_features = opts.max_features
     extraction.sift.first_octave = opts.octave_for(len(files))
     mode = pycolmap.CameraMode.SINGLE if shared_camera else pycolmap.CameraMode.PER_IMAGE
-    pycolmap.extract_features(db, image_dir, camera_mode=mode, extraction_options=extraction,
+    reader = pycolmap.ImageReaderOptions()
+    if prior_focal is not None and shared_camera and len({tuple(sz) for sz in sizes}) == 1:
+        w, h = sizes[0]
+        reader.camera_params = f"{prior_focal},{w / 2},{h / 2},0"  # SIMPLE_RADIAL: f, cx, cy, k
+    pycolmap.extract_features(db, image_dir, camera_mode=mode, reader_options=reader, extraction_options=extraction,
                               device=pycolmap.Device.cpu)
     seconds["extract"] = time.perf_counter() - t0
     t1 = time.perf_counter()

@@ -95,3 +95,38 @@ def test_png_writing_works_after_pycolmap_is_loaded_through_the_package(tmp_path
             f"assert cv2.imwrite({str(tmp_path / 'x.png')!r}, np.zeros((8, 8, 3), np.uint8))")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
+
+
+def _with_exif_focal(src: Path, dst: Path, f35: int | None) -> Path:
+    from PIL import Image
+
+    with Image.open(src) as im:
+        exif = Image.Exif()
+        if f35 is not None:
+            exif.get_ifd(0x8769)[0xA405] = f35  # FocalLengthIn35mmFilm
+        im.save(dst, quality=95, exif=exif)
+    return dst
+
+
+def test_exif_focal_length_is_the_prior_of_two_photos(tmp_path, fox):
+    from structsplat.cameras.prepare import exif_focal, prepare_views
+    from structsplat.io.frames import gather_frames
+
+    images, names, c2w, focal = fox
+    # the fox's true focal length as a phone would write it: 35-mm equivalent, whole millimetres
+    f35 = round(focal * 43.2666 / np.hypot(360, 640))
+    for name in ("0004", "0012"):
+        _with_exif_focal(FOX / "images" / f"{name}.jpg", tmp_path / f"{name}.jpg", f35)
+    frames = gather_frames(tmp_path)
+    assert exif_focal(frames, (640, 360)) == pytest.approx(f35 * np.hypot(360, 640) / 43.2666)
+    prepared = prepare_views(tmp_path, views=2, cameras="sfm")
+    sfm = prepared.sfm
+    assert sfm.method == "two-view" and sfm.focal_prior == "exif"
+    np.testing.assert_allclose(sfm.intrinsics[0, 0, 0], f35 * np.hypot(360, 640) / 43.2666, rtol=1e-6)
+    (err,) = _relative_rotation_errors(sfm.extrinsics, c2w[[0, 3]], [(0, 1)])
+    assert err < 2.0, err
+    # a photo without the tag, or two that disagree: no prior
+    _with_exif_focal(FOX / "images" / "0012.jpg", tmp_path / "0012.jpg", None)
+    assert exif_focal(gather_frames(tmp_path), (640, 360)) is None
+    _with_exif_focal(FOX / "images" / "0012.jpg", tmp_path / "0012.jpg", f35 + 5)
+    assert exif_focal(gather_frames(tmp_path), (640, 360)) is None
