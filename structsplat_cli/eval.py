@@ -11,6 +11,16 @@ and centre-cropped to 256×256, PSNR / SSIM (and LPIPS-VGG when its files are gi
 ATE of the target cameras (Sim(3) fitted on all cameras of a case, centres and orientations). Writes
 ``metrics.csv`` and ``metrics.json`` to ``--out`` and prints a summary table (with the targets SfM
 registered). The numbers are those of :func:`structsplat.train.evaluate`.
+
+``--hold-every K`` is the video-to-splat protocol instead: frames K//2, K//2 + K, K//2 + 2K, … of each
+scene are the targets, every other frame an input; SfM runs on the inputs (up to 60, as ``reconstruct``),
+``--views`` views (default 2) are chosen among the registered inputs by ``reconstruct``'s overlap rule,
+and each target is registered against the inputs' SfM, rendered and scored (targets that do not
+register are skipped and counted). It takes scenes with cameras (camera errors against them) and
+inputs without (a photo folder, a video); it implies ``--cameras sfm`` and refuses ``--gap``,
+``--sources``, ``--targets``, ``--annotations``, ``--cameras network|matched`` and ``--align`` other
+than ours. The table then adds the nearest-input baseline (the better PSNR of the two input frames
+nearest in index to each target).
 """
 
 from __future__ import annotations
@@ -46,11 +56,19 @@ def eval_command(
     refine: bool = typer.Option(False, "--refine", help="Test-time refinement of the target poses."),
     refine_steps: int = typer.Option(100, "--refine-steps", min=1, help="Refinement iterations (Adam)."),
     refine_lr: float = typer.Option(5e-3, "--refine-lr", help="Refinement learning rate."),
-    gap: int = typer.Option(10, "--gap", min=1, help="Without annotations: frames between consecutive sources."),
-    sources: int = typer.Option(2, "--sources", help="Without annotations: number of sources, at frames 0, gap, "
-                                "2·gap, … (at least 2)."),
-    targets: int = typer.Option(4, "--targets", min=1, help="Without annotations: targets spread evenly between the "
-                                "first and the last source, none on a source."),
+    gap: int | None = typer.Option(None, "--gap", min=1, help="Without annotations: frames between consecutive "
+                                   "sources (default 10)."),
+    sources: int | None = typer.Option(None, "--sources", help="Without annotations: number of sources, at frames 0, "
+                                       "gap, 2·gap, … (at least 2; default 2)."),
+    targets: int | None = typer.Option(None, "--targets", min=1, help="Without annotations: targets spread evenly "
+                                       "between the first and the last source, none on a source (default 4)."),
+    hold_every: int | None = typer.Option(None, "--hold-every", min=2, help="Every K-th frame (K//2, K//2+K, …) a "
+                                          "target, every other frame an input: SfM on the inputs, the views chosen "
+                                          "among them by overlap, each target registered against it (implies "
+                                          "--cameras sfm; not with --gap/--sources/--targets). Scenes with or "
+                                          "without cameras (a photo folder, a video)."),
+    views: int | None = typer.Option(None, "--views", help="With --hold-every: the model's views, chosen among the "
+                                     "registered inputs (default 2)."),
     pose_free: bool = typer.Option(False, "--pose-free", help="Also take inputs without cameras (a video, a photo "
                                    "folder): PSNR/SSIM/LPIPS from the model's own cameras, no camera errors "
                                    "(--align ours)."),
@@ -73,11 +91,18 @@ def eval_command(
     if pose_free and align != "ours":
         raise UsageError(f"--pose-free renders from the model's own cameras: it needs --align ours, not {align}")
     checks.at_least("--sources", sources, 2, "sources")
+    if hold_every is not None:
+        cameras = _hold_every_options(gap, sources, targets, annotations, cameras, align)
+        checks.at_least("--views", views, 2, "views")
+    elif views is not None:
+        raise UsageError("--views is for --hold-every (the other protocols take --sources)")
     checks.positive_number("--refine-lr", refine_lr)
     checks.device_and_dtype(device)
     checks.backend(backend, device)
-    report = _run(model, data, weights, annotations, align, refine, refine_steps, refine_lr, gap, targets,
-                  lpips_backbone, lpips_linear, backend, device, quiet, resample, pose_free, cameras, sources)
+    report = _run(model, data, weights, annotations, align, refine, refine_steps, refine_lr,
+                  10 if gap is None else gap, 4 if targets is None else targets, lpips_backbone, lpips_linear,
+                  backend, device, quiet, resample, pose_free, cameras, 2 if sources is None else sources,
+                  hold_every, 2 if views is None else views)
     if out is not None:
         from structsplat.train.evaluate import write_report
 
@@ -86,8 +111,24 @@ def eval_command(
         _print_table(report)
 
 
+def _hold_every_options(gap, sources, targets, annotations, cameras: str, align: str) -> str:
+    """The camera source of ``--hold-every`` ("sfm"), after refusing the options it cannot take."""
+    given = [name for name, value in (("--gap", gap), ("--sources", sources), ("--targets", targets),
+                                      ("--annotations", annotations)) if value is not None]
+    if given:
+        raise UsageError(f"--hold-every chooses the inputs and targets itself: drop {', '.join(given)}")
+    if cameras in ("network", "matched"):
+        raise UsageError(f"--hold-every registers the targets against the inputs' SfM: it needs --cameras sfm "
+                         f"(or auto), not {cameras}")
+    if align != "ours":
+        raise UsageError(f"--hold-every registers the targets against the inputs' SfM: it needs --align ours, "
+                         f"not {align}")
+    return "sfm"
+
+
 def _run(model, data, weights, annotations, align, refine, refine_steps, refine_lr, gap, targets, lpips_backbone,
-         lpips_linear, backend, device, quiet, resample, pose_free=False, cameras="auto", sources=2):
+         lpips_linear, backend, device, quiet, resample, pose_free=False, cameras="auto", sources=2, hold_every=None,
+         views=2):
     from structsplat.metrics import LPIPS_EVAL_NET, load_lpips, lpips_available, lpips_missing_message
     from structsplat.models.presets import PRESETS, create_model
     from structsplat.train.checkpoint import find_latest
@@ -99,7 +140,7 @@ def _run(model, data, weights, annotations, align, refine, refine_steps, refine_
     if model in PRESETS and weights is None and PRESETS[model].bundled is None:
         raise fail(f"preset {model!r} needs --weights (or give a checkpoint folder)")
     cases = cases_from_data(data, annotations=annotations, gap=gap, num_targets=targets,  # the data first
-                            num_sources=sources, pose_free=pose_free)
+                            num_sources=sources, pose_free=pose_free, hold_every=hold_every, views=views)
     lp = None
     files = [lpips_backbone, lpips_linear]
     if lpips_available(files):
@@ -124,20 +165,24 @@ def _print_table(report) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title=f"structsplat eval (cameras {report.settings['cameras']}, align {report.settings['align']}"
-                        f"{', refined' if report.settings['refine'] else ''}, resample "
+    held = report.settings.get("hold_every")
+    protocol = f"hold-every {held}, views {report.settings['views']}, " if held is not None else ""
+    table = Table(title=f"structsplat eval ({protocol}cameras {report.settings['cameras']}, align "
+                        f"{report.settings['align']}{', refined' if report.settings['refine'] else ''}, resample "
                         f"{report.settings['resample']}; targets only, 256×256)")
     s = report.summary
     registration = "targets_registered" in s
-    cols = ("case", "cams", "PSNR", "SSIM", "LPIPS", "ATE rot °", "ATE pos", "rot err °") + \
-        (("reg.",) if registration else ())
+    cols = ("case", "cams", "PSNR") + (("near. PSNR",) if held is not None else ()) + \
+        ("SSIM", "LPIPS", "ATE rot °", "ATE pos", "rot err °") + (("reg.",) if registration else ())
     for col in cols:
         table.add_column(col, justify="left" if col in ("case", "cams") else "right")
     for c in report.cases:
         reg = ("n/a" if c.targets_registered is None else f"{c.targets_registered}/{len(c.targets)}",)
-        table.add_row(c.name, c.cameras, _fmt(c.psnr, 3), _fmt(c.ssim), _fmt(c.lpips), _fmt(c.ate_rot_deg, 3),
+        near = (_fmt(c.nearest_psnr, 3),) if held is not None else ()
+        table.add_row(c.name, c.cameras, _fmt(c.psnr, 3), *near, _fmt(c.ssim), _fmt(c.lpips), _fmt(c.ate_rot_deg, 3),
                       _fmt(c.ate_pos), _fmt(c.rot_err_deg, 3), *(reg if registration else ()))
     total = (f"{s['targets_registered']}/{s['targets_sfm']}",) if registration else ()
-    table.add_row(f"mean ({s['cases']} cases)", "", _fmt(s["psnr"], 3), _fmt(s["ssim"]), _fmt(s["lpips"]),
+    near = (_fmt(s["nearest_psnr"], 3),) if held is not None else ()
+    table.add_row(f"mean ({s['cases']} cases)", "", _fmt(s["psnr"], 3), *near, _fmt(s["ssim"]), _fmt(s["lpips"]),
                   _fmt(s["ate_rot_deg"], 3), _fmt(s["ate_pos"]), _fmt(s["rot_err_deg"], 3), *total, style="bold")
     Console().print(table)

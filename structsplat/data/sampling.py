@@ -11,7 +11,8 @@ picks for the same scene length. Views are given to the model sources first, the
 ``ViewSample.frame_order`` sorts them back into frame order (upstream's ``sorting_idx``).
 Evaluation cases without annotations (:func:`evaluation_views`) put N sources ``gap`` frames apart
 from the start and T targets spread evenly between the first and the last, none on a source; with
-2 sources those are the training positions above.
+2 sources those are the training positions above. The hold-out protocol (:func:`hold_out_split`)
+makes every K-th frame a target and every other frame an input.
 
 :func:`load_views` decodes the chosen frames and resizes them with
 :func:`structsplat.io.preprocess.preprocess_images` (resize, never crop; a mostly-portrait set is
@@ -54,7 +55,9 @@ __all__ = [
     "ViewSample",
     "Views",
     "evaluation_views",
+    "hold_out_split",
     "load_views",
+    "nearest_inputs",
     "rebase_on_first",
     "sample_training_views",
     "spread_targets",
@@ -191,6 +194,39 @@ def evaluation_views(gap: int, num_targets: int = OFFICIAL_NUM_TARGETS, num_sour
         raise ValueError(f"gap must be >= 1, got {gap}")
     sources = tuple(start + j * gap for j in range(num_sources))
     return ViewSample(sources, spread_targets(sources, num_targets))
+
+
+def hold_out_split(num_frames: int, every: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """The video-to-splat split of the 3DGS literature: every K-th frame a target, every other an input.
+
+    The targets are frames ``K // 2 + j·K`` (j = 0, 1, …), so they sit mid-way between inputs.
+
+    Args:
+        num_frames: frames in the scene (indices 0..num_frames−1, in time order)
+        every: K, at least 2
+
+    Returns:
+        ``(inputs, targets)``: frame indices in increasing order [I], [T].
+    """
+    if every < 2:
+        raise ValueError(f"hold-every must be at least 2, got {every}")
+    targets = tuple(range(every // 2, num_frames, every))
+    held = set(targets)
+    return tuple(i for i in range(num_frames) if i not in held), targets
+
+
+def nearest_inputs(target: int, inputs: Sequence[int], count: int = 2) -> tuple[int, ...]:
+    """The ``count`` input frames nearest in index to ``target`` (the earlier of two equally near first).
+
+    Args:
+        target: the target's frame index
+        inputs: input frame indices [I]
+        count: how many
+
+    Returns:
+        Frame indices, nearest first [min(count, I)].
+    """
+    return tuple(sorted(inputs, key=lambda i: (abs(i - target), i))[:count])
 
 
 def step_rng(seed: int, index: int) -> random.Random:

@@ -59,6 +59,24 @@ Camera sources (``cameras``):
 - ``auto`` (the default): ``sfm`` for a case whose sources SfM registers, all of them, with
   ``align="ours"`` on photos; ``network`` otherwise (``CaseResult.cameras`` says which).
 
+Hold-out cases (``cases_from_data(hold_every=K)``, :func:`hold_out_case`): the video-to-splat protocol of the
+3DGS literature. Frames ``K // 2 + j·K`` of a scene are the targets, every other frame an input
+(:func:`~structsplat.data.sampling.hold_out_split`). SfM runs on the inputs as ``reconstruct`` runs it on
+its input (all of them up to :data:`~structsplat.cameras.prepare.MAX_SFM_FRAMES`, evenly chosen beyond;
+decoded as ``prepare_views`` decodes them), before the model loads, and the model's views are chosen
+among the registered inputs by ``reconstruct``'s overlap rule
+(:func:`~structsplat.cameras.views.choose_overlapping`). The Gaussians are placed on that SfM as
+``reconstruct`` places them (:func:`~structsplat.cameras.place.place_views`), so with ``resample="area"``
+they are, bit for bit, those of ``prepare_views`` + the model on the inputs alone. Each target is then
+registered against the inputs' SfM (:func:`register_targets`) and, where it registers, rendered and
+scored; a target that does not register is skipped (``CaseResult.targets_registered`` counts the
+others, ``CaseResult.holdout["skipped"]`` names them). Targets reach neither the SfM, the view choice
+nor the Gaussians, and the network never sees them (no two-stream alignment runs). The baseline is the
+better (by PSNR) of the two input frames nearest in index to each target, whether or not the model
+saw them. Scenes with ground-truth cameras get camera errors as the other cases, with the first view
+(the placed world) as the reference; a scene without cameras (a photo folder, a video) gets rendering
+metrics only. Cameras are ``sfm`` for every hold-out case.
+
 Cases may come from scenes on disk or from procedural scenes (``synthetic:FIRST+COUNT`` roots,
 :mod:`structsplat.data.synthetic`).
 
@@ -71,6 +89,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -81,14 +100,18 @@ import torch
 
 from structsplat.camera_source import matched_scene
 from structsplat.cameras.place import PlacedScene, model_space_cameras, place_views
+from structsplat.cameras.prepare import MAX_SFM_FRAMES, _cached_sfm
 from structsplat.cameras.register import register_image
 from structsplat.cameras.sfm import SfmError, SfmOptions, SfmResult, run_sfm
+from structsplat.cameras.views import choose_overlapping
 from structsplat.data.eval_crop import EvalSummary, target_metrics
 from structsplat.data.posefree import PoseFreeScene, read_pose_free
 from structsplat.data.sampling import (
     ViewSample,
     evaluation_views,
+    hold_out_split,
     load_views,
+    nearest_inputs,
     rebase_on_first,
     views_for_entry,
 )
@@ -99,16 +122,17 @@ from structsplat.geometry.pose_encoding import camera_centers, pose_encoding_to_
 from structsplat.geometry.quaternions import matrix_to_quat, quat_angle
 from structsplat.geometry.target_cameras import solve_target_cameras
 from structsplat.io.atomic import write_json_atomic
-from structsplat.io.frames import load_frames, load_image
+from structsplat.io.frames import Frame, load_frames, load_image
 from structsplat.io.preprocess import preprocess_images
+from structsplat.io.sampling import sample_views
 from structsplat.metrics import LPIPS
 from structsplat.models.structsplat import StructSplat
 from structsplat.render import rasterize
 from structsplat.train.step import gaussians_in_camera, render_views
 
-__all__ = ["ALIGNMENTS", "CAMERA_SOURCES", "RESAMPLE_MODES", "CaseResult", "EvalCase", "EvalReport", "RefineConfig",
-           "RefineResult", "SfmCameras", "camera_errors", "cases_from_data", "depth_absrel", "evaluate",
-           "identity_rotation_error", "place_sources", "refine_target_poses", "register_targets",
+__all__ = ["ALIGNMENTS", "CAMERA_SOURCES", "RESAMPLE_MODES", "CaseResult", "EvalCase", "EvalReport", "HoldOut",
+           "RefineConfig", "RefineResult", "SfmCameras", "camera_errors", "cases_from_data", "depth_absrel", "evaluate",
+           "hold_out_case", "identity_rotation_error", "place_sources", "refine_target_poses", "register_targets",
            "rotation_6d_to_matrix", "write_report"]
 
 ALIGNMENTS = ("ours", "anysplat", "umeyama")
@@ -126,6 +150,29 @@ SFM_OPTIONS = SfmOptions(threads=1)
 
 
 @dataclass
+class HoldOut:
+    """The inputs' SfM of a hold-out case and the views chosen on it (the module doc).
+
+    Args:
+        every: K: frames ``K // 2 + j·K`` are the targets
+        inputs: the input frames, every frame that is not a target [I]
+        sfm_frames: the input frames SfM saw (all inputs up to ``MAX_SFM_FRAMES``) [F]
+        sfm: SfM over ``sfm_frames``, in their order
+        positions: each model view's position in ``sfm_frames`` [S]
+        reasons: why each view was chosen [S]
+        seconds: time of the SfM stage (decode and SfM)
+    """
+
+    every: int
+    inputs: tuple[int, ...]
+    sfm_frames: tuple[int, ...]
+    sfm: SfmResult
+    positions: tuple[int, ...]
+    reasons: list[str]
+    seconds: float
+
+
+@dataclass
 class EvalCase:
     """One evaluation case.
 
@@ -134,11 +181,13 @@ class EvalCase:
         scene: the scene (a :class:`~structsplat.data.posefree.PoseFreeScene` has no cameras: its
             camera errors are None and only the ``ours`` alignment runs)
         views: frame indices of sources and targets
+        holdout: for a hold-out case (:func:`hold_out_case`), its inputs' SfM and view choice; None otherwise
     """
 
     name: str
     scene: Scene | SyntheticScene | PoseFreeScene
     views: ViewSample
+    holdout: HoldOut | None = None
 
 
 @dataclass
@@ -164,14 +213,21 @@ class CaseResult:
             the sky dome left out, as real benchmarks have no depth there), or None without ground-truth depth
         depth_absrel_all: the same over every pixel, the dome at its drawn radius (the figure before
             session 12), or None without ground-truth depth
-        nearest_psnr: PSNR of the nearest source shown at each target (baseline)
-        nearest_ssim: SSIM of that baseline
+        nearest_psnr: PSNR of the nearest source shown at each target (baseline); in a hold-out case the
+            better PSNR of the two input frames nearest in index to each registered target
+        nearest_ssim: SSIM of that baseline (hold-out: of the input frame with the better PSNR)
         rot_identity_deg: the rotation error a model would have that predicts no rotation at all
             (every target as the first source; see :func:`identity_rotation_error`): the baseline
             for ``rot_err_deg``
         cameras: the camera source the case used ("network", "matched" or "sfm")
         targets_registered: with ``sfm`` cameras, the targets registered against the sources' SfM
-            (the others keep the alignment's camera); None otherwise
+            (the others keep the alignment's camera; in a hold-out case they are skipped, and the
+            metrics are those of the registered targets); None otherwise
+        holdout: a hold-out case's record: ``every``, ``inputs`` and ``sfm_frames`` (counts),
+            ``sfm_registered``, ``view_reasons`` [S], ``skipped`` (the targets that did not register),
+            ``inliers`` per target [T], ``rot_err_deg`` per registered target against the ground truth
+            (None without it) [T_reg] and ``seconds`` per stage (``sfm``, ``model``, ``register``,
+            ``render``); None otherwise
     """
 
     name: str
@@ -192,6 +248,7 @@ class CaseResult:
     depth_absrel_all: float | None = None
     cameras: str = "network"
     targets_registered: int | None = None
+    holdout: dict[str, Any] | None = None
 
 
 @dataclass
@@ -339,12 +396,16 @@ def refine_target_poses(means: torch.Tensor, quats: torch.Tensor, scales: torch.
 
 def cases_from_data(roots: Sequence[str | os.PathLike[str]], *, annotations: str | os.PathLike[str] | None = None,
                     gap: int = 10, num_targets: int = 4, num_sources: int = 2, allow_distortion: bool = True,
-                    synthetic: SyntheticConfig | None = None, pose_free: bool = False) -> list[EvalCase]:
+                    synthetic: SyntheticConfig | None = None, pose_free: bool = False, hold_every: int | None = None,
+                    views: int = 2) -> list[EvalCase]:
     """Evaluation cases from an official annotation file, or one per scene with the official spacing.
 
     Without annotations the frames are :func:`~structsplat.data.sampling.evaluation_views`: sources at
     0, ``gap``, 2·``gap``, … and the targets spread evenly between the first and the last source,
-    none on a source (with 2 sources: ``round(i·gap/(T+1))``, i = 1..T, the official spacing).
+    none on a source (with 2 sources: ``round(i·gap/(T+1))``, i = 1..T, the official spacing). With
+    ``hold_every`` each scene gives one hold-out case (:func:`hold_out_case`; SfM runs here, before
+    any model loads); ``gap``, ``num_targets`` and ``num_sources`` are then unused, and a root without
+    cameras is read as a :class:`~structsplat.data.posefree.PoseFreeScene` whatever ``pose_free`` says.
 
     Args:
         roots: with ``annotations``: the dataset root (first entry); otherwise scene folders or
@@ -359,10 +420,27 @@ def cases_from_data(roots: Sequence[str | os.PathLike[str]], *, annotations: str
         synthetic: settings of procedural scenes (their size must be the model's)
         pose_free: take a root without cameras (a video, a folder of photos) as a
             :class:`~structsplat.data.posefree.PoseFreeScene` (rendering metrics only) instead of refusing it
+        hold_every: K of the hold-out protocol (frames ``K // 2 + j·K`` are the targets), or None
+        views: with ``hold_every``: the model's views, chosen among the registered inputs
 
     Returns:
         The cases, in file / root order.
     """
+    if hold_every is not None:
+        if annotations is not None:
+            raise ValueError("hold-every takes its targets from the scenes: it cannot use annotations")
+        cases = []
+        for r in roots:
+            if str(r).startswith(SPEC_PREFIX):
+                raise ValueError(f"{r}: a procedural scene has no photos for SfM; hold-every needs photos or a video")
+            try:
+                scene = read_scene(r, allow_distortion=allow_distortion)
+            except FileNotFoundError:
+                if not Path(r).exists():
+                    raise
+                scene = read_pose_free(r)
+            cases.append(hold_out_case(str(r), scene, hold_every, views))
+        return cases
     if num_sources < 2:
         raise ValueError(f"an evaluation case needs at least 2 sources, got {num_sources}")
     if annotations is not None:
@@ -396,6 +474,58 @@ def cases_from_data(roots: Sequence[str | os.PathLike[str]], *, annotations: str
             raise ValueError(f"{r}: {len(scene)} frames cannot hold {num_sources} sources")
         cases.append(EvalCase(str(r), scene, evaluation_views(g, num_targets, num_sources)))
     return cases
+
+
+def _scene_frames(scene: Scene | PoseFreeScene) -> list[Frame]:
+    """The scene's frames as ``gather_frames`` lists them (a scene on disk: one image file a frame)."""
+    if isinstance(scene, PoseFreeScene):
+        return list(scene.frames)
+    return [Frame(source=Path(p), index=i, timestamp=None, name=n)
+            for i, (p, n) in enumerate(zip(scene.frame_paths, scene.names, strict=True))]
+
+
+def hold_out_case(name: str, scene: Scene | PoseFreeScene, every: int, views: int = 2, *,
+                  max_frames: int = MAX_SFM_FRAMES, options: SfmOptions | None = None) -> EvalCase:
+    """A hold-out case: the inputs' SfM and the model's views chosen on it (the module doc).
+
+    SfM sees the inputs as ``prepare_views`` gives ``reconstruct``'s frames to it (up to ``max_frames``,
+    evenly chosen beyond, decoded at most ``options.max_side`` pixels on the longer side; results
+    remembered in the process as there); the views are ``choose_overlapping`` on that SfM.
+
+    Args:
+        name: the case's name
+        scene: a scene with cameras or a pose-free one
+        every: K, at least 2: frames ``K // 2 + j·K`` are the targets
+        views: the model's views (at most the registered inputs)
+        max_frames: most input frames SfM sees
+        options: SfM settings (default :data:`SFM_OPTIONS`: one thread, repeatable)
+
+    Returns:
+        The case: sources the chosen views in input order, targets every held-out frame.
+    """
+    opts = options or SFM_OPTIONS
+    inputs, targets = hold_out_split(len(scene), every)
+    if not targets:
+        raise ValueError(f"{name}: {len(scene)} frames hold no target at hold-every {every}")
+    if len(inputs) < views:
+        raise ValueError(f"{name}: {len(inputs)} input frames at hold-every {every} cannot give {views} views")
+    frames = _scene_frames(scene)
+    where = {(f.source, f.index): i for i, f in enumerate(frames)}
+    seen = sample_views([frames[i] for i in inputs], min(max_frames, len(inputs)), "uniform")
+    seen_idx = tuple(where[(f.source, f.index)] for f in seen)
+    t0 = time.perf_counter()
+    try:
+        sfm = _cached_sfm(seen, opts)
+    except SfmError as exc:
+        raise ValueError(f"{name}: {exc}") from None
+    registered = sum(sfm.registered)
+    if registered < views:
+        raise ValueError(f"{name}: SfM registered {registered} of the {len(seen)} input frames, fewer than the "
+                         f"{views} views asked; ask fewer views")
+    picks = choose_overlapping(sfm, views)
+    positions = tuple(p.index for p in picks)
+    hold = HoldOut(every, inputs, seen_idx, sfm, positions, [p.reason for p in picks], time.perf_counter() - t0)
+    return EvalCase(name, scene, ViewSample(tuple(seen_idx[p] for p in positions), targets), hold)
 
 
 def camera_errors(pred: torch.Tensor, gt: torch.Tensor, n_src: int, scene_size: float | None = None,
@@ -525,10 +655,11 @@ class SfmCameras:
         return self.sfm.registered.index(True)
 
 
-def _network_focal(pred, sfm: SfmResult, transposed: bool) -> float | None:
-    """The network's focal length of the first source in pixels of that photo as SfM saw it (None: not usable)."""
+def _network_focal(pred, sfm: SfmResult, transposed: bool, frame: int = 0) -> float | None:
+    """The network's focal length of the first view in pixels of its photo as SfM saw it (``frame``: that
+    photo's position in ``sfm``; None: not usable)."""
     k = pred.intrinsics[0, 0].float().cpu()
-    ws, hs = sfm.sizes[0]
+    ws, hs = sfm.sizes[frame]
     if transposed:
         ws, hs = hs, ws
     h, w = pred.depth.shape[-2:]
@@ -568,14 +699,14 @@ def _registered_size(shape: tuple[int, ...], max_side: int) -> tuple[int, int]:
 
 
 def register_targets(sfm: SfmResult, placed: PlacedScene, photos: Sequence[np.ndarray], size: tuple[int, int],
-                     transposed: bool, options: SfmOptions | None = None,
+                     transposed: bool, options: SfmOptions | None = None, reference: int | None = None,
                      ) -> tuple[torch.Tensor, torch.Tensor, list[bool], list[int]]:
     """Each target photo registered against the sources' SfM alone, its camera in the placed scene.
 
     The camera is expressed as :func:`~structsplat.cameras.place.place_views` expresses a source's
     (:func:`~structsplat.cameras.place.model_space_cameras`: K scaled per axis to the model size, x and
-    y swapped where transposed; the reference source's camera as the world; translation times
-    ``placed.units_per_sfm``). The initial focal length is the reference source's SfM focal length,
+    y swapped where transposed; the reference frame's camera as the world; translation times
+    ``placed.units_per_sfm``). The initial focal length is the reference frame's SfM focal length,
     scaled to the target's size. ``sfm`` and ``placed`` are read, never changed.
 
     Args:
@@ -585,12 +716,14 @@ def register_targets(sfm: SfmResult, placed: PlacedScene, photos: Sequence[np.nd
         size: the model's (height, width)
         transposed: the views were transposed to landscape for the model
         options: SfM settings (``max_side``, feature count, threads, seed)
+        reference: position in ``sfm`` of the frame whose camera is the placed world (``place_views``: the
+            first registered view's); None: the first registered frame (the sources' own SfM)
 
     Returns:
         ``(w2c [T, 3, 4], K [T, 3, 3], registered [T], inliers [T])``, NaN where not registered.
     """
     opts = options or SfmOptions()
-    ref = sfm.registered.index(True)
+    ref = sfm.registered.index(True) if reference is None else reference
     k_ref = sfm.intrinsics[ref]
     f_ref = float(np.sqrt(k_ref[0, 0] * k_ref[1, 1]))
     ext = torch.full((len(photos), 3, 4), float("nan"))
@@ -647,6 +780,117 @@ def _with_fallback(on_sfm: SfmCameras, pred, ext: torch.Tensor, k: torch.Tensor)
     out_ext = torch.where(keep[:, None, None], on_sfm.target_extrinsics, fallback)
     out_k = torch.where(keep[:, None, None], on_sfm.target_intrinsics, k.float().cpu())
     return out_ext.to(ext.device), out_k.to(ext.device)
+
+
+def _hold_out_images(case: EvalCase, size: tuple[int, int], resample: str, rest: list[int],
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, bool]:
+    """A hold-out case's views and ``rest`` frames at the model size, the transposition decided on the
+    views alone; ground-truth cameras of views then ``rest`` in the first view's camera (None without).
+
+    Returns:
+        ``(views [S, 3, H, W], rest [R, 3, H, W], w2c [S + R, 3, 4] or None, transposed)``.
+    """
+    views = list(case.views.sources)
+    scene = case.scene
+    if isinstance(scene, PoseFreeScene):
+        a = preprocess_images(load_frames([scene.frames[i] for i in views]), size)
+        b = preprocess_images(load_frames([scene.frames[i] for i in rest]), size, transpose_portrait=a.transposed)
+        images, others, gt, transposed, other_transposed = a.images, b.images, None, a.transposed, b.transposed
+    else:
+        va = load_views(scene, views, size, rebase=False, resample=resample)
+        vb = load_views(scene, rest, size, rebase=False, resample=resample, transpose_portrait=va.transposed)
+        gt = rebase_on_first(torch.cat([va.cameras.extrinsics, vb.cameras.extrinsics]).double()).float()
+        images, others, transposed, other_transposed = va.images, vb.images, va.transposed, vb.transposed
+    if other_transposed != transposed:
+        raise ValueError(f"case {case.name!r}: the views are {'portrait' if transposed else 'landscape'} and the "
+                         "targets mostly not; hold-every needs frames of one orientation")
+    return images, others, gt, transposed
+
+
+def _target_photos(case: EvalCase) -> list[np.ndarray]:
+    """A case's target photos decoded at their own size (for registration)."""
+    if isinstance(case.scene, PoseFreeScene):
+        return load_frames([case.scene.frames[i] for i in case.views.targets])
+    return [load_image(case.scene.frame_paths[i]) for i in case.views.targets]
+
+
+def _evaluate_hold_out(model: StructSplat, case: EvalCase, hold: HoldOut, summary: EvalSummary, *,
+                       lpips: LPIPS | None, render_backend: str, device: torch.device, resample: str,
+                       refine: RefineConfig | None) -> CaseResult:
+    """One hold-out case (the module doc): the views placed on the inputs' SfM, the targets registered
+    against it, the registered ones rendered and scored."""
+    n_src, targets, names = len(case.views.sources), list(case.views.targets), case.scene.names
+    near = [nearest_inputs(t, hold.inputs) for t in targets]
+    extra = sorted({i for pair in near for i in pair} - set(case.views.sources))
+    views, rest, gt, transposed = _hold_out_images(case, model.image_size, resample, targets + extra)
+    image_of = {f: views[j] for j, f in enumerate(case.views.sources)}
+    image_of.update({f: rest[j] for j, f in enumerate(targets + extra)})
+    seconds = {"sfm": round(hold.seconds, 3)}
+    t0 = time.perf_counter()
+    src = views[None].to(device)
+    with torch.no_grad():
+        pred = model(src)
+    seconds["model"] = round(time.perf_counter() - t0, 3)
+    ref = hold.positions[0]
+    sfm = hold.sfm
+    if sfm.pair is not None:
+        focal = _network_focal(pred, sfm, transposed, ref)
+        if focal is not None:
+            try:
+                sfm = sfm.with_focal(focal)
+            except SfmError:
+                pass
+    placed = place_views(pred, sfm, list(hold.positions), transposed)
+    t0 = time.perf_counter()
+    ext, k, registered, inliers = register_targets(sfm, placed, _target_photos(case), model.image_size, transposed,
+                                                   SFM_OPTIONS, reference=ref)
+    seconds["register"] = round(time.perf_counter() - t0, 3)
+    keep = [t for t, ok in enumerate(registered) if ok]
+    if not keep:
+        raise ValueError(f"case {case.name!r}: none of its {len(targets)} targets registered against the inputs' SfM")
+    g = (placed.means.to(device), placed.quats.to(device), placed.scales.to(device), pred.opacities[0],
+         pred.colors[0])
+    ext, k = ext[keep].to(device), k[keep].to(device)
+    tar = torch.stack([image_of[targets[t]] for t in keep]).to(device)
+    refine_loss = None
+    if refine is not None:
+        r = refine_target_poses(*g, ext, k, tar, config=refine, lpips=lpips, backend=render_backend)
+        ext, refine_loss = r.extrinsics, [r.losses[0], r.losses[-1]] if r.losses else None
+    h, w = model.image_size
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        rgb, _ = render_views(*g, ext, k, h, w, render_backend)
+        m = target_metrics(rgb, tar, lpips)
+    seconds["render"] = round(time.perf_counter() - t0, 3)
+    means = summary.add(case.name, m)
+    base_psnr, base_ssim = [], []
+    for t in keep:  # the better of the two nearest inputs, by PSNR
+        shown = torch.stack([image_of[f] for f in near[t]])
+        b = target_metrics(shown, image_of[targets[t]][None].expand_as(shown), None)
+        best = int(b.psnr.argmax())
+        base_psnr.append(float(b.psnr[best]))
+        base_ssim.append(float(b.ssim[best]))
+    rot_err = pos_err = ident = None
+    geo: tuple[float | None, float | None] = (None, None)
+    per_target = None
+    if gt is not None:  # both in the first view's camera: the placed world, all views being registered
+        gt_used = torch.cat([gt[:n_src], gt[n_src:][keep]]).double().cpu()
+        used = torch.cat([placed.extrinsics, ext.cpu()]).double()
+        if len(keep) >= MIN_ATE_TARGETS:
+            errors = ate(used, gt_used, report=slice(n_src, None), fit_orientations=True)
+            rot_err, pos_err = float(errors.rotation_deg), float(errors.position)
+        geo = camera_errors(used, gt_used, n_src)
+        ident = identity_rotation_error(gt_used, n_src)
+        angles = quat_angle(matrix_to_quat(used[n_src:, :, :3]), matrix_to_quat(gt_used[n_src:, :, :3]))
+        per_target = [round(float(a), 4) for a in torch.rad2deg(angles)]
+    record = {"every": hold.every, "inputs": len(hold.inputs), "sfm_frames": len(hold.sfm_frames),
+              "sfm_registered": int(sum(hold.sfm.registered)), "view_reasons": list(hold.reasons),
+              "skipped": [names[targets[t]] for t, ok in enumerate(registered) if not ok],
+              "inliers": [int(i) for i in inliers], "rot_err_deg": per_target, "seconds": seconds}
+    return CaseResult(case.name, [names[i] for i in case.views.sources], [names[i] for i in targets],
+                      means["psnr"], means["ssim"], means["lpips"], rot_err, pos_err, refine_loss, geo[0], geo[1],
+                      None, sum(base_psnr) / len(base_psnr), sum(base_ssim) / len(base_ssim), ident, None, "sfm",
+                      len(keep), record)
 
 
 @torch.no_grad()
@@ -712,6 +956,11 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         raise ValueError("cameras 'matched' solves the target cameras itself: use align 'ours'")
     if cameras == "sfm" and align != "ours":
         raise ValueError("cameras 'sfm' registers the target cameras itself: use align 'ours'")
+    held = [c for c in cases if c.holdout is not None]
+    if held and cameras not in ("sfm", "auto"):
+        raise ValueError(f"hold-out cases register their targets with SfM: use cameras 'sfm', not {cameras!r}")
+    if held and align != "ours":
+        raise ValueError("hold-out cases register their targets with SfM: use align 'ours'")
     device = torch.device(device)
     model = model.eval().to(device)
     summary = EvalSummary()
@@ -721,6 +970,13 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         n_src = len(case.views.sources)
         if not case.views.targets:
             raise ValueError(f"case {case.name!r} has no target views")
+        if case.holdout is not None:
+            res = _evaluate_hold_out(model, case, case.holdout, summary, lpips=lpips, render_backend=render_backend, device=device,
+                                     resample=resample, refine=refine)
+            results.append(res)
+            if progress is not None:
+                progress(ci, res)
+            continue
         synthetic = isinstance(case.scene, SyntheticScene)
         if cameras == "sfm" and synthetic:
             raise ValueError(f"case {case.name!r}: a procedural scene has no photos for SfM; use cameras 'network'")
@@ -807,10 +1063,13 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
     settings = {"align": align, "refine": None if refine is None else asdict(refine),
                 "model_size": list(model.image_size), "eval_size": [256, 256], "resample": resample,
                 "lpips": "vgg" if lpips is not None else "unavailable (no LPIPS weight files given)",
-                "render_backend": render_backend, "cameras": cameras}
+                "render_backend": render_backend, "cameras": "sfm" if held and len(held) == len(cases) else cameras}
+    if held:  # one value, or the sorted values where the cases differ
+        for key, values in (("hold_every", {c.holdout.every for c in held}), ("views", {len(c.views.sources) for c in held})):
+            settings[key] = min(values) if len(values) == 1 else sorted(values)
     if cameras == "matched":
         totals["matched_solved"] = matched_solved[0] / max(matched_solved[1], 1)
-    if cameras in ("sfm", "auto"):
+    if cameras in ("sfm", "auto"):  # hold-out cases included
         on = [r for r in results if r.cameras == "sfm"]
         totals["cases_sfm"] = len(on)
         totals["targets_registered"] = sum(r.targets_registered or 0 for r in on)
