@@ -833,7 +833,7 @@ def _evaluate_hold_out(model: StructSplat, case: EvalCase, hold: HoldOut, summar
     seconds["model"] = round(time.perf_counter() - t0, 3)
     ref = hold.positions[0]
     sfm = hold.sfm
-    if sfm.pair is not None:
+    if sfm.pair is not None and sfm.focal_prior != "exif":  # as reconstruct: two views without EXIF
         focal = _network_focal(pred, sfm, transposed, ref)
         if focal is not None:
             try:
