@@ -47,7 +47,13 @@ import numpy as np
 import torch
 
 from structsplat.io.cameras import CamerasFileError, read_cameras_json
-from structsplat.io.nerfstudio import _DISTORTION_KEYS, _frame_intrinsics, _number, opengl_c2w_to_opencv
+from structsplat.io.nerfstudio import (
+    _DISTORTION_KEYS,
+    _frame_intrinsics,
+    _number,
+    frame_file_path,
+    opengl_c2w_to_opencv,
+)
 
 __all__ = ["KnownCamerasError", "KnownCameras", "read_known_cameras", "match_known_cameras"]
 
@@ -194,11 +200,7 @@ def _from_transforms(p: Path, doc: dict[str, Any]) -> KnownCameras:
         raise fail("'frames' must be a non-empty list")
     names, ks, w2cs, sizes, dists = [], [], [], [], []
     for i, frame in enumerate(frames):
-        if not isinstance(frame, dict):
-            raise fail(f"frame {i} must be an object")
-        fp = frame.get("file_path")
-        if not isinstance(fp, str) or not fp:
-            raise fail(f"frame {i} 'file_path' must be a non-empty string, got {fp!r}")
+        fp = frame_file_path(fail, frame, i)
         (fx, fy, cx, cy), w, h, _ = _frame_intrinsics(fail, doc, frame, i, True)
         dist = {}
         for key in _DISTORTION_KEYS:

@@ -154,6 +154,22 @@ def _number(c_fail, value: Any, where: str) -> float:
     return float(value)
 
 
+def frame_file_path(fail, frame: Any, i: int) -> str:
+    """Frame ``i``'s ``file_path``, checked: the frame is an object and the path a non-empty string.
+
+    Args:
+        fail: makes the error to raise from a message (it names the file)
+        frame: the frame's JSON value
+        i: its position in ``frames``
+    """
+    if not isinstance(frame, dict):
+        raise fail(f"frame {i} must be an object")
+    fp = frame.get("file_path")
+    if not isinstance(fp, str) or not fp:
+        raise fail(f"frame {i} 'file_path' must be a non-empty string, got {fp!r}")
+    return fp
+
+
 def _frame_intrinsics(fail, doc: dict[str, Any], frame: dict[str, Any], i: int,
                       allow_distortion: bool) -> tuple[list[float], int, int, bool]:
     """fx, fy, cx, cy, w, h of frame i (frame values override the top level), and distortion seen."""
@@ -222,11 +238,7 @@ def transforms_from_json(doc: Any, source: str = "transforms.json", *,
     size = None
     any_distortion = False
     for i, frame in enumerate(frames):
-        if not isinstance(frame, dict):
-            raise fail(f"frame {i} must be an object")
-        fp = frame.get("file_path")
-        if not isinstance(fp, str) or not fp:
-            raise fail(f"frame {i} 'file_path' must be a non-empty string, got {fp!r}")
+        fp = frame_file_path(fail, frame, i)
         (fx, fy, cx, cy), w, h, distorted = _frame_intrinsics(fail, doc, frame, i, allow_distortion)
         any_distortion |= distorted
         if size is None:
