@@ -35,7 +35,7 @@ def scene(path: str, views: int, model: str, seed: int) -> None:
 
     from structsplat.cameras.agreement import depth_disagreement
     from structsplat.cameras.depth_fit import fit_depth, sample_map
-    from structsplat.cameras.place import _observations, model_space_cameras
+    from structsplat.cameras.place import model_space_cameras, observations_in_model
     from structsplat.cameras.prepare import prepare_views
     from structsplat.io.preprocess import preprocess_images
     from structsplat.models.presets import create_model
@@ -60,7 +60,7 @@ def scene(path: str, views: int, model: str, seed: int) -> None:
     print("| view | points | network rank corr | network median rel | fitted rank corr | fitted median rel |")
     print("| --- | ---: | ---: | ---: | ---: | ---: |")
     for v, f in enumerate(prep.positions):
-        idx, uv = _observations(sfm, f, (h, w), pre.transposed)
+        idx, uv = observations_in_model(sfm, f, (h, w), pre.transposed)
         z = (pts[idx] @ e[v][:3, :3].T + e[v][:3, 3])[:, 2]
         order = rng.permutation(len(z))
         cut = int(0.8 * len(z))

@@ -21,7 +21,7 @@ import time
 
 
 def main() -> None:
-    from structsplat.cameras.prepare import MAX_SFM_FRAMES, _decode_small
+    from structsplat.cameras.prepare import MAX_SFM_FRAMES, decode_small
     from structsplat.cameras.sfm import SfmOptions, run_sfm
     from structsplat.io.frames import gather_frames
     from structsplat.io.sampling import sample_views
@@ -39,7 +39,7 @@ def main() -> None:
     for path in args.inputs:
         candidates = gather_frames(path)
         frames = sample_views(candidates, min(args.max_frames, len(candidates)), "uniform")
-        small = _decode_small(frames, SfmOptions().max_side)
+        small = decode_small(frames, SfmOptions().max_side)
         video = frames[0].video
         shared = video or len({im.shape[:2] for im in small}) == 1
         for features in args.features:

@@ -32,7 +32,7 @@ from structsplat.geometry.quaternions import matrix_to_quat, quat_multiply
 from .depth_fit import DepthFitOptions, fit_depth, sample_map
 from .sfm import SfmResult
 
-__all__ = ["PlacedScene", "model_space_cameras", "place_views"]
+__all__ = ["PlacedScene", "model_space_cameras", "observations_in_model", "place_views"]
 
 _SWAP = np.array([[0, 1, 0, 0], [1, 0, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=np.float64)
 
@@ -92,8 +92,18 @@ def model_space_cameras(sfm: SfmResult, frames: list[int], size: tuple[int, int]
     return np.stack(ks), np.stack(es)
 
 
-def _observations(sfm: SfmResult, f: int, size: tuple[int, int], transposed: bool) -> tuple[np.ndarray, np.ndarray]:
-    """A frame's observed point indices and their pixel positions in the model's grid."""
+def observations_in_model(sfm: SfmResult, f: int, size: tuple[int, int], transposed: bool) -> tuple[np.ndarray, np.ndarray]:
+    """A frame's observed point indices and their pixel positions in the model's grid.
+
+    Args:
+        sfm: the SfM result
+        f: the frame's position in it
+        size: the model's (height, width)
+        transposed: the views were transposed to landscape
+
+    Returns:
+        ``(point indices [K], pixel positions [K, 2])``.
+    """
     idx, xy = sfm.observations[f]
     ws, hs = sfm.sizes[f]
     h, w = size
@@ -129,7 +139,7 @@ def place_views(pred, sfm: SfmResult, frames: list[int], transposed: bool,
     # world -> the reference camera; scale from the reference view's points
     to_ref = e_sfm[ref]
     pts_ref = world_points @ to_ref[:3, :3].T + to_ref[:3, 3]
-    idx0, uv0 = _observations(sfm, frames[ref], (h, w), transposed)
+    idx0, uv0 = observations_in_model(sfm, frames[ref], (h, w), transposed)
     z0 = pts_ref[idx0, 2]
     ok = z0 > 0
     d0 = sample_map(net_depth[ref], uv0[ok])
@@ -146,7 +156,7 @@ def place_views(pred, sfm: SfmResult, frames: list[int], transposed: bool,
             e = e_sfm[i] @ inv_ref
             e[:3, 3] *= scale
             ext[i], intr[i] = e, k_sfm[i]
-            idx, uv = _observations(sfm, frames[i], (h, w), transposed)
+            idx, uv = observations_in_model(sfm, frames[i], (h, w), transposed)
             cam = (world_points[idx] @ e_sfm[i][:3, :3].T + e_sfm[i][:3, 3]) * scale
             fit = fit_depth(net_depth[i], uv, cam[:, 2], fit_options)
             depth[i] = fit.depth

@@ -36,7 +36,7 @@ from .sfm import SfmError, SfmOptions, SfmResult, run_sfm
 from .triangulate import sfm_from_known
 from .views import choose_overlapping
 
-__all__ = ["SFM_CAMERAS", "PreparedViews", "prepare_views"]
+__all__ = ["CAMERA_KEYWORDS", "SFM_CAMERAS", "PreparedViews", "cached_sfm", "decode_small", "exif_focal", "prepare_views"]
 
 #: camera choices that run SfM
 SFM_CAMERAS = ("auto", "sfm")
@@ -75,7 +75,7 @@ class PreparedViews:
         yield self.images
 
 
-def _decode_small(frames: list[Frame], max_side: int) -> list[np.ndarray]:
+def decode_small(frames: list[Frame], max_side: int) -> list[np.ndarray]:
     """The frames as uint8 RGB, shrunk to at most ``max_side`` on the longer side (videos in the decoder)."""
     import cv2
 
@@ -136,7 +136,7 @@ def prepare_views(inputs: str | os.PathLike, *, views: int | str = 2, strategy: 
     sfm_frames = sample_views(candidates, min(max_frames, max(len(pool), views)), "uniform", start=start,
                               end=end, every=every)
     try:
-        sfm = _cached_sfm(sfm_frames, opts)
+        sfm = cached_sfm(sfm_frames, opts)
     except SfmError as exc:
         if cameras == "sfm":
             raise StructsplatError(f"{os.fspath(inputs)}: {exc}; try --cameras network") from None
@@ -161,7 +161,7 @@ def _frame_key(frames: list[Frame], opts: SfmOptions) -> tuple | None:
     return files, tuple((str(f.source), f.index) for f in frames), repr(opts)
 
 
-def _cached_sfm(frames: list[Frame], opts: SfmOptions) -> SfmResult:
+def cached_sfm(frames: list[Frame], opts: SfmOptions) -> SfmResult:
     """:func:`run_sfm` on the frames, remembered for the last few inputs of this process.
 
     A loop over the same input (the Python API with other ``views``, a test suite, ``batch`` retrying)
@@ -171,7 +171,7 @@ def _cached_sfm(frames: list[Frame], opts: SfmOptions) -> SfmResult:
     key = _frame_key(frames, opts)
     hit = _CACHE.get(key) if key is not None else None
     if hit is None:
-        small = _decode_small(frames, opts.max_side)
+        small = decode_small(frames, opts.max_side)
         video = bool(frames[0].video)
         shared = video or len({im.shape[:2] for im in small}) == 1
         focal = None if video or not shared else exif_focal(frames, small[0].shape[:2])
@@ -277,7 +277,7 @@ def _known(candidates: list[Frame], cameras: str, *, views: int, strategy: str, 
     sfm_frames = sample_views(candidates, min(max_frames, max(len(pool), views)), "uniform", start=start,
                               end=end, every=every)
     at = [f.index for f in sfm_frames]  # gather_frames numbers images by their position
-    small = _decode_small(sfm_frames, opts.max_side)
+    small = decode_small(sfm_frames, opts.max_side)
     sfm = sfm_from_known(small, [f.name for f in sfm_frames], k_all[at], e_all[at], [sizes[i] for i in at],
                          options=opts)
     return _choose(sfm, sfm_frames, views, strategy, t0, auto_max)

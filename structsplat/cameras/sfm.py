@@ -36,7 +36,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-__all__ = ["SfmError", "SfmOptions", "SfmResult", "run_sfm", "two_view_sfm"]
+__all__ = ["SfmError", "SfmOptions", "SfmResult", "extract_and_match", "run_sfm", "two_view_sfm", "verified_pairs"]
 
 
 class SfmError(RuntimeError):
@@ -364,16 +364,22 @@ def _observed_descriptors(db_path: Path, files: list[str], rec) -> list[np.ndarr
     return out
 
 
+def verified_pairs(db) -> list[tuple[int, int, np.ndarray]]:
+    """Every verified image pair of an open COLMAP database: ``(image_id1, image_id2, inlier matches [M, 2])``."""
+    out = []
+    pairs = db.read_two_view_geometries()
+    items = zip(*pairs, strict=True) if isinstance(pairs, tuple) else pairs.items()
+    for pair_ids, geometry in items:
+        m = np.asarray(geometry.inlier_matches)
+        if len(m):
+            i1, i2 = pair_ids if isinstance(pair_ids, tuple) else _pair_from_id(int(pair_ids))
+            out.append((int(i1), int(i2), m))
+    return out
+
+
 def _best_pair(db) -> tuple[int, int, np.ndarray]:
     """The verified image pair with the most inlier matches: ``(image_id1, image_id2, matches [M, 2])``."""
-    best = (0, 0, np.zeros((0, 2), np.uint32))
-    pairs = db.read_two_view_geometries()
-    for (pair_ids, geometry) in zip(*pairs, strict=True) if isinstance(pairs, tuple) else pairs.items():
-        m = np.asarray(geometry.inlier_matches)
-        if len(m) > len(best[2]):
-            i1, i2 = pair_ids if isinstance(pair_ids, tuple) else _pair_from_id(int(pair_ids))
-            best = (int(i1), int(i2), m)
-    return best
+    return max(verified_pairs(db), key=lambda p: len(p[2]), default=(0, 0, np.zeros((0, 2), np.uint32)))
 
 
 def _pair_from_id(pair_id: int) -> tuple[int, int]:

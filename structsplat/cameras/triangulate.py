@@ -25,7 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .sfm import SfmOptions, SfmResult, _pair_from_id, extract_and_match
+from .sfm import SfmOptions, SfmResult, extract_and_match, verified_pairs
 
 __all__ = ["sfm_from_known"]
 
@@ -33,18 +33,6 @@ __all__ = ["sfm_from_known"]
 def _scaled(k: np.ndarray, size: tuple[int, int], to: tuple[int, int]) -> np.ndarray:
     """Intrinsics of an image of ``size`` (width, height) for the same image resized to ``to``."""
     return np.diag([to[0] / size[0], to[1] / size[1], 1.0]) @ k
-
-
-def _pairs(db) -> list[tuple[int, int, np.ndarray]]:
-    out = []
-    pairs = db.read_two_view_geometries()
-    items = zip(*pairs, strict=True) if isinstance(pairs, tuple) else pairs.items()
-    for pair_ids, geometry in items:
-        m = np.asarray(geometry.inlier_matches)
-        if len(m):
-            i1, i2 = pair_ids if isinstance(pair_ids, tuple) else _pair_from_id(int(pair_ids))
-            out.append((int(i1), int(i2), m))
-    return out
 
 
 def sfm_from_known(images: Sequence[np.ndarray], names: Sequence[str], intrinsics: np.ndarray,
@@ -82,7 +70,7 @@ def sfm_from_known(images: Sequence[np.ndarray], names: Sequence[str], intrinsic
             slot = {img.image_id: files.index(img.name) for img in db.read_all_images()}
             keypoints = {iid: np.asarray(db.read_keypoints(iid))[:, :2].astype(np.float64) for iid in slot}
             descriptors = {iid: np.asarray(db.read_descriptors(iid).data) for iid in slot}
-            pairs = _pairs(db)
+            pairs = verified_pairs(db)
         finally:
             db.close()
         points, obs_idx, obs_xy, obs_desc = [], [[] for _ in files], [[] for _ in files], [[] for _ in files]

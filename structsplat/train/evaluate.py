@@ -100,7 +100,7 @@ import torch
 
 from structsplat.camera_source import matched_scene
 from structsplat.cameras.place import PlacedScene, model_space_cameras, place_views
-from structsplat.cameras.prepare import MAX_SFM_FRAMES, _cached_sfm
+from structsplat.cameras.prepare import MAX_SFM_FRAMES, cached_sfm
 from structsplat.cameras.register import register_image
 from structsplat.cameras.sfm import SfmError, SfmOptions, SfmResult, run_sfm
 from structsplat.cameras.views import choose_overlapping
@@ -515,7 +515,7 @@ def hold_out_case(name: str, scene: Scene | PoseFreeScene, every: int, views: in
     seen_idx = tuple(where[(f.source, f.index)] for f in seen)
     t0 = time.perf_counter()
     try:
-        sfm = _cached_sfm(seen, opts)
+        sfm = cached_sfm(seen, opts)
     except SfmError as exc:
         raise ValueError(f"{name}: {exc}") from None
     registered = sum(sfm.registered)
