@@ -394,12 +394,13 @@ _EVAL_KEYS = ("psnr", "ssim", "nearest_psnr", "depth_absrel", "depth_absrel_all"
 
 
 def _held_out_eval(model: StructSplat, cases, backend: str) -> dict[str, float]:
-    """One evaluation of the held-out cases (model in eval mode, then back in train mode)."""
+    """One evaluation of the held-out cases (model in eval mode, then back in train mode), with the network's
+    own cameras: training judges the camera head too, which SfM cameras would hide."""
     from structsplat.train.evaluate import evaluate
 
     was_training = model.training
     try:
-        summary = evaluate(model, cases, align="ours", render_backend=backend,
+        summary = evaluate(model, cases, align="ours", render_backend=backend, cameras="network",
                            device=next(model.parameters()).device).summary
     finally:
         model.train(was_training)
