@@ -15,9 +15,10 @@ Given one prediction on S views and the SfM result of the frames they came from:
   through the pixel's centre, half a pixel from the integer position the network back-projects), at
   its depth times its pixel's correction; its size scales with depth over focal length and its
   orientation turns with the camera;
-- a view SfM did not register keeps the network's camera, expressed relative to the reference view
-  (the network's world is its first view's camera, in the same units), and its depth and Gaussians
-  stay as predicted.
+- a view SfM did not register keeps the network's camera: brought onto the registered views by the
+  similarity that takes their network cameras onto their SfM ones (centres and orientations; its
+  depth scaled with it) where two or more views registered, else expressed relative to the reference
+  view (the network's world is its first view's camera, in about the same units).
 """
 
 from __future__ import annotations
@@ -163,12 +164,40 @@ def place_views(pred, sfm: SfmResult, frames: list[int], transposed: bool,
             fits[i] = {"points": fit.points, "scale": round(fit.scale, 6), "levels_px": [round(x, 2) for x in fit.levels]}
         else:
             ext[i], intr[i] = net4[i] @ net_ref_inv, net_k[i]
+    reg = [i for i in range(s) if registered[i]]
+    if 2 <= len(reg) < s:
+        _align_unregistered(net4, ext, depth, net_depth, reg)
     means, quats, scales = _move(pred, net4, net_k, net_depth, ext, intr, depth)
     return PlacedScene(means=means, quats=quats, scales=scales,
                        extrinsics=torch.from_numpy(ext[:, :3]).float(), intrinsics=torch.from_numpy(intr).float(),
                        depth=torch.from_numpy(depth).float(),
                        camera_sources=["sfm" if r else "network" for r in registered], fits=fits,
                        units_per_sfm=scale)
+
+
+def _align_unregistered(net4: np.ndarray, ext: np.ndarray, depth: np.ndarray, net_depth: np.ndarray,
+                        reg: list[int]) -> None:
+    """The network's cameras of the unregistered views brought onto the registered ones, in place.
+
+    The similarity (scale, rotation, offset) that takes the registered views' network cameras onto their
+    SfM cameras, fitted on centres and orientations (:func:`structsplat.geometry.alignment.sim3_from_poses`),
+    is applied to every other view's network camera, and its depth scaled by the similarity's scale.
+    """
+    from structsplat.geometry.alignment import sim3_from_poses
+
+    c2w_net = torch.from_numpy(np.linalg.inv(net4))
+    c2w_new = torch.from_numpy(np.linalg.inv(ext[reg]))
+    scale, rot, offset = sim3_from_poses(c2w_net[reg, :3, 3], c2w_new[:, :3, 3], c2w_net[reg, :3, :3],
+                                         c2w_new[:, :3, :3], with_scale=True)
+    sc, q, d = float(scale), rot.numpy(), offset.numpy()
+    for i in range(len(ext)):
+        if i in reg:
+            continue
+        c2w = np.eye(4)
+        c2w[:3, :3] = q @ c2w_net[i, :3, :3].numpy()
+        c2w[:3, 3] = sc * q @ c2w_net[i, :3, 3].numpy() + d
+        ext[i] = np.linalg.inv(c2w)
+        depth[i] = net_depth[i] * sc
 
 
 def _move(pred, net4: np.ndarray, net_k: np.ndarray, net_depth: np.ndarray, ext: np.ndarray, intr: np.ndarray,

@@ -61,6 +61,7 @@ __all__ = [
     "align_cameras",
     "align_pose_encodings",
     "umeyama_sim3",
+    "sim3_from_poses",
     "ATEResult",
     "ate",
 ]
@@ -294,7 +295,7 @@ class ATEResult:
     translation: torch.Tensor
 
 
-def _sim3_from_poses(
+def sim3_from_poses(
     centres_pred: torch.Tensor, centres_gt: torch.Tensor, c2w_pred: torch.Tensor, c2w_gt: torch.Tensor,
     with_scale: bool,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -401,7 +402,7 @@ def ate(
         rotation = torch.eye(3, dtype=centres_pred.dtype, device=centres_pred.device).expand(batch + (3, 3))
         translation = torch.zeros(batch + (3,), dtype=centres_pred.dtype, device=centres_pred.device)
     elif fit_orientations:
-        scale, rotation, translation = _sim3_from_poses(
+        scale, rotation, translation = sim3_from_poses(
             centres_pred, centres_gt, r_c2w_pred, r_c2w_gt, with_scale=align == "sim3"
         )
     else:
