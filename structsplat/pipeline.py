@@ -22,7 +22,7 @@ import torch
 
 from structsplat.allocator import active as active_allocator
 from structsplat.camera_source import CAMERA_CHOICES, choose_cameras, matched_scene
-from structsplat.cameras.place import place_views
+from structsplat.cameras.place import place_prediction
 from structsplat.cameras.prepare import SFM_CAMERAS, PreparedViews, prepare_views
 from structsplat.cpu import bf16_slow_note, cpu_info
 from structsplat.errors import PartialOutputError, StructsplatError
@@ -279,10 +279,7 @@ def reconstruct(inputs: str | os.PathLike, *, views: int | str = 2, strategy: st
     extrinsics, intrinsics, depths, solve = pred.extrinsics[0].float(), pred.intrinsics[0].float(), pred.depth[0], None
     camera_sources = ["network"] * s
     if camera_mode in ("sfm", "known"):
-        sfm = prepared.sfm
-        if sfm.pair is not None and sfm.focal_prior != "exif":  # two views without EXIF: the network's focal
-            sfm = sfm.with_focal(_sfm_focal(pred, prepared, pre))
-        placed = place_views(pred, sfm, prepared.positions, pre.transposed)
+        sfm, placed = place_prediction(pred, prepared.sfm, prepared.positions, pre.transposed)
         gaussians = replace(gaussians, means=placed.means.to(gaussians.means), quats=placed.quats.to(gaussians.quats),
                             scales=placed.scales.to(gaussians.scales))
         extrinsics, intrinsics, depths = placed.extrinsics, placed.intrinsics, placed.depth
@@ -363,18 +360,6 @@ def load_views(inputs: str | os.PathLike, *, views: int | str = 2, strategy: str
     """
     return prepare_views(inputs, views=views, strategy=strategy, start=start, end=end, every=every,
                          skip_bad=skip_bad, cameras=cameras, max_views=max_views)
-
-
-def _sfm_focal(pred, prepared: PreparedViews, pre) -> float | None:
-    """The network's focal length of the first view, in pixels of the frame as SfM saw it (the two-view
-    prior; None where the network's is not a focal length, and the two-view solve keeps COLMAP's prior)."""
-    k = pred.intrinsics[0, 0].float().cpu()
-    ws, hs = prepared.sfm.sizes[prepared.positions[0]]
-    if pre.transposed:
-        ws, hs = hs, ws
-    h, w = pre.size
-    focal = float(0.5 * (k[0, 0] * ws / w + k[1, 1] * hs / h))
-    return focal if np.isfinite(focal) and focal > 0 else None
 
 
 def _depths_in_own_view(means: torch.Tensor, extrinsics: torch.Tensor, s: int) -> torch.Tensor:

@@ -31,9 +31,10 @@ import torch
 from structsplat.geometry.quaternions import matrix_to_quat, quat_multiply
 
 from .depth_fit import DepthFitOptions, fit_depth, sample_map
-from .sfm import SfmResult
+from .sfm import SfmError, SfmResult
 
-__all__ = ["PlacedScene", "model_space_cameras", "observations_in_model", "place_views"]
+__all__ = ["PlacedScene", "model_space_cameras", "network_focal", "observations_in_model", "place_prediction",
+           "place_views"]
 
 _SWAP = np.array([[0, 1, 0, 0], [1, 0, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=np.float64)
 
@@ -111,6 +112,48 @@ def observations_in_model(sfm: SfmResult, f: int, size: tuple[int, int], transpo
     if transposed:
         xy, ws, hs = xy[:, ::-1], hs, ws
     return idx, xy * np.array([w / ws, h / hs])
+
+
+def network_focal(pred, sfm: SfmResult, frame: int, transposed: bool) -> float | None:
+    """The network's focal length of the first view, in pixels of its frame as SfM saw it.
+
+    Args:
+        pred: the prediction (batch size 1)
+        sfm: the SfM result
+        frame: the first view's position in ``sfm``
+        transposed: the views were transposed to landscape
+
+    Returns:
+        The focal length, or None where the network's is not one (not finite or not positive).
+    """
+    k = pred.intrinsics[0, 0].float().cpu()
+    ws, hs = sfm.sizes[frame]
+    if transposed:
+        ws, hs = hs, ws
+    h, w = pred.depth.shape[-2:]
+    focal = float(0.5 * (k[0, 0] * ws / w + k[1, 1] * hs / h))
+    return focal if np.isfinite(focal) and focal > 0 else None
+
+
+def place_prediction(pred, sfm: SfmResult, frames: list[int], transposed: bool,
+                     fit_options: DepthFitOptions | None = None) -> tuple[SfmResult, PlacedScene]:
+    """:func:`place_views` after the two-view rule, the one ``reconstruct`` and ``eval`` share.
+
+    A two-view result whose focal length is no EXIF prior is solved again with the network's focal length
+    (:func:`network_focal`) as the prior; where that fails, or the network's is not a focal length, it is
+    kept as it is.
+
+    Returns:
+        ``(the SfM the views were placed with, the placed scene)``.
+    """
+    if sfm.pair is not None and sfm.focal_prior != "exif":
+        focal = network_focal(pred, sfm, frames[0], transposed)
+        if focal is not None:
+            try:
+                sfm = sfm.with_focal(focal)
+            except SfmError:
+                pass
+    return sfm, place_views(pred, sfm, frames, transposed, fit_options)
 
 
 def place_views(pred, sfm: SfmResult, frames: list[int], transposed: bool,

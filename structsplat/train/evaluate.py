@@ -99,7 +99,7 @@ import numpy as np
 import torch
 
 from structsplat.camera_source import matched_scene
-from structsplat.cameras.place import PlacedScene, model_space_cameras, place_views
+from structsplat.cameras.place import PlacedScene, model_space_cameras, place_prediction
 from structsplat.cameras.prepare import MAX_SFM_FRAMES, cached_sfm
 from structsplat.cameras.register import register_image
 from structsplat.cameras.sfm import SfmError, SfmOptions, SfmResult, run_sfm
@@ -143,10 +143,8 @@ MATCH_DETAIL = 2  # cameras="matched": keypoints on the views at twice the model
 RESAMPLE_MODES = ("official", "area")
 #: cases with fewer targets report no ATE (None)
 MIN_ATE_TARGETS = 3
-#: SfM settings of ``cameras="sfm"``: one thread, since COLMAP's match verification and two-view RANSAC
-#: draw from per-thread random generators, so that on several threads the verified matches (and every
-#: number after them) change from run to run; on one they repeat
-SFM_OPTIONS = SfmOptions(threads=1)
+#: SfM settings of ``cameras="sfm"``: reconstruct's (one thread, so that runs repeat: ``SfmOptions.threads``)
+SFM_OPTIONS = SfmOptions()
 
 
 @dataclass
@@ -655,23 +653,11 @@ class SfmCameras:
         return self.sfm.registered.index(True)
 
 
-def _network_focal(pred, sfm: SfmResult, transposed: bool, frame: int = 0) -> float | None:
-    """The network's focal length of the first view in pixels of its photo as SfM saw it (``frame``: that
-    photo's position in ``sfm``; None: not usable)."""
-    k = pred.intrinsics[0, 0].float().cpu()
-    ws, hs = sfm.sizes[frame]
-    if transposed:
-        ws, hs = hs, ws
-    h, w = pred.depth.shape[-2:]
-    f = float(0.5 * (k[0, 0] * ws / w + k[1, 1] * hs / h))
-    return f if np.isfinite(f) and f > 0 else None
-
-
 def place_sources(pred, sfm: SfmResult, transposed: bool) -> tuple[SfmResult, PlacedScene]:
     """The sources' prediction placed on the SfM of their photos (``reconstruct``'s SfM placement).
 
-    A two-view result is solved again with the network's focal length as the prior (kept as it is
-    where that fails or the focal length is not positive).
+    The sources are placed as ``reconstruct`` places its views (:func:`structsplat.cameras.place.place_prediction`:
+    a two-view result without an EXIF prior solved again with the network's focal length).
 
     Args:
         pred: the model's prediction on the S sources, batch size 1
@@ -681,14 +667,7 @@ def place_sources(pred, sfm: SfmResult, transposed: bool) -> tuple[SfmResult, Pl
     Returns:
         ``(the SfM the sources were placed with, the placed scene)``.
     """
-    if sfm.pair is not None:
-        focal = _network_focal(pred, sfm, transposed)
-        if focal is not None:
-            try:
-                sfm = sfm.with_focal(focal)
-            except SfmError:
-                pass
-    return sfm, place_views(pred, sfm, list(range(pred.depth.shape[1])), transposed)
+    return place_prediction(pred, sfm, list(range(pred.depth.shape[1])), transposed)
 
 
 def _registered_size(shape: tuple[int, ...], max_side: int) -> tuple[int, int]:
@@ -832,15 +811,7 @@ def _evaluate_hold_out(model: StructSplat, case: EvalCase, hold: HoldOut, summar
         pred = model(src)
     seconds["model"] = round(time.perf_counter() - t0, 3)
     ref = hold.positions[0]
-    sfm = hold.sfm
-    if sfm.pair is not None and sfm.focal_prior != "exif":  # as reconstruct: two views without EXIF
-        focal = _network_focal(pred, sfm, transposed, ref)
-        if focal is not None:
-            try:
-                sfm = sfm.with_focal(focal)
-            except SfmError:
-                pass
-    placed = place_views(pred, sfm, list(hold.positions), transposed)
+    sfm, placed = place_prediction(pred, hold.sfm, list(hold.positions), transposed)
     t0 = time.perf_counter()
     ext, k, registered, inliers = register_targets(sfm, placed, _target_photos(case), model.image_size, transposed,
                                                    SFM_OPTIONS, reference=ref)
