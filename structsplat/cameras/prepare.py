@@ -23,10 +23,10 @@ import os
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
+from structsplat.data.scenes import image_size
 from structsplat.errors import StructsplatError
 from structsplat.io.frames import DECODE_MIN_SIDE, Frame, gather_frames, load_frames, load_image, with_reason
 from structsplat.io.sampling import check_distinct, in_range, sample_views
@@ -36,7 +36,8 @@ from .sfm import SfmError, SfmOptions, SfmResult, run_sfm
 from .triangulate import sfm_from_known
 from .views import choose_overlapping
 
-__all__ = ["CAMERA_KEYWORDS", "SFM_CAMERAS", "PreparedViews", "cached_sfm", "decode_small", "exif_focal", "prepare_views"]
+__all__ = ["CAMERA_KEYWORDS", "SFM_CAMERAS", "PreparedViews", "cached_sfm", "decode_small", "exif_focal",
+           "prepare_views"]
 
 #: camera choices that run SfM
 SFM_CAMERAS = ("auto", "sfm")
@@ -132,9 +133,7 @@ def prepare_views(inputs: str | os.PathLike, *, views: int | str = 2, strategy: 
         return _sampled(candidates, views, "uniform" if strategy == "auto" else strategy, start, end, every)
     t0 = time.perf_counter()
     opts = sfm_options or SfmOptions()
-    pool = in_range(candidates, start, end)[::every]
-    sfm_frames = sample_views(candidates, min(max_frames, max(len(pool), views)), "uniform", start=start,
-                              end=end, every=every)
+    sfm_frames = _sfm_frames(candidates, views, start, end, every, max_frames)
     try:
         sfm = cached_sfm(sfm_frames, opts)
     except SfmError as exc:
@@ -253,16 +252,6 @@ def _choose(sfm: SfmResult, sfm_frames: list[Frame], views: int, strategy: str, 
     return PreparedViews(chosen, images, sfm, sfm_frames, positions, notes, time.perf_counter() - t0)
 
 
-def image_size(path: Path) -> tuple[int, int]:
-    """(width, height) of a photo as it is read upright (EXIF orientation applied), from its header."""
-    from PIL import Image
-
-    with Image.open(path) as im:
-        w, h = im.size
-        orientation = im.getexif().get(0x0112, 1)
-    return (h, w) if orientation in (5, 6, 7, 8) else (w, h)
-
-
 def _known(candidates: list[Frame], cameras: str, *, views: int, strategy: str, start, end, every: int,
            opts: SfmOptions, max_frames: int, auto_max: int | None) -> PreparedViews:
     """Views of an input whose cameras a file gives (the module doc)."""
@@ -271,16 +260,21 @@ def _known(candidates: list[Frame], cameras: str, *, views: int, strategy: str, 
         raise StructsplatError(f"--cameras {cameras}: the input is a video; cameras from a file need the images "
                                "they name (extract the frames to a folder first)")
     known = read_known_cameras(cameras)
-    sizes = [image_size(f.source) for f in candidates]
+    sizes = [(w, h) for h, w in (image_size(f.source) for f in candidates)]  # as decoded: EXIF applied
     k_all, e_all = match_known_cameras(known, [f.source for f in candidates], sizes)
-    pool = in_range(candidates, start, end)[::every]
-    sfm_frames = sample_views(candidates, min(max_frames, max(len(pool), views)), "uniform", start=start,
-                              end=end, every=every)
+    sfm_frames = _sfm_frames(candidates, views, start, end, every, max_frames)
     at = [f.index for f in sfm_frames]  # gather_frames numbers images by their position
     small = decode_small(sfm_frames, opts.max_side)
     sfm = sfm_from_known(small, [f.name for f in sfm_frames], k_all[at], e_all[at], [sizes[i] for i in at],
                          options=opts)
     return _choose(sfm, sfm_frames, views, strategy, t0, auto_max)
+
+
+def _sfm_frames(candidates: list[Frame], views: int, start, end, every: int, max_frames: int) -> list[Frame]:
+    """The frames SfM sees: every frame the range and ``every`` keep, evenly chosen beyond ``max_frames``."""
+    pool = in_range(candidates, start, end)[::every]
+    return sample_views(candidates, min(max_frames, max(len(pool), views)), "uniform", start=start, end=end,
+                        every=every)
 
 
 def _sampled(candidates: list[Frame], views: int, strategy: str, start, end, every: int) -> PreparedViews:
