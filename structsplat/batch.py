@@ -152,7 +152,7 @@ def run_batch(inputs: list[str], root: str | os.PathLike, *, model: LoadedModel 
     root = Path(root)
     items, todo = plan_batch(inputs, root)
     ropts = dict(reconstruct_options or {})
-    view_keys = ("views", "strategy", "start", "end", "every", "skip_bad", "cameras")
+    view_keys = ("views", "strategy", "start", "end", "every", "skip_bad", "cameras", "max_views")
     view_opts = {k: ropts[k] for k in view_keys if k in ropts}
     task = reporter.task(f"batch ({len(todo)} to do, {len(items) - len(todo)} done before)", total=len(todo))
     pool = ThreadPoolExecutor(max_workers=workers) if workers > 0 else None

@@ -190,7 +190,7 @@ def reconstruct(inputs: str | os.PathLike, *, views: int | str = 2, strategy: st
                 start: int | float | str | None = None, end: int | float | str | None = None, every: int = 1,
                 model: str | os.PathLike | LoadedModel | None = None, weights=None, device: str = "auto",
                 dtype: str = "auto", prune: PruneOptions | None = None, skip_bad: bool = False,
-                low_memory: bool = False, cameras: str = "auto",
+                low_memory: bool = False, cameras: str = "auto", max_views: int | None = None,
                 reporter: Reporter | None = None,
                 prepared: PreparedViews | tuple[list[Frame], list[np.ndarray]] | None = None,
                 prepared_seconds: float | None = None) -> Reconstruction:
@@ -217,6 +217,7 @@ def reconstruct(inputs: str | os.PathLike, *, views: int | str = 2, strategy: st
             (see ``head_view_by_view``)
         cameras: "auto" (SfM where it registers, the network's cameras elsewhere), "sfm" (SfM or fail),
             "network" or "matched" (:mod:`structsplat.camera_source`)
+        max_views: the most views ``views="auto"`` gives (None: :func:`auto_view_limit` of the model)
         reporter: progress reporter
         prepared: the views from :func:`load_views` (decoded ahead, e.g. by ``batch``; a plain
             ``(frames, images)`` pair has no SfM)
@@ -241,12 +242,9 @@ def reconstruct(inputs: str | os.PathLike, *, views: int | str = 2, strategy: st
     if prepared is None:
         stage = "structure from motion" if cameras in SFM_CAMERAS else "decoding views"
         task = reporter.task(stage, total=1)
-        budget = 8
-        if views == "auto":
-            dev_guess = resolve_device(device)
-            budget = auto_views(loaded.name, str(dev_guess), str(dtype_choice(dtype, dev_guess)[0]).removeprefix("torch."))[0]
+        limit = max_views if max_views is not None else auto_view_limit(loaded, device, dtype)
         prepared = prepare_views(inputs, views=views, strategy=strategy, start=start, end=end, every=every,
-                                 skip_bad=skip_bad, cameras=cameras, max_views=budget)
+                                 skip_bad=skip_bad, cameras=cameras, max_views=limit)
         reporter.done(task)
     if not isinstance(prepared, PreparedViews):
         prepared = PreparedViews(*prepared)
@@ -347,6 +345,19 @@ def _check_cameras(cameras: Cameras, model_name: str) -> None:
         if not bool(torch.isfinite(cameras.extrinsics[i]).all()):
             raise StructsplatError(f"model {model_name}: predicted camera {cameras.names[i]!r} has a non-finite "
                                    "pose; are these the model's trained weights?")
+
+
+def auto_view_limit(model: str | os.PathLike | LoadedModel | None, device: str = "auto", dtype: str = "auto") -> int:
+    """The most views ``--views auto`` gives this model on this device (:func:`structsplat.models.view_budget.auto_views`).
+
+    Args:
+        model: a preset or checkpoint name ("auto" or None as ``--model auto``), or a loaded model
+        device: "auto", "cpu" or "cuda[:N]"
+        dtype: "auto", "fp32" or "bf16"
+    """
+    name = model.name if isinstance(model, LoadedModel) else str(model if model is not None else AUTO_MODEL)
+    dev = resolve_device(device)
+    return auto_views(name, str(dev), str(dtype_choice(dtype, dev)[0]).removeprefix("torch."))[0]
 
 
 def load_views(inputs: str | os.PathLike, *, views: int | str = 2, strategy: str = "auto",

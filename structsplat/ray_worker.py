@@ -179,7 +179,7 @@ class SceneWorker:
             if report.is_file():  # an earlier attempt published it, then its worker died before answering
                 return _resumed(result, report, t0)
         ropts = dict(task.reconstruct_options)
-        view_keys = ("views", "strategy", "start", "end", "every", "skip_bad", "cameras")
+        view_keys = ("views", "strategy", "start", "end", "every", "skip_bad", "cameras", "max_views")
         try:
             t = time.perf_counter()
             prepared = load_views(task.input, **{k: ropts[k] for k in view_keys if k in ropts})

@@ -68,8 +68,10 @@ def batch(
         from structsplat.models.presets import create_model
 
         fly = None if no_flythrough else FlythroughOptions(frames=frames, backend=backend)
+        from structsplat.pipeline import auto_view_limit
+
         ropts = {"views": views, "strategy": strategy, "device": device, "dtype": dtype, "low_memory": low_memory,
-                 "cameras": cameras}
+                 "cameras": cameras, "max_views": auto_view_limit(model, device, dtype)}
         sopts = {"flythrough": fly, "preview": not no_preview, "viewer": not no_viewer}
         if ray is not None:
             from structsplat.batch_ray import RayOptions, run_batch_ray

@@ -68,25 +68,20 @@ def reconstruct(
     def job(reporter):
         from structsplat.errors import PartialOutputError
         from structsplat.flythrough import FlythroughOptions
-        from structsplat.pipeline import dumps, load_views, summary
+        from structsplat.pipeline import auto_view_limit, dumps, load_views, summary
         from structsplat.pipeline import reconstruct as run
         from structsplat.postprocess import PruneOptions
 
         t0 = time.perf_counter()
         task = reporter.task("structure from motion" if cameras in ("auto", "sfm") else "decoding views", total=1)
-        budget = 8
-        if views == "auto":
-            from structsplat.models.view_budget import auto_views
-            from structsplat.pipeline import dtype_choice, resolve_device
-
-            dev = resolve_device(device)
-            budget = auto_views(model, str(dev), str(dtype_choice(dtype, dev)[0]).removeprefix("torch."))[0]
+        limit = auto_view_limit(model, device, dtype)
         prepared = load_views(input, views=views, strategy=strategy, start=start, end=end, every=every,
-                              skip_bad=skip_bad, cameras=cameras, max_views=budget)
+                              skip_bad=skip_bad, cameras=cameras, max_views=limit)
         reporter.done(task)
         rec = run(input, views=views, strategy=strategy, start=start, end=end, every=every, model=model,
                   device=device, dtype=dtype, skip_bad=skip_bad, reporter=reporter, low_memory=low_memory,
-                  cameras=cameras, prune=PruneOptions(min_opacity, border, far_percentile, max_gaussians),
+                  cameras=cameras, max_views=limit,
+                  prune=PruneOptions(min_opacity, border, far_percentile, max_gaussians),
                   prepared=prepared, prepared_seconds=time.perf_counter() - t0)
         _print_frames(rec, quiet or json_out)
         fly = None if no_flythrough else FlythroughOptions(trajectory, frames, fps, fly_size, depth_video, backend)
