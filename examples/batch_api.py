@@ -3,10 +3,11 @@
 Loads the model once and reconstructs every scene folder (or video) under a root, writing one
 output folder per input. Usage:
 
-    python examples/batch_api.py INPUT_ROOT OUTPUT_ROOT [--model NAME_OR_CHECKPOINT]
+    python examples/batch_api.py INPUT_ROOT OUTPUT_ROOT [--model NAME_OR_CHECKPOINT] [--views N]
 
-With no official weights on this machine, pass a checkpoint of ours, for example one written by
-``structsplat.models.presets.save_checkpoint``.
+``--model auto`` (the default) takes the official model when its weights are in the local
+huggingface_hub cache and the bundled structsplat-lite otherwise; a preset name, a checkpoint folder
+or an ``hf://`` id picks one. A scene whose output folder has a ``report.json`` is skipped.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("inputs", type=Path)
     parser.add_argument("outputs", type=Path)
-    parser.add_argument("--model", default="structsplat-dl3dv")
+    parser.add_argument("--model", default="auto")
     parser.add_argument("--views", type=int, default=2)
     args = parser.parse_args()
 

@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint", type=Path, help="the lite run folder (its latest checkpoint) or a checkpoint folder")
     ap.add_argument("--out", type=Path, default=BUNDLED_DIR, help="output folder (default: the package's)")
-    ap.add_argument("--config", default="examples/train_lite.yaml", help="the config the run trained with")
+    ap.add_argument("--config", default="recipes/lite/scratch.yaml", help="the config the run trained with")
     ap.add_argument("--after", type=Path, action="append", default=[], metavar="RUN",
                     help="a run this one descends from (--resume-from RUN/checkpoints/step_N), oldest first; "
                          "repeat for a chain: their CPU-hours to those steps are added, and the record names "
@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--after-step", type=int, action="append", default=[],
                     help="the step of each --after the next stage started from")
     ap.add_argument("--after-config", action="append", default=[],
-                    help="the config of each --after (default examples/train_lite.yaml for all)")
+                    help="the config of each --after (default recipes/lite/scratch.yaml for all)")
     ap.add_argument("--after-overrides", action="append", default=[],
                     help="the command-line overrides of each --after stage (--after-overrides=\"--steps=6400 ...\"; empty for none; default none for all)")
     ap.add_argument("--from-record", type=Path, default=None, metavar="JSON",
@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     if len(args.after) != len(args.after_step):
         print("--after and --after-step go together, one --after-step for each --after", file=sys.stderr)
         return 2
-    configs = args.after_config or ["examples/train_lite.yaml"] * len(args.after)
+    configs = args.after_config or ["recipes/lite/scratch.yaml"] * len(args.after)
     if len(configs) != len(args.after):
         print("give --after-config for every --after, or for none", file=sys.stderr)
         return 2

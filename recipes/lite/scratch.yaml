@@ -1,9 +1,7 @@
-# structsplat-lite: the bundled default model, trained from scratch on procedural scenes (CPU, hours).
-#   structsplat train examples/train_lite.yaml            # start (writes runs/lite/)
-#   structsplat train examples/train_lite.yaml --resume   # continue after any stop
-# Then export the last checkpoint as the bundled weights:
-#   python tools/export_lite.py runs/lite
-# Every key is documented in structsplat/train/config.py; deviations from the paper in docs/training.md.
+# structsplat-lite, stage 1 of the shipped weights (steps 0-1600): every tower from random weights on
+# procedural scenes, rendering + camera + depth loss. recipes/lite/reproduce.sh runs it with
+# --stop_after=1600 and goes on with gtcam.yaml. Every key: structsplat/train/config.py; the deviations
+# from the paper's recipe: docs/training.md.
 model:
   preset: structsplat-lite
   weights: random
@@ -15,12 +13,12 @@ data:
   gap: 10
   num_targets: 4
   synthetic_frames: 24
-  synthetic_mipmap: false         # point-sampled textures, as this run was drawn (before session 7)
+  synthetic_mipmap: false         # point-sampled textures, as stage 1 was drawn (the default is mipmapped)
   seed: 0
 loss:
   mse: 1.0
   ssim: 0.1
-  lpips: 0.0        # no LPIPS weights on this machine
+  lpips: 0.0        # no LPIPS: its VGG weights were not available to the training runs
   depth: 0.1
   camera: 1.0       # ground-truth pose encodings (synthetic)
   depth_gt: 1.0     # ground-truth source depths (synthetic)
@@ -37,8 +35,8 @@ log_every: 10
 ckpt_every: 100
 keep_checkpoints: 2
 device: cpu
-precision: bf16     # autocast; ~1.4x faster a step here (AMX). On a CPU without native bf16 resume with --precision=fp32
+precision: bf16     # autocast (native on AMX / AVX512-BF16 CPUs); elsewhere pass --precision=fp32
 tensorboard: false
-output_dir: runs/lite
+output_dir: runs/lite/1
 eval_every: 250                          # held-out evaluation logged to metrics.jsonl (learning curves)
 eval_data: ["synthetic:1000000+8"]       # held-out seeds (the quality bench uses 1000000+50)
