@@ -15,6 +15,7 @@ and, for reference, one sequential decode of every frame. Run: ``python bench/vi
 from __future__ import annotations
 
 import argparse
+import tempfile
 import time
 from pathlib import Path
 
@@ -69,7 +70,7 @@ def main() -> None:
     parser.add_argument("--strategies", nargs="+", default=["uniform", "sharp", "spread"])
     parser.add_argument("--max-candidates", type=int, default=300)
     args = parser.parse_args()
-    path = make_video(Path(f"/tmp/structsplat_bench/synthetic_1080p_{SECONDS}s_gop{args.gop}.mp4"), args.gop)
+    path = make_video(Path(tempfile.gettempdir()) / "structsplat_bench" / f"synthetic_1080p_{SECONDS}s_gop{args.gop}.mp4", args.gop)
     info = probe_video(path)
     print(f"video: {info.width}x{info.height}, {info.n_frames} frames, {info.fps:g} fps, "
           f"{info.duration:.1f} s, keyframe every {args.gop} frames")
