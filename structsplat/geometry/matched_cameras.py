@@ -4,53 +4,29 @@ The network predicts every view's depth and camera; when its camera head is weak
 trained from scratch on a CPU: ``docs/training.md``) the depths are still informative, and a
 camera can be solved from them the way a visual-odometry front end does: SIFT matches between a view
 and views already placed, 3-D points from the placed views' depths, and a perspective-n-point pose
-(OpenCV's EPnP inside RANSAC, then Levenberg-Marquardt on the inliers). The same idea as VGGT's demo
-refining its predicted cameras by bundle adjustment on tracked points; this is the light version
-(keypoints on 336×588 copies for the demo's two views; with the ASIFT second try its second view
-gets, 2.4 s on 2 cores of an AMD EPYC, 4.2–4.3 s before the matching went through a matrix product
-and the focal grid onto threads, session 14).
+(OpenCV's EPnP inside RANSAC, then Levenberg-Marquardt on the inliers). This is the light version of
+VGGT's demo refining its predicted cameras by bundle adjustment on tracked points.
 
 What is solved, per view:
 
 - **pose** from PnP against the 3-D points of the views placed before it;
 - **focal length**: the predicted intrinsics times one factor in 0.7–1.4, searched on a log grid
-  and then a finer one for the least truncated squared reprojection error (MSAC's cost; PnP from
-  depth observes the focal length through the rotation; the lite network's fields of view are often
-  20 % off). Source views share one factor (found on the first view pair that solves); each target
-  view gets its own;
+  and then a finer one for the least truncated squared reprojection error (MSAC's cost; the lite
+  network's fields of view are often 20 % off). Source views share one factor (found on the first
+  view pair that solves); each target view gets its own;
 - **depth scale** of each source view: the median ratio of its matched points' depths in the solved
   pose to its own predicted depths, so that every view's Gaussians agree in scale with the first's.
 
 A source view PnP does not place (too few inliers, a depth scale beyond ``max_depth_scale``, or the
 reverse check) is tried once more from the **essential matrix** of its matches with the placed view it
-shares the most with (OpenCV's five-point RANSAC; of its four decompositions, the one with the most
-points in front of both cameras): its rotation and the direction of
-its move come from the matches alone, the length of the move from the placed view's depths at the
-triangulated points (the median ratio), and the pose is kept only when those depths agree with the
-triangulation up to that one factor (``essential_max_spread``). It needs the depth right in scale
-only, not in shape. On 50 development scenes (seeds 3 000 000+, neither training nor held-out; the
-step-6400 weights) PnP left 24 second sources unplaced; the fallback placed 8 of them, 2.2–7.4° off
-(one 22.6°) where the network's camera was the whole turn (10–46°) off. With it the development
-cases' target PSNR rose from 22.82 to 23.69 dB, and on the held-out cases from 24.23 to 24.81 dB
-(rotation 6.20° either way: the targets were already placed against the first source).
-
-A view that SIFT leaves unplaced (sources after both tries, targets after PnP) gets a **second try with
-ASIFT keypoints** (affine-simulated SIFT, OpenCV's ``AffineFeature``; ``affine_tilt``): surfaces seen
-from directions 40–60° apart match there where plain SIFT finds a few dozen matches, at 3–10× its
-detection time, so it runs only for the views that need it, on copies at most twice the model size
-(0.5 s a view at 224×392). Views SIFT places are never touched. On 30 development scenes it cut the
-targets left to the network's camera from 12 to 4 of 90 and their mean rotation error from 7.57° to
-5.59°; on the 50 held-out cases the views solved rose from 86 to 97 %, the target PSNR from 24.89 to
-25.52 dB and the rotation error fell from 6.06° to 5.75° at one thread (at two: 24.87 → 25.33 dB,
-6.08° → 5.93°; step-8800 weights, ``docs/benchmarks.md``, session 11). Used for every view (session 9), ASIFT had made the held-out rotation worse.
-
-A target that no source places is **turned from a placed target** it overlaps (``chain_min_inliers``):
-its rotation is the neighbour's times their relative turn, from the essential matrix of their matches
-or, where the two views turned more than they moved, from their homography; its focal length and
-centre are the neighbour's. On 40 development scenes (seeds 3 000 000+, step-8800 weights, one thread)
-it took the mean target rotation error from 6.06° to 4.69° (session 13, ``docs/training.md``).
-
-The target solve is in :mod:`structsplat.geometry.target_cameras`.
+shares the most with: rotation and direction of the move from the matches, the length of the move
+from the placed view's depths at the triangulated points, kept only when those depths agree with the
+triangulation up to that one factor (``essential_max_spread``); it needs the depth right in scale only.
+A view SIFT leaves unplaced gets a **second try with ASIFT keypoints** (``affine_tilt``), which match
+across wider turns at several times the detection time, so only those views pay for it. A target that
+no source places is **turned from a placed target** it overlaps (``chain_min_inliers``), by the
+essential matrix or homography of their matches. The target solve is in
+:mod:`structsplat.geometry.target_cameras`; figures are in ``docs/benchmarks.md`` ("structsplat-lite").
 
 A view that none of this places keeps the network's camera (and depth scale 1); ``solved`` says which
 did, ``method`` how and ``keypoints`` with which. The first view is the reference and keeps the
