@@ -5,7 +5,7 @@ Run: ``python bench/lite_quality.py [--model structsplat-lite|CHECKPOINT] [--cas
 Held-out cases are the procedural scenes ``synthetic:1000000+N`` (training uses seeds below
 900000): sources at frames 0 and 10, 2 to 4 targets between (by seed), the paper's protocol
 (:func:`structsplat.train.evaluate.evaluate`, two-stream camera alignment, 256×256 centre crops)
-at the model's size, textures mipmapped (``--point-sampled``: as drawn before session 7). For each
+at the model's size, textures mipmapped (``--point-sampled``: as stage 1 of the recipe drew them). For each
 model it prints target PSNR and SSIM, the nearest-source baseline
 (the closest source image shown at the target), source depth AbsRel (median-scaled; over the pixels
 that see a surface, and over every pixel with the sky dome at its drawn radius), and the
@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-fox", action="store_true", help="skip examples/fox")
     ap.add_argument("--no-video", action="store_true", help="skip examples/apple_video/apple.mp4")
     ap.add_argument("--point-sampled", action="store_true",
-                    help="draw the held-out scenes with point-sampled textures (the figures before session 7)")
+                    help="draw the held-out scenes with point-sampled textures (as stage 1 of the recipe drew them)")
     ap.add_argument("--cameras", default="both", choices=("network", "matched", "both"),
                     help="the network's cameras, those solved from matches (what reconstruct uses for "
                          "structsplat-lite), or both (default)")

@@ -2,7 +2,7 @@
 
 On two photos of ``examples/fox`` at the sizes ``reconstruct`` detects on for ``structsplat-lite``
 (SIFT on 336×588 copies, ASIFT on 224×392), it times ``match_opencv`` (OpenCV's brute-force matcher
-and the ratio test in Python, what :func:`structsplat.geometry.features.match` did before session 14) and
+and the ratio test in Python, the reference path) and
 ``match`` as it is now (a matrix product in torch, :func:`structsplat.geometry.features.nearest`),
 checks that both give the same pairs, and prints the best of three runs of each.
 

@@ -143,8 +143,8 @@ def main(argv: list[str] | None = None) -> int:
     if evals:
         es = [r["step"] for r in evals]
         ax = axes[1, 0]
-        # runs before session 12 logged the AbsRel over every pixel (the sky dome too) as eval_depth_absrel;
-        # later runs log that as eval_depth_absrel_all and the AbsRel over surfaces as eval_depth_absrel
+        # records without eval_depth_absrel_all hold the AbsRel over every pixel (the sky dome too) in
+        # eval_depth_absrel; records with it hold the AbsRel over surfaces there
         ax.plot(es, [r.get("eval_depth_absrel_all", r["eval_depth_absrel"]) for r in evals], "o-",
                 label="every pixel (the sky dome too)")
         surf = [r for r in evals if "eval_depth_absrel_all" in r]

@@ -93,7 +93,7 @@ class MatchConfig:
             matrix too (False: PnP alone). Such poses are often 15–30° off (3 of 3 on 40 development
             scenes; and the fox's second view, 11.5° where the truth is 80°, on an AMD processor), yet
             with them off those scenes' target PSNR fell from 24.82 to 24.37 dB and the rotation error
-            rose from 4.69 to 4.83° (session 13): a view 20° off still beats the network's camera
+            rose from 4.69 to 4.83°: a view 20° off still beats the network's camera
         chain_min_inliers: a target that no source places is turned from a placed target it matches,
             by the two-view geometry of their matches, when that has at least this many inliers (0: never)
         chain_homography_share: that turn is read from the homography of the matches, not the essential
@@ -105,7 +105,7 @@ class MatchConfig:
             rays meet at this angle or more, in place of those from a source's depth (0: the depths
             alone; :func:`structsplat.geometry.target_cameras._triangulated`). Mean target rotation error,
             one thread, the bundled weights: 80 development scenes 4.92° → 4.65° (1°: 4.63°, 4°: 4.70°),
-            50 held-out scenes 4.86° → 4.26° (session 15)
+            50 held-out scenes 4.86° → 4.26°
     """
 
     upsample: float = 2.0

@@ -136,7 +136,7 @@ def _triangulated(feats: list[Features], ext: list[np.ndarray], k: list[np.ndarr
     The network's depth of a view is right in scale but often wrong in shape (a tilted wall, a room
     pressed flat), and a PnP through such points trades the error into the target's rotation: with the
     true depths (median-scaled) in place of the network's, the mean rotation error of the 32 targets of
-    the 9 development scenes with the worst targets fell from 14.3° to 6.5° (session 15). Where two
+    the 9 development scenes with the worst targets fell from 14.3° to 6.5°. Where two
     placed sources see a point with enough parallax (``config.target_parallax_deg``) their cameras fix
     it without any depth; the depth is used elsewhere. Source pairs are taken in order; a keypoint of
     several keeps its first.

@@ -105,24 +105,24 @@ class DataConfig:
         synthetic_frames: frames on each synthetic camera path
         synthetic_supersample: rays per pixel side of the synthetic renders
         synthetic_mipmap: mipmapped texture filtering of the synthetic renders (False: point sampling,
-            as the runs before session 7 drew them)
+            as stage 1 of the structsplat-lite recipe drew them)
         synthetic_look_jitter: each synthetic frame's own random turn about its centre, in degrees
             (``SyntheticConfig.look_jitter_deg``; 0: the camera path alone)
-        synthetic_sky_depth: the sky dome's pixels are supervised at the dome's depth, as the runs
-            before session 12 were. False: only with a band, from the depth of the nearest dome the
+        synthetic_sky_depth: the sky dome's pixels are supervised at the dome's depth (the
+            structsplat-lite recipe). False: only with a band, from the depth of the nearest dome the
             generator draws to that of the farthest (``SyntheticScene.render``; ``depth_loss`` charges
             only a sky outside it): the dome's radius is drawn per scene (25–40 m) and cannot be seen
             in the images. The scene's scale is ``synthetic_scale``'s either way
         synthetic_scale: what the scene is scaled by, so that its mean is 1: ``"all"``, the depth of
-            every source pixel, the sky dome's too (the runs before session 14); ``"surfaces"``, the
+            every source pixel, the sky dome's too (stages 1-4 of the structsplat-lite recipe); ``"surfaces"``, the
             pixels that see a surface. Under an open sky the first mean is mostly the dome's radius,
             drawn per scene and invisible in the images, so it sets the scale of every depth and
-            camera of the scene at random; rooms are the same under both (docs/training.md, session 14)
+            camera of the scene at random; rooms are the same under both (docs/training.md)
         prefetch: draw the next batch in a background thread while a step computes
             (:class:`~structsplat.train.runtime.BatchPrefetch`; the same batches either way). None
             (the default): only where the step's torch threads leave a core free. Without a free core
             it costs steps, so set false where runs share a machine (figures: docs/benchmarks.md,
-            structsplat-lite, session 11)
+            "Training")
     """
 
     roots: list[str] = field(default_factory=list)
