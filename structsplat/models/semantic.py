@@ -10,8 +10,13 @@ becomes 320x544) and normalised with the ImageNet mean and std. The outputs are
 ``hidden_states[1:5]`` of the backbone: strides 4, 8, 16, 32 with ``hidden_sizes`` channels
 ([192, 384, 768, 1536] for ConvNeXt-L).
 
-Key names depend on the transformers version (``stages.*`` in 5.0, ``model.stages.*`` in 5.27); use
-``SemanticEncoder.load_backbone_state_dict``, which remaps through
+The backbone of an encoder built from a configuration is ``structsplat.models.convnext.ConvNextBackbone``,
+transformers' class written with torch alone (same parameters and names, same maps bit for bit), so
+that building a model (the bundled ``structsplat-lite`` included) does not import transformers; only
+:meth:`SemanticEncoder.from_pretrained` (a transformers folder) does.
+
+Key names depend on the transformers version (``stages.*`` in 5.0, ``model.stages.*`` in 5.27 and in
+``ConvNextBackbone``); use ``SemanticEncoder.load_backbone_state_dict``, which remaps through
 ``structsplat.weights.remap.remap_dinov3_backbone``.
 """
 
@@ -20,13 +25,17 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
-from transformers import DINOv3ConvNextBackbone, DINOv3ConvNextConfig
 
+from structsplat.models.convnext import ConvNextBackbone, ConvNextConfig
 from structsplat.models.dpt_blocks import resize_bilinear
 from structsplat.weights.remap import DINOV3_STAGES_PREFIXED, remap_dinov3_backbone
+
+if TYPE_CHECKING:  # transformers is imported by from_pretrained only
+    from transformers import DINOv3ConvNextBackbone, DINOv3ConvNextConfig
 
 #: ImageNet statistics used to normalise the semantic encoder's input.
 IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
@@ -37,15 +46,15 @@ SEMANTIC_STRIDE: int = 32
 DINOV3_CONVNEXT_LARGE_ID = "facebook/dinov3-convnext-large-pretrain-lvd1689m"
 
 
-def dinov3_convnext_large_config() -> DINOv3ConvNextConfig:
+def dinov3_convnext_large_config() -> ConvNextConfig:
     """Architecture of DINOv3 ConvNeXt-L (196,227,264 backbone parameters), as in the official model."""
-    return DINOv3ConvNextConfig(hidden_sizes=[192, 384, 768, 1536], depths=[3, 3, 27, 3], hidden_act="gelu",
+    return ConvNextConfig(hidden_sizes=[192, 384, 768, 1536], depths=[3, 3, 27, 3], hidden_act="gelu",
                                 layer_norm_eps=1e-6, layer_scale_init_value=1e-6, drop_path_rate=0.0)
 
 
-def dinov3_convnext_fixture_config() -> DINOv3ConvNextConfig:
+def dinov3_convnext_fixture_config() -> ConvNextConfig:
     """The small random ConvNeXt of the ``structsplat_small`` golden fixture (268,752 parameters)."""
-    return DINOv3ConvNextConfig(hidden_sizes=[16, 32, 64, 128], depths=[1, 1, 2, 1], hidden_act="gelu",
+    return ConvNextConfig(hidden_sizes=[16, 32, 64, 128], depths=[1, 1, 2, 1], hidden_act="gelu",
                                 layer_norm_eps=1e-6, layer_scale_init_value=1e-6, drop_path_rate=0.0)
 
 
@@ -70,12 +79,13 @@ class SemanticEncoder(nn.Module):
     this module (after ``remap_dinov3_backbone``).
 
     Args:
-        backbone: a transformers DINOv3 ConvNeXt backbone (built from a config or loaded)
+        backbone: a DINOv3 ConvNeXt backbone: ``ConvNextBackbone`` (built from a config) or transformers'
+            ``DINOv3ConvNextBackbone`` (loaded by ``from_pretrained``)
         size_from: image size (H, W) whose 32-multiple is the input size, as the official code does
             with its configured image size; ``None`` derives it from each input
     """
 
-    def __init__(self, backbone: DINOv3ConvNextBackbone, size_from: tuple[int, int] | None = None) -> None:
+    def __init__(self, backbone: ConvNextBackbone | DINOv3ConvNextBackbone, size_from: tuple[int, int] | None = None) -> None:
         super().__init__()
         self.extractor = backbone
         self.size_from = size_from
@@ -85,18 +95,19 @@ class SemanticEncoder(nn.Module):
         self.extractor.eval()
 
     @classmethod
-    def from_config(cls, config: DINOv3ConvNextConfig | None = None,
+    def from_config(cls, config: ConvNextConfig | DINOv3ConvNextConfig | None = None,
                     size_from: tuple[int, int] | None = None) -> SemanticEncoder:
         """A randomly initialised encoder (tests, meta-device builds, before loading weights).
 
         Args:
-            config: backbone architecture; ``None`` means ConvNeXt-L
+            config: backbone architecture (ours or a transformers ``DINOv3ConvNextConfig``); ``None`` means
+                ConvNeXt-L
             size_from: see the class docstring
 
         Returns:
             The encoder.
         """
-        return cls(DINOv3ConvNextBackbone(config or dinov3_convnext_large_config()), size_from)
+        return cls(ConvNextBackbone(config or dinov3_convnext_large_config()), size_from)
 
     @classmethod
     def from_pretrained(cls, path: str | os.PathLike, size_from: tuple[int, int] | None = None) -> SemanticEncoder:
@@ -116,6 +127,8 @@ class SemanticEncoder(nn.Module):
         Raises:
             FileNotFoundError: if ``path`` is not a folder with a ``config.json``.
         """
+        from transformers import DINOv3ConvNextBackbone
+
         folder = os.fspath(path)
         if not os.path.isfile(os.path.join(folder, "config.json")):
             raise FileNotFoundError(

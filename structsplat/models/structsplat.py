@@ -7,7 +7,7 @@ geometry encoder and camera head in a second, joint run whose cameras are aligne
 source-only run.
 
 Module names follow the official checkpoints: ``aggregator.*`` and ``camera_head.*`` (VGGT-1B),
-``sem_encoder.extractor.*`` (a transformers DINOv3 ConvNeXt backbone) and ``gaussian_predictor.*``
+``sem_encoder.extractor.*`` (a DINOv3 ConvNeXt backbone, ``structsplat.models.convnext``) and ``gaussian_predictor.*``
 (the StructSplat decoder), so each checkpoint loads strictly.
 """
 
@@ -15,20 +15,24 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
-from transformers import DINOv3ConvNextConfig
 
 from structsplat.geometry.alignment import AlignmentResult, align_pose_encodings
 from structsplat.geometry.backproject import camera_gaussians_to_world
 from structsplat.geometry.pose_encoding import camera_quats_from_pose_encoding, pose_encoding_to_cameras
 from structsplat.models.aggregator import Aggregator, AggregatorConfig, AggregatorOutput
 from structsplat.models.camera_head import CameraHead, CameraHeadConfig
+from structsplat.models.convnext import ConvNextConfig
 from structsplat.models.gaussian_head import DecoderTrace, GaussianHead, GaussianHeadConfig, GaussianMaps
 from structsplat.models.layers.vision_transformer import VisionTransformerConfig
 from structsplat.models.semantic import SemanticEncoder
 from structsplat.types import Gaussians
+
+if TYPE_CHECKING:
+    from transformers import DINOv3ConvNextConfig
 
 
 @dataclass(frozen=True)
@@ -47,7 +51,16 @@ class SemanticConfig:
     layer_norm_eps: float = 1e-6
     layer_scale_init_value: float = 1e-6
 
+    def backbone_config(self) -> ConvNextConfig:
+        """The backbone's architecture, for ``structsplat.models.convnext.ConvNextBackbone``."""
+        return ConvNextConfig(hidden_sizes=list(self.hidden_sizes), depths=list(self.depths),
+                              hidden_act="gelu", layer_norm_eps=self.layer_norm_eps,
+                              layer_scale_init_value=self.layer_scale_init_value, drop_path_rate=0.0)
+
     def transformers_config(self) -> DINOv3ConvNextConfig:
+        """The same architecture as a transformers ``DINOv3ConvNextConfig`` (imports transformers)."""
+        from transformers import DINOv3ConvNextConfig
+
         return DINOv3ConvNextConfig(hidden_sizes=list(self.hidden_sizes), depths=list(self.depths),
                                     hidden_act="gelu", layer_norm_eps=self.layer_norm_eps,
                                     layer_scale_init_value=self.layer_scale_init_value, drop_path_rate=0.0)
@@ -189,7 +202,7 @@ class StructSplat(nn.Module):
             agg_cfg = AggregatorConfig(**{**agg_cfg.__dict__, "output_layers": layers})
         self.aggregator = Aggregator.from_config(agg_cfg)
         self.camera_head = CameraHead.from_config(config.camera_head)
-        self.sem_encoder = SemanticEncoder.from_config(config.semantic.transformers_config(),
+        self.sem_encoder = SemanticEncoder.from_config(config.semantic.backbone_config(),
                                                        size_from=config.image_size)
         self.gaussian_predictor = GaussianHead(config.head)
 
