@@ -20,13 +20,16 @@ from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import av
 import cv2
 import numpy as np
 
 from structsplat.io.atomic import atomic_path, write_bytes_atomic
 from structsplat.io.depth import colorize_depth
+
+if TYPE_CHECKING:  # PyAV is imported where a video is opened: a reconstruction from photos never needs it
+    import av
 
 __all__ = [
     "VideoError",
@@ -84,6 +87,8 @@ class _FrameTable:
 
 
 def _open(path: Path) -> av.container.InputContainer:
+    import av
+
     if not path.exists():
         raise VideoError(f"{path}: no such video file")
     if path.stat().st_size == 0:
@@ -100,6 +105,8 @@ def _open(path: Path) -> av.container.InputContainer:
 
 @functools.lru_cache(maxsize=32)
 def _frame_table_cached(path_str: str, mtime_ns: int, size: int) -> _FrameTable:
+    import av
+
     path = Path(path_str)
     with _open(path) as container:
         stream = container.streams.video[0]
@@ -206,6 +213,8 @@ def probe_video(path: str | os.PathLike) -> VideoInfo:
 
 
 def _first_frame(path: Path, container, stream) -> av.VideoFrame:
+    import av
+
     try:
         for frame in container.decode(stream):
             return frame
@@ -254,6 +263,8 @@ def iter_frames(
     Yields:
         (frame number, uint8 image [H, W, 3] or [H, W]) in increasing frame number.
     """
+    import av
+
     path = Path(path)
     table = _frame_table(path)
     n = len(table.pts)
@@ -414,6 +425,8 @@ class VideoWriter:
             self.abort()
 
     def _start(self, height: int, width: int) -> None:
+        import av
+
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if self.frames_dir is not None:
             self.frames_dir.mkdir(parents=True, exist_ok=True)
@@ -445,6 +458,8 @@ class VideoWriter:
             depth: optional depth map, resized to the frame's size if it differs [h, w]
             valid: optional mask of pixels with a meaningful depth [h, w]
         """
+        import av
+
         rgb = _as_uint8_rgb(frame)
         if depth is not None:
             if hasattr(depth, "detach"):
@@ -477,6 +492,8 @@ class VideoWriter:
 
     def close(self) -> Path:
         """Flush the encoder and move the finished file to its final name; returns that path."""
+        import av
+
         if self._container is None:
             raise VideoError(f"{self.path}: no frames were written, so no video was made")
         try:
@@ -493,6 +510,8 @@ class VideoWriter:
 
     def abort(self) -> None:
         """Stop without producing a file (the temporary file is removed)."""
+        import av
+
         if self._container is not None:
             try:
                 self._container.close()
