@@ -137,8 +137,9 @@ def test_every_example_training_config_loads():
 
     from structsplat.train.config import load_config
 
-    configs = sorted((Path(__file__).resolve().parents[2] / "examples").glob("train_*.yaml"))
-    assert len(configs) >= 3
+    root = Path(__file__).resolve().parents[2]
+    configs = sorted([*root.glob("examples/*.yaml"), *root.glob("recipes/*/*.yaml")])
+    assert len(configs) >= 4
     for path in configs:
         cfg = load_config(path)
         assert cfg.steps > 0 and cfg.model.preset, path.name

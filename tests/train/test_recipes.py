@@ -1,5 +1,5 @@
-"""The training configs a user runs (examples/) and the recipe of the shipped structsplat-lite weights
-(recipes/lite/) load, and the recipe's script runs the stages the bundled weights record."""
+"""recipes/lite/: the script runs the stages the bundled structsplat-lite weights record, with their
+configs and overrides (every config loading is tests/train/test_losses_config.py)."""
 
 from __future__ import annotations
 
@@ -7,21 +7,13 @@ import json
 import shlex
 from pathlib import Path
 
-import pytest
-
 from structsplat.train.config import load_config
 
 ROOT = Path(__file__).resolve().parents[2]
-CONFIGS = sorted([*ROOT.glob("examples/*.yaml"), *ROOT.glob("recipes/*/*.yaml")])
 # the record names the configs where they were when the weights were trained
 FORMER = {"examples/train_lite.yaml": "recipes/lite/scratch.yaml",
           "examples/train_lite_gtcam.yaml": "recipes/lite/gtcam.yaml",
           "examples/train_lite_surfaces.yaml": "recipes/lite/surfaces.yaml"}
-
-
-@pytest.mark.parametrize("path", CONFIGS, ids=[str(p.relative_to(ROOT)) for p in CONFIGS])
-def test_every_config_loads(path):
-    load_config(path)
 
 
 def test_the_recipe_script_runs_every_recorded_stage_with_its_config_and_overrides():
