@@ -171,8 +171,9 @@ class Aggregator(nn.Module):
         self.register_buffer("_resnet_mean", mean, persistent=False)
         self.register_buffer("_resnet_std", std, persistent=False)
 
-        nn.init.normal_(self.camera_token, std=1e-6)
-        nn.init.normal_(self.register_token, std=1e-6)
+        if not self.camera_token.is_meta:  # normal_ on the meta device imports torch._dynamo (a second)
+            nn.init.normal_(self.camera_token, std=1e-6)
+            nn.init.normal_(self.register_token, std=1e-6)
         init_linear_weights(self.frame_blocks)
         init_linear_weights(self.global_blocks)
 

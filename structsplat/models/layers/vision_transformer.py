@@ -152,8 +152,9 @@ class VisionTransformer(nn.Module):
 
     def _init_weights(self) -> None:
         nn.init.trunc_normal_(self.pos_embed, std=0.02)
-        nn.init.normal_(self.cls_token, std=1e-6)
-        nn.init.normal_(self.register_tokens, std=1e-6)
+        if not self.cls_token.is_meta:  # normal_ on the meta device imports torch._dynamo (a second)
+            nn.init.normal_(self.cls_token, std=1e-6)
+            nn.init.normal_(self.register_tokens, std=1e-6)
         init_linear_weights(self.blocks)
 
     def interpolate_pos_embed(
