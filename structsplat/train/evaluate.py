@@ -127,8 +127,10 @@ from structsplat.io.preprocess import preprocess_images
 from structsplat.io.sampling import sample_views
 from structsplat.metrics import LPIPS
 from structsplat.models.structsplat import StructSplat
+from structsplat.refine.loop import RefineOptions
 from structsplat.render import rasterize
 from structsplat.train.step import gaussians_in_camera, render_views
+from structsplat.types import Gaussians
 
 __all__ = ["ALIGNMENTS", "CAMERA_SOURCES", "RESAMPLE_MODES", "CaseResult", "EvalCase", "EvalReport", "HoldOut",
            "RefineConfig", "RefineResult", "SfmCameras", "camera_errors", "cases_from_data", "depth_absrel", "evaluate",
@@ -795,9 +797,9 @@ def _target_photos(case: EvalCase) -> list[np.ndarray]:
 
 def _evaluate_hold_out(model: StructSplat, case: EvalCase, hold: HoldOut, summary: EvalSummary, *,
                        lpips: LPIPS | None, render_backend: str, device: torch.device, resample: str,
-                       refine: RefineConfig | None) -> CaseResult:
+                       refine: RefineConfig | None, scene_refine: SceneRefine | None = None) -> CaseResult:
     """One hold-out case (the module doc): the views placed on the inputs' SfM, the targets registered
-    against it, the registered ones rendered and scored."""
+    against it, the Gaussians refined on the inputs where asked, the registered targets rendered and scored."""
     n_src, targets, names = len(case.views.sources), list(case.views.targets), case.scene.names
     near = [nearest_inputs(t, hold.inputs) for t in targets]
     extra = sorted({i for pair in near for i in pair} - set(case.views.sources))
@@ -823,6 +825,10 @@ def _evaluate_hold_out(model: StructSplat, case: EvalCase, hold: HoldOut, summar
          pred.colors[0])
     ext, k = ext[keep].to(device), k[keep].to(device)
     tar = torch.stack([image_of[targets[t]] for t in keep]).to(device)
+    refined = None
+    if scene_refine is not None:
+        g, refined = _refine_on_inputs(case, hold, sfm, placed, g, transposed, model.image_size, scene_refine)
+        seconds["refine"] = refined["seconds"]
     refine_loss = None
     if refine is not None:
         r = refine_target_poses(*g, ext, k, tar, config=refine, lpips=lpips, backend=render_backend)
@@ -857,11 +863,50 @@ def _evaluate_hold_out(model: StructSplat, case: EvalCase, hold: HoldOut, summar
     record = {"every": hold.every, "inputs": len(hold.inputs), "sfm_frames": len(hold.sfm_frames),
               "sfm_registered": int(sum(hold.sfm.registered)), "view_reasons": list(hold.reasons),
               "skipped": [names[targets[t]] for t, ok in enumerate(registered) if not ok],
-              "inliers": [int(i) for i in inliers], "rot_err_deg": per_target, "seconds": seconds}
+              "inliers": [int(i) for i in inliers], "rot_err_deg": per_target, "seconds": seconds,
+              "refine": refined}
     return CaseResult(case.name, [names[i] for i in case.views.sources], [names[i] for i in targets],
                       means["psnr"], means["ssim"], means["lpips"], rot_err, pos_err, refine_loss, geo[0], geo[1],
                       None, sum(base_psnr) / len(base_psnr), sum(base_ssim) / len(base_ssim), ident, None, "sfm",
                       len(keep), record)
+
+
+@dataclass
+class SceneRefine:
+    """Refinement of a hold-out case's Gaussians on its inputs (:mod:`structsplat.refine`).
+
+    Args:
+        options: the optimisation's settings
+        scale: refinement image size over the model size
+        val: input frames held back from the fit to choose the state kept
+        max_frames: the most input frames fitted
+    """
+
+    options: RefineOptions
+    scale: float = 2.0
+    val: int = 1
+    max_frames: int | None = None
+
+
+def _refine_on_inputs(case: EvalCase, hold: HoldOut, sfm: SfmResult, placed: PlacedScene, g: tuple, transposed: bool,
+                      size: tuple[int, int], config: SceneRefine) -> tuple[tuple, dict]:
+    """The placed Gaussians refined on the registered input frames of the case (never a target: SfM saw the
+    inputs only); returns the Gaussians as ``g`` is laid out and the refinement's record."""
+    from structsplat.refine import frames_from_sfm, refine_gaussians, split_frames
+
+    frames = _scene_frames(case.scene)
+    seen = [frames[i] for i in hold.sfm_frames]
+    h, w = size
+    rsize = (max(16, round(h * config.scale)), max(16, round(w * config.scale)))
+    rf = frames_from_sfm(sfm, seen, hold.positions[0], placed.units_per_sfm, rsize, transposed=transposed,
+                         view_positions=list(hold.positions), max_frames=config.max_frames)
+    rf = split_frames(rf, config.val)
+    dev = g[0].device
+    start = Gaussians(g[0], g[1], g[2], g[3].float(), g[4].float())
+    ref = rf.names.index(seen[hold.positions[0]].name)
+    res = refine_gaussians(start.to(dev), rf, config.options, reference=ref)
+    out = res.gaussians.to(dev)
+    return (out.means, out.quats, out.scales, out.opacities, out.colors), res.record
 
 
 @torch.no_grad()
@@ -886,7 +931,8 @@ def _target_cameras(model: StructSplat, src: torch.Tensor, tar: torch.Tensor, pr
 
 def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "ours", refine: RefineConfig | None = None,
              lpips: LPIPS | None = None, render_backend: str = "auto", device: str | torch.device = "cpu",
-             progress=None, resample: str = "official", cameras: str = "auto") -> EvalReport:
+             progress=None, resample: str = "official", cameras: str = "auto",
+             scene_refine: SceneRefine | None = None) -> EvalReport:
     """Evaluate a model on cases with the paper's protocol (see the module doc).
 
     Args:
@@ -911,6 +957,8 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
             do not solve keep the network's camera; needs ``align="ours"``; keypoints are detected on
             the views at twice the model size, :func:`_match_views`). With "matched" and "sfm" the
             depth AbsRel is that of the depths the Gaussians are placed with
+        scene_refine: refinement of the Gaussians on the input frames of hold-out cases
+            (:mod:`structsplat.refine`; never on a target), or None
 
     Returns:
         The :class:`EvalReport`.
@@ -943,7 +991,7 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
             raise ValueError(f"case {case.name!r} has no target views")
         if case.holdout is not None:
             res = _evaluate_hold_out(model, case, case.holdout, summary, lpips=lpips, render_backend=render_backend, device=device,
-                                     resample=resample, refine=refine)
+                                     resample=resample, refine=refine, scene_refine=scene_refine)
             results.append(res)
             if progress is not None:
                 progress(ci, res)

@@ -1,0 +1,382 @@
+"""Test-time optimisation of a scene's Gaussians on the frames the input offers.
+
+One loop for every backend (``cpu``, ``torch``, ``gsplat``; :func:`structsplat.render.rasterize`): each
+step renders one fitting frame (a seeded permutation, cycled), takes the loss
+``(1 − λ)·L1 + λ·(1 − SSIM)`` (λ = ``ssim_weight``, 0.2; SSIM with zero padding, 11×11 window, as 3DGS)
+plus, where the frame sees SfM points, ``depth_weight`` times their mean relative depth error
+``|ED − z| / z`` (ED the rendered expected depth, read at the point's pixel where the render is
+opaque), and takes one Adam step over every Gaussian parameter (:class:`~.params.GaussianParams`) and,
+where asked, each frame's pose delta (the reference view's pose stays fixed: it fixes the world).
+
+Learning rates are 3DGS's (Kerbl et al. 2023) in our parameterisation: means 1.6e-4 times the scene
+extent, decaying exponentially to a hundredth over the run; log-scales 5e-3; quaternions 1e-3;
+opacity logits 5e-2; colours 2.5e-3 on the SH DC coefficient, i.e. ``C₀ · 2.5e-3`` on the linear colour
+(``c = C₀·f_dc + ½``), the higher bands a twentieth of that. Poses: 1e-4 rad and 1e-4 extents a step.
+The extent is 1.1 times the largest distance of a frame's centre from their mean, at least a tenth of
+the median distance from the first frame to the Gaussians (two close frames would otherwise freeze them).
+
+Kept bounded: every ``prune_every`` steps Gaussians whose opacity fell below ``prune_opacity`` go (with
+their Adam moments), and at the end those no frame saw. Held back: the validation frames
+(:func:`structsplat.refine.frames.split_frames`) are rendered every ``val_every`` steps and the state
+with their best PSNR is kept (the start counts: refinement never ends worse than it began on them).
+Without validation frames the last state is kept.
+
+Stops after ``steps`` or ``seconds``, whichever comes first; Ctrl-C (``KeyboardInterrupt``) stops it
+too, and the state kept is returned as for a normal stop, with ``stopped = "interrupted"``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from structsplat.metrics import psnr
+from structsplat.progress import Reporter
+from structsplat.render import rasterize, resolve_backend
+from structsplat.types import Gaussians
+
+from .frames import RefineFrames
+from .loss import photometric_loss
+from .params import GaussianParams, apply_pose_delta, view_colors
+
+__all__ = ["RefineOptions", "RefineResult", "refine_gaussians", "render_frame"]
+
+_C0 = 0.28209479177387814
+
+
+@dataclass
+class RefineOptions:
+    """Settings of a refinement (the module doc).
+
+    Args:
+        steps: the most optimisation steps
+        seconds: a time budget in seconds (None: none); the run stops at whichever limit comes first
+        sh_degree: SH degree optimised (0: DC colour only)
+        ssim_weight: λ of the loss
+        depth_weight: weight of the depth term towards the SfM points (0: off)
+        poses: optimise the frames' pose deltas
+        val_every: steps between validation renders
+        prune_every: steps between opacity prunings
+        prune_opacity: opacity below which a Gaussian is pruned
+        lr_scale: factor on every learning rate
+        backend: rasteriser backend ("auto", "cpu", "torch", "gsplat")
+        seed: seed of the frame order
+        log_every: steps between entries of the loss curve
+    """
+
+    steps: int = 300
+    seconds: float | None = None
+    sh_degree: int = 0
+    ssim_weight: float = 0.2
+    depth_weight: float = 0.0
+    poses: bool = True
+    val_every: int = 25
+    prune_every: int = 50
+    prune_opacity: float = 0.005
+    lr_scale: float = 1.0
+    backend: str = "auto"
+    seed: int = 0
+    log_every: int = 10
+
+    def __post_init__(self) -> None:
+        if self.steps < 0:
+            raise ValueError(f"steps must be at least 0, got {self.steps}")
+        if self.seconds is not None and self.seconds < 0:
+            raise ValueError(f"seconds must be at least 0, got {self.seconds}")
+        if not 0 <= self.ssim_weight <= 1:
+            raise ValueError(f"ssim_weight must be in [0, 1], got {self.ssim_weight}")
+        for name in ("val_every", "prune_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+
+
+@dataclass
+class RefineResult:
+    """The refined Gaussians, the frames' refined cameras and what happened.
+
+    Args:
+        gaussians: the state kept [M]
+        extrinsics: each frame's camera with its pose delta of the state kept [F, 3, 4]
+        record: JSON-ready summary (steps, stop reason, time, PSNR before/after, loss curve)
+    """
+
+    gaussians: Gaussians
+    extrinsics: torch.Tensor
+    record: dict = field(default_factory=dict)
+
+
+def _delta_matrix(delta: torch.Tensor) -> torch.Tensor:
+    """exp(δ) as a 4×4 matrix (rotation vector, translation) [4, 4]."""
+    from .params import _quat_matrix, axis_angle_to_quat
+
+    m = torch.eye(4, dtype=delta.dtype)
+    m[:3, :3] = _quat_matrix(axis_angle_to_quat(delta[:3]))
+    m[:3, 3] = delta[3:]
+    return m
+
+
+def render_frame(params: GaussianParams, w2c: torch.Tensor, k: torch.Tensor, size: tuple[int, int],
+                 delta: torch.Tensor | None, backend: str, depth: bool = False,
+                 background: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    """Render the parameters into one frame.
+
+    Args:
+        params: the Gaussians
+        w2c: world-to-camera [4, 4]
+        k: intrinsics [3, 3]
+        size: (height, width)
+        delta: the frame's pose delta [6], or None
+        backend: rasteriser backend
+        depth: render the expected depth too
+        background: colour behind the Gaussians [3]
+
+    Returns:
+        (image [3, H, W], expected depth [H, W] or None, alpha [H, W])
+    """
+    means, quats, scales, opac = params.activated()
+    if delta is not None:
+        means, quats = apply_pose_delta(means, quats, w2c, delta)
+    center = torch.linalg.inv(w2c)[:3, 3]
+    colors = view_colors(params.colors, params.sh_rest, means, center)
+    h, w = size
+    out, alpha, _ = rasterize(means, quats, scales, opac, colors, w2c[None], k[None], w, h,
+                              mode="RGB+ED" if depth else "RGB", backend=backend, tile_meta=False,
+                              background=background)
+    image = out[0, ..., :3].permute(2, 0, 1)
+    return image, (out[0, ..., 3] if depth else None), alpha[0, ..., 0]
+
+
+def _extent(frames: RefineFrames, means: torch.Tensor) -> float:
+    centers = torch.linalg.inv(frames.w2c_4x4().double())[:, :3, 3]
+    radius = float((centers - centers.mean(0)).norm(dim=1).max()) * 1.1
+    sub = means[:: max(1, len(means) // 20000)].double()
+    typical = float((sub - centers[0]).norm(dim=1).median()) if len(sub) else 1.0
+    return max(radius, 0.1 * typical, 1e-6)
+
+
+def _optimizer(params: GaussianParams, extent: float, opts: RefineOptions, deltas: torch.Tensor | None):
+    s = opts.lr_scale
+    groups = [
+        {"params": [params.means], "lr": 1.6e-4 * extent * s, "name": "means"},
+        {"params": [params.log_scales], "lr": 5e-3 * s, "name": "log_scales"},
+        {"params": [params.quats], "lr": 1e-3 * s, "name": "quats"},
+        {"params": [params.logit_opacities], "lr": 5e-2 * s, "name": "logit_opacities"},
+        {"params": [params.colors], "lr": _C0 * 2.5e-3 * s, "name": "colors"},
+    ]
+    if params.sh_rest is not None:
+        groups.append({"params": [params.sh_rest], "lr": _C0 * 2.5e-3 / 20 * s, "name": "sh_rest"})
+    if deltas is not None:
+        groups.append({"params": [deltas], "lr": 1e-4 * s, "name": "poses"})
+    return torch.optim.Adam(groups, eps=1e-15, fused=True)
+
+
+@torch.no_grad()
+def _prune(params: GaussianParams, opt: torch.optim.Optimizer, keep: torch.Tensor) -> None:
+    """Drop Gaussians (and their Adam moments) where ``keep`` is False; every tensor swapped at once."""
+    new = {name: torch.nn.Parameter(p.detach()[keep].clone()) for name, p in params.named_parameters()}
+    moved = {}
+    for group in opt.param_groups:
+        old = group["params"][0]
+        name = group["name"]
+        if name not in new:
+            continue
+        state = opt.state.pop(old, None)
+        if state:
+            moved[name] = {k: (v[keep].clone() if torch.is_tensor(v) and v.ndim and v.shape[0] == keep.shape[0]
+                               else v) for k, v in state.items()}
+    for name, p in new.items():
+        setattr(params, name, p)
+    for group in opt.param_groups:
+        if group["name"] in new:
+            group["params"] = [new[group["name"]]]
+            if group["name"] in moved:
+                opt.state[new[group["name"]]] = moved[group["name"]]
+
+
+@torch.no_grad()
+def _psnr_of(params: GaussianParams, frames: RefineFrames, idx: list[int], deltas, backend: str,
+             background) -> float | None:
+    if not idx:
+        return None
+    values = []
+    w2c = frames.w2c_4x4()
+    for i in idx:
+        d = None if deltas is None else deltas[i]
+        image, _, _ = render_frame(params, w2c[i], frames.intrinsics[i], frames.size, d, backend,
+                                   background=background)
+        values.append(float(psnr(image.clamp(0, 1)[None], frames.images[i][None])[0]))
+    return round(sum(values) / len(values), 4)
+
+
+def _depth_term(ed: torch.Tensor, alpha: torch.Tensor, pts) -> torch.Tensor | None:
+    uv, z = pts
+    h, w = ed.shape
+    col = uv[:, 0].floor().long().clamp(0, w - 1)
+    row = uv[:, 1].floor().long().clamp(0, h - 1)
+    sel = alpha[row, col] > 0.5
+    if not bool(sel.any()):
+        return None
+    return ((ed[row, col][sel] - z[sel]).abs() / z[sel]).mean()
+
+
+def _consistent(params: GaussianParams) -> bool:
+    n = {p.shape[0] for p in params.parameters()}
+    return len(n) == 1 and all(bool(torch.isfinite(p).all()) for p in params.parameters())
+
+
+def refine_gaussians(gaussians: Gaussians, frames: RefineFrames, options: RefineOptions | None = None, *,
+                     reference: int | None = 0, reporter: Reporter | None = None) -> RefineResult:
+    """Optimise Gaussians on the frames' fitting images (the module doc).
+
+    Args:
+        gaussians: the starting Gaussians, on the CPU for ``cpu``, on CUDA for ``gsplat`` [N]
+        frames: the frames, with their roles [F]
+        options: settings
+        reference: the frame whose pose stays fixed (None: all may move, where poses are optimised)
+        reporter: progress reporter (a bar with step, loss and running PSNR)
+
+    Returns:
+        The state kept, the frames' cameras with it, and the record.
+    """
+    opts = options or RefineOptions()
+    reporter = reporter or Reporter()
+    t0 = time.perf_counter()
+    dev = gaussians.means.device
+    backend = resolve_backend(opts.backend, dev)
+    frames_dev = frames.images.to(dev)
+    fit, val = frames.indices("fit"), frames.indices("val")
+    params = GaussianParams(gaussians.to(dev), opts.sh_degree)
+    w2c = frames.w2c_4x4().to(dev)
+    ks = frames.intrinsics.to(dev)
+    deltas = torch.nn.Parameter(torch.zeros(len(frames), 6, device=dev)) if opts.poses and len(frames) > 1 else None
+    background = torch.zeros(3, device=dev)
+    extent = _extent(frames, params.means.detach().cpu())
+    opt = _optimizer(params, extent, opts, deltas)
+    lr0 = opt.param_groups[0]["lr"]
+    gen = torch.Generator().manual_seed(opts.seed)
+    n0 = len(params)
+    record: dict = {"backend": backend, "frames_fit": [frames.names[i] for i in fit],
+                    "frames_val": [frames.names[i] for i in val], "size": list(frames.size),
+                    "poses": deltas is not None, "sh_degree": opts.sh_degree, "extent": round(extent, 6),
+                    "gaussians_before": n0}
+    record["psnr_val_before"] = _psnr_of(params, frames, val, deltas, backend, background)
+    record["psnr_fit_before"] = _psnr_of(params, frames, fit, deltas, backend, background)
+    best_psnr = record["psnr_val_before"]
+    best = (params.state(), None if deltas is None else deltas.detach().clone(), 0)
+    seen = torch.zeros(n0, dtype=torch.bool, device=dev)
+    curve: list[list[float]] = []
+    order: list[int] = []
+    stopped, step, running = "steps", 0, None
+    bar = bool(opts.steps and fit)
+    task = reporter.task("refining", total=opts.steps) if bar else None
+    try:
+        while step < opts.steps and fit:
+            if opts.seconds is not None and time.perf_counter() - t0 >= opts.seconds:
+                stopped = "seconds"
+                break
+            if not order:
+                order = [fit[int(j)] for j in torch.randperm(len(fit), generator=gen)]
+            i = order.pop()
+            frac = step / max(1, opts.steps - 1)
+            opt.param_groups[0]["lr"] = lr0 * math.exp(math.log(0.01) * frac)
+            pts = frames.points[i] if opts.depth_weight > 0 else None
+            d = None if deltas is None else deltas[i]
+            image, ed, alpha = render_frame(params, w2c[i], ks[i], frames.size, d, backend, depth=pts is not None,
+                                            background=background)
+            target = frames_dev[i]
+            loss = photometric_loss(image, target, opts.ssim_weight)
+            if pts is not None:
+                term = _depth_term(ed, alpha, (pts[0].to(dev), pts[1].to(dev)))
+                if term is not None:
+                    loss = loss + opts.depth_weight * term
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if deltas is not None and reference is not None and deltas.grad is not None:
+                deltas.grad[reference] = 0
+            with torch.no_grad():
+                seen |= params.means.grad.abs().sum(1) > 0 if params.means.grad is not None else seen
+            opt.step()
+            step += 1
+            with torch.no_grad():
+                p = float(psnr(image.detach().clamp(0, 1)[None], target[None])[0])
+            running = p if running is None else 0.9 * running + 0.1 * p
+            if step % opts.log_every == 0 or step == 1:
+                curve.append([step, round(float(loss.detach()), 5), round(p, 3)])
+            if bar:
+                reporter.advance(task)
+                reporter.describe(task, f"refining: loss {float(loss.detach()):.4f}, PSNR {running:.2f} dB")
+            if val and (step % opts.val_every == 0 or step == opts.steps):
+                v = _psnr_of(params, frames, val, deltas, backend, background)
+                if v is not None and (best_psnr is None or v > best_psnr):
+                    best_psnr = v
+                    best = (params.state(), None if deltas is None else deltas.detach().clone(), step)
+            if step % opts.prune_every == 0 and step < opts.steps:
+                with torch.no_grad():
+                    keep = torch.sigmoid(params.logit_opacities) >= opts.prune_opacity
+                if not bool(keep.all()):
+                    if val:  # the kept state refers to the old count: compare on the same Gaussians
+                        v = _psnr_of(params, frames, val, deltas, backend, background)
+                        if v is not None and v > best_psnr:
+                            best_psnr = v
+                            best = (params.state(), None if deltas is None else deltas.detach().clone(), step)
+                        best = (_subset_state(best[0], keep) if best[0]["means"].shape[0] == keep.shape[0]
+                                else best[0], best[1], best[2])
+                    _prune(params, opt, keep)
+                    seen = seen[keep]
+    except KeyboardInterrupt:
+        stopped = "interrupted"
+    if bar:
+        reporter.done(task)
+    if not fit:
+        stopped = "no frames"
+    # the state kept: the best on validation, else the last (or the last consistent one)
+    if val or not _consistent(params):
+        state, kept_deltas, kept_step = best
+        if state["means"].shape[0] != len(params) or not _consistent(params):
+            params = _params_from_state(state, opts.sh_degree)
+        else:
+            params.load_state(state)
+        if deltas is not None and kept_deltas is not None:
+            with torch.no_grad():
+                deltas.copy_(kept_deltas)
+    else:
+        kept_step = step
+    # drop what no frame saw (only when the kept state is the current count and something was rendered)
+    g = params.gaussians()
+    if step and len(seen) == len(g) and bool(seen.any()) and not bool(seen.all()):
+        g = g.subset(seen)
+    ext = frames.extrinsics.to(dev).clone()
+    if deltas is not None:
+        with torch.no_grad():
+            for i in range(len(frames)):
+                ext[i] = (_delta_matrix(deltas[i].detach().cpu()).to(dev) @ w2c[i])[:3]
+    record.update({
+        "steps": step, "kept_step": kept_step, "stopped": stopped, "seconds": round(time.perf_counter() - t0, 3),
+        "gaussians_after": len(g), "loss_curve": curve,
+    })
+    final = GaussianParams(g, opts.sh_degree)
+    record["psnr_val_after"] = _psnr_of(final, frames, val, None, backend, background) if deltas is None else (
+        best_psnr if val else None)
+    record["psnr_fit_after"] = _psnr_of(final, _with_extrinsics(frames, ext), fit, None, backend, background)
+    return RefineResult(gaussians=g, extrinsics=ext.cpu(), record=record)
+
+
+def _subset_state(state: dict[str, torch.Tensor], keep: torch.Tensor) -> dict[str, torch.Tensor]:
+    return {k: v[keep] for k, v in state.items()}
+
+
+def _params_from_state(state: dict[str, torch.Tensor], sh_degree: int) -> GaussianParams:
+    o = torch.sigmoid(state["logit_opacities"])
+    rest = state.get("sh_rest")
+    g = Gaussians(state["means"], state["quats"] / state["quats"].norm(dim=-1, keepdim=True).clamp_min(1e-12),
+                  state["log_scales"].exp(), o, state["colors"], rest)
+    return GaussianParams(g, sh_degree)
+
+
+def _with_extrinsics(frames: RefineFrames, ext: torch.Tensor) -> RefineFrames:
+    from dataclasses import replace
+
+    return replace(frames, extrinsics=ext.to(frames.extrinsics))
