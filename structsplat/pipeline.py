@@ -53,6 +53,8 @@ from structsplat.outputs import (
 )
 from structsplat.postprocess import PruneOptions, prune_mask, transpose_scene
 from structsplat.progress import Reporter
+from structsplat.refine.loop import RefineOptions
+from structsplat.refine.scene import FrameSource, refine_plan, refine_reconstruction
 from structsplat.types import Cameras, Gaussians
 
 
@@ -86,6 +88,8 @@ class Reconstruction:
         timings: seconds per step
         weights_sha256: role -> sha256 of the weight file, where checked on load
         model_reason: why ``--model auto`` chose this model (None when it was named)
+        frame_source: the SfM the views were placed with, for :func:`structsplat.refine.refine_reconstruction`
+            (in memory only; None without SfM)
     """
 
     gaussians: Gaussians
@@ -100,6 +104,7 @@ class Reconstruction:
     timings: dict[str, float] = field(default_factory=dict)
     weights_sha256: dict[str, str] = field(default_factory=dict)
     model_reason: str | None = None
+    frame_source: FrameSource | None = field(default=None, repr=False)
 
     def cpu(self) -> Reconstruction:
         """This reconstruction with every tensor on the CPU (itself when they are all there already)."""
@@ -191,7 +196,8 @@ def reconstruct(inputs: str | os.PathLike, *, views: int | str = 2, strategy: st
                 model: str | os.PathLike | LoadedModel | None = None, weights=None, device: str = "auto",
                 dtype: str = "auto", prune: PruneOptions | None = None, skip_bad: bool = False,
                 low_memory: bool = False, cameras: str = "auto", max_views: int | None = None,
-                reporter: Reporter | None = None,
+                refine: str | int = "auto", refine_seconds: float | None = None,
+                refine_options: RefineOptions | None = None, reporter: Reporter | None = None,
                 prepared: PreparedViews | tuple[list[Frame], list[np.ndarray]] | None = None,
                 prepared_seconds: float | None = None) -> Reconstruction:
     """Reconstruct a Gaussian scene from uncalibrated images or a video.
@@ -218,6 +224,12 @@ def reconstruct(inputs: str | os.PathLike, *, views: int | str = 2, strategy: st
         cameras: "auto" (SfM where it registers, the network's cameras elsewhere), "sfm" (SfM or fail),
             "network" or "matched" (:mod:`structsplat.camera_source`)
         max_views: the most views ``views="auto"`` gives (None: :func:`auto_view_limit` of the model)
+        refine: "auto" (the bundled lite model's output refined within a time budget where three or more
+            frames have cameras; the others as they come, :func:`structsplat.refine.scene.refine_plan`),
+            "off", or a step count: the Gaussians optimised on every registered frame
+            (:mod:`structsplat.refine`)
+        refine_seconds: time budget of the refinement (None: auto's budget for "auto", none for a count)
+        refine_options: the refinement's other settings (its ``steps`` and ``seconds`` come from the above)
         reporter: progress reporter
         prepared: the views from :func:`load_views` (decoded ahead, e.g. by ``batch``; a plain
             ``(frames, images)`` pair has no SfM)
@@ -276,8 +288,11 @@ def reconstruct(inputs: str | os.PathLike, *, views: int | str = 2, strategy: st
     camera_mode, camera_reason = choose_cameras(cameras, loaded.name, sfm=prepared.sfm is not None)
     extrinsics, intrinsics, depths, solve = pred.extrinsics[0].float(), pred.intrinsics[0].float(), pred.depth[0], None
     camera_sources = ["network"] * s
+    source = None
     if camera_mode in ("sfm", "known"):
         sfm, placed = place_prediction(pred, prepared.sfm, prepared.positions, pre.transposed)
+        source = FrameSource(sfm, list(prepared.sfm_frames), placed.reference, placed.units_per_sfm,
+                             list(prepared.positions), given=camera_mode == "known")
         gaussians = replace(gaussians, means=placed.means.to(gaussians.means), quats=placed.quats.to(gaussians.quats),
                             scales=placed.scales.to(gaussians.scales))
         extrinsics, intrinsics, depths = placed.extrinsics, placed.intrinsics, placed.depth
@@ -323,10 +338,28 @@ def reconstruct(inputs: str | os.PathLike, *, views: int | str = 2, strategy: st
                 "cameras": camera_mode, "cameras_reason": camera_reason, "camera_solve": solve,
                 "camera_sources": dict(zip(names, camera_sources, strict=True)),
                 "cpu": cpu_info().as_dict() if dev.type == "cpu" else None}
-    return Reconstruction(gaussians=gaussians, cameras=cameras, depths=depths, views=views_t, frames=chosen,
-                          model=loaded.name, weights=dict(loaded.weights), transposed=pre.transposed,
-                          settings=settings, timings=timings, weights_sha256=dict(loaded.sha256),
-                          model_reason=loaded.reason)
+    rec = Reconstruction(gaussians=gaussians, cameras=cameras, depths=depths, views=views_t, frames=chosen,
+                         model=loaded.name, weights=dict(loaded.weights), transposed=pre.transposed,
+                         settings=settings, timings=timings, weights_sha256=dict(loaded.sha256),
+                         model_reason=loaded.reason, frame_source=source)
+    return _refined(rec, refine, refine_seconds, refine_options, reporter)
+
+
+def _refined(rec: Reconstruction, refine: str | int, seconds: float | None, options: RefineOptions | None,
+             reporter: Reporter) -> Reconstruction:
+    """The reconstruction refined as ``refine`` says (:func:`structsplat.refine.scene.refine_plan`); the plan's
+    reason is in ``settings["refine_plan"]``."""
+    src = rec.frame_source
+    with_cameras = sum(src.sfm.registered) if src is not None else len(rec.cameras)
+    plan = refine_plan(refine, rec.model, with_cameras, seconds)
+    rec.settings["refine_plan"] = plan.reason
+    if plan.steps is None:
+        rec.settings["refine"] = None
+        return rec
+    if src is None:
+        reporter.note("refine: no SfM frames; the views alone are fitted (nothing is held back to validate)")
+    opts = replace(options or RefineOptions(), steps=plan.steps, seconds=plan.seconds)
+    return refine_reconstruction(rec, options=opts, source=src, reporter=reporter)
 
 
 def _check_cameras(cameras: Cameras, model_name: str) -> None:

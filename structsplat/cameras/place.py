@@ -53,6 +53,7 @@ class PlacedScene:
         camera_sources: where each view's camera came from ("sfm" or "network") [S]
         fits: per view, the depth fit's record (None where not fitted) [S]
         units_per_sfm: model units per SfM unit
+        reference: position in the SfM result of the view whose camera is the world (the first registered)
     """
 
     means: torch.Tensor
@@ -64,6 +65,7 @@ class PlacedScene:
     camera_sources: list[str]
     fits: list[dict | None]
     units_per_sfm: float
+    reference: int = 0
 
 
 def model_space_cameras(sfm: SfmResult, frames: list[int], size: tuple[int, int],
@@ -215,7 +217,7 @@ def place_views(pred, sfm: SfmResult, frames: list[int], transposed: bool,
                        extrinsics=torch.from_numpy(ext[:, :3]).float(), intrinsics=torch.from_numpy(intr).float(),
                        depth=torch.from_numpy(depth).float(),
                        camera_sources=["sfm" if r else "network" for r in registered], fits=fits,
-                       units_per_sfm=scale)
+                       units_per_sfm=scale, reference=frames[ref])
 
 
 def _align_unregistered(net4: np.ndarray, ext: np.ndarray, depth: np.ndarray, net_depth: np.ndarray,

@@ -120,7 +120,8 @@ def _delta_matrix(delta: torch.Tensor) -> torch.Tensor:
 
 def render_frame(params: GaussianParams, w2c: torch.Tensor, k: torch.Tensor, size: tuple[int, int],
                  delta: torch.Tensor | None, backend: str, depth: bool = False,
-                 background: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+                 background: torch.Tensor | None = None, visible: torch.Tensor | None = None,
+                 ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
     """Render the parameters into one frame.
 
     Args:
@@ -132,6 +133,7 @@ def render_frame(params: GaussianParams, w2c: torch.Tensor, k: torch.Tensor, siz
         backend: rasteriser backend
         depth: render the expected depth too
         background: colour behind the Gaussians [3]
+        visible: where given, set True for every Gaussian the frame does not cull [N]
 
     Returns:
         (image [3, H, W], expected depth [H, W] or None, alpha [H, W])
@@ -142,9 +144,11 @@ def render_frame(params: GaussianParams, w2c: torch.Tensor, k: torch.Tensor, siz
     center = torch.linalg.inv(w2c)[:3, 3]
     colors = view_colors(params.colors, params.sh_rest, means, center)
     h, w = size
-    out, alpha, _ = rasterize(means, quats, scales, opac, colors, w2c[None], k[None], w, h,
-                              mode="RGB+ED" if depth else "RGB", backend=backend, tile_meta=False,
-                              background=background)
+    out, alpha, meta = rasterize(means, quats, scales, opac, colors, w2c[None], k[None], w, h,
+                                 mode="RGB+ED" if depth else "RGB", backend=backend, tile_meta=False,
+                                 background=background)
+    if visible is not None:
+        visible |= (meta.radii[0] > 0).any(-1).to(visible.device)
     image = out[0, ..., :3].permute(2, 0, 1)
     return image, (out[0, ..., 3] if depth else None), alpha[0, ..., 0]
 
@@ -198,16 +202,17 @@ def _prune(params: GaussianParams, opt: torch.optim.Optimizer, keep: torch.Tenso
 
 @torch.no_grad()
 def _psnr_of(params: GaussianParams, frames: RefineFrames, idx: list[int], deltas, backend: str,
-             background) -> float | None:
+             background, visible: torch.Tensor | None = None) -> float | None:
     if not idx:
         return None
     values = []
-    w2c = frames.w2c_4x4()
+    dev = params.means.device
+    w2c = frames.w2c_4x4().to(dev)
     for i in idx:
         d = None if deltas is None else deltas[i]
-        image, _, _ = render_frame(params, w2c[i], frames.intrinsics[i], frames.size, d, backend,
-                                   background=background)
-        values.append(float(psnr(image.clamp(0, 1)[None], frames.images[i][None])[0]))
+        image, _, _ = render_frame(params, w2c[i], frames.intrinsics[i].to(dev), frames.size, d, backend,
+                                   background=background, visible=visible)
+        values.append(float(psnr(image.clamp(0, 1)[None], frames.images[i][None].to(dev))[0]))
     return round(sum(values) / len(values), 4)
 
 
@@ -266,7 +271,6 @@ def refine_gaussians(gaussians: Gaussians, frames: RefineFrames, options: Refine
     record["psnr_fit_before"] = _psnr_of(params, frames, fit, deltas, backend, background)
     best_psnr = record["psnr_val_before"]
     best = (params.state(), None if deltas is None else deltas.detach().clone(), 0)
-    seen = torch.zeros(n0, dtype=torch.bool, device=dev)
     curve: list[list[float]] = []
     order: list[int] = []
     stopped, step, running = "steps", 0, None
@@ -296,8 +300,6 @@ def refine_gaussians(gaussians: Gaussians, frames: RefineFrames, options: Refine
             loss.backward()
             if deltas is not None and reference is not None and deltas.grad is not None:
                 deltas.grad[reference] = 0
-            with torch.no_grad():
-                seen |= params.means.grad.abs().sum(1) > 0 if params.means.grad is not None else seen
             opt.step()
             step += 1
             with torch.no_grad():
@@ -325,7 +327,6 @@ def refine_gaussians(gaussians: Gaussians, frames: RefineFrames, options: Refine
                         best = (_subset_state(best[0], keep) if best[0]["means"].shape[0] == keep.shape[0]
                                 else best[0], best[1], best[2])
                     _prune(params, opt, keep)
-                    seen = seen[keep]
     except KeyboardInterrupt:
         stopped = "interrupted"
     if bar:
@@ -344,23 +345,25 @@ def refine_gaussians(gaussians: Gaussians, frames: RefineFrames, options: Refine
                 deltas.copy_(kept_deltas)
     else:
         kept_step = step
-    # drop what no frame saw (only when the kept state is the current count and something was rendered)
-    g = params.gaussians()
-    if step and len(seen) == len(g) and bool(seen.any()) and not bool(seen.all()):
-        g = g.subset(seen)
     ext = frames.extrinsics.to(dev).clone()
     if deltas is not None:
         with torch.no_grad():
             for i in range(len(frames)):
                 ext[i] = (_delta_matrix(deltas[i].detach().cpu()).to(dev) @ w2c[i])[:3]
+    # the PSNRs after, rendered from the state kept; Gaussians that no frame's render kept (culled in
+    # every frame) go, which changes none of these renders
+    final = GaussianParams(params.gaussians(), opts.sh_degree)
+    moved = _with_extrinsics(frames, ext)
+    seen = torch.zeros(len(final), dtype=torch.bool, device=dev)
+    record["psnr_val_after"] = _psnr_of(final, moved, val, None, backend, background, seen)
+    record["psnr_fit_after"] = _psnr_of(final, moved, fit, None, backend, background, seen)
+    g = final.gaussians()
+    if fit and not bool(seen.all()):
+        g = g.subset(seen)
     record.update({
         "steps": step, "kept_step": kept_step, "stopped": stopped, "seconds": round(time.perf_counter() - t0, 3),
         "gaussians_after": len(g), "loss_curve": curve,
     })
-    final = GaussianParams(g, opts.sh_degree)
-    record["psnr_val_after"] = _psnr_of(final, frames, val, None, backend, background) if deltas is None else (
-        best_psnr if val else None)
-    record["psnr_fit_after"] = _psnr_of(final, _with_extrinsics(frames, ext), fit, None, backend, background)
     return RefineResult(gaussians=g, extrinsics=ext.cpu(), record=record)
 
 
