@@ -1,0 +1,74 @@
+"""Which heavy modules the light paths import (docs/benchmarks.md, "Start-up"): modules, never times.
+
+Each case runs in a fresh interpreter, which prints its ``sys.modules`` at the end. The bundled
+``structsplat-lite`` model never needs transformers (its ConvNeXt is ``structsplat.models.convnext``),
+and a reconstruction from photos without ``--rerun``, Ray or a video needs neither rerun, Ray nor PyAV.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+FOX = ROOT / "examples" / "fox" / "images"
+#: Never imported by a plain reconstruction with the bundled model (torch._dynamo: a meta-device build
+#: that draws with normal_ imports it, about a second).
+NEVER = ("transformers", "rerun", "ray", "torch._dynamo")
+#: Only imported where used: a video (PyAV), a fly-through render (numba), structure from motion (pycolmap).
+WHERE_USED = ("av", "numba", "pycolmap", "scipy", "sympy")
+
+
+def _modules(code: str, tmp_path: Path) -> set[str]:
+    script = code + "\nimport json as _j, sys as _s\nprint('MODULES=' + _j.dumps(sorted(_s.modules)))\n"
+    env = {**os.environ, "STRUCTSPLAT_ALLOCATOR": "system"}
+    done = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    line = next(x for x in done.stdout.splitlines() if x.startswith("MODULES="))
+    return set(json.loads(line.removeprefix("MODULES=")))
+
+
+def _absent(modules: set[str], names) -> list[str]:
+    return [n for n in names if n in modules]
+
+
+def test_import_structsplat_imports_no_torch(tmp_path):
+    mods = _modules("import structsplat", tmp_path)
+    assert "torch" not in mods and "numpy" not in mods
+    assert not _absent(mods, NEVER + WHERE_USED)
+
+
+def test_cli_help_imports_no_torch(tmp_path):
+    code = ("import sys\nsys.argv = ['structsplat', '--help']\nfrom structsplat_cli.main import main\n"
+            "try:\n    main()\nexcept SystemExit:\n    pass\n")
+    mods = _modules(code, tmp_path)
+    assert "structsplat_cli.reconstruct" in mods
+    assert "torch" not in mods and "numpy" not in mods and "cv2" not in mods
+    assert not _absent(mods, NEVER + WHERE_USED)
+
+
+def test_pipeline_imports_no_heavy_module(tmp_path):
+    mods = _modules("import structsplat\nstructsplat.reconstruct\nimport structsplat.pipeline", tmp_path)
+    assert "torch" in mods and "structsplat.models.semantic" in mods
+    assert not _absent(mods, NEVER + WHERE_USED)
+    assert "cv2" in mods  # structsplat.cameras imports cv2 before pycolmap (their zlib clash)
+
+
+def test_building_the_bundled_model_imports_no_transformers(tmp_path):
+    mods = _modules("import structsplat\nstructsplat.create_model('structsplat-lite')", tmp_path)
+    assert not _absent(mods, NEVER + WHERE_USED)
+
+
+@pytest.mark.slow
+def test_plain_reconstruct_with_the_bundled_model(tmp_path):
+    code = (f"import structsplat\nrec = structsplat.reconstruct({str(FOX)!r}, views=2, model='structsplat-lite', "
+            f"cameras='network')\nrec.save({str(tmp_path / 'out')!r}, flythrough=None)\n")
+    mods = _modules(code, tmp_path)
+    assert (tmp_path / "out" / "gaussians.ply").is_file()
+    assert not _absent(mods, NEVER + ("av", "pycolmap"))  # numba renders the preview: used
