@@ -2,7 +2,10 @@
 
 The library lives here; the command-line tool is a thin layer in ``structsplat_cli``.
 Conventions (frames, quaternion order, parameterisations) are in ``docs/conventions.md``.
-Attributes are imported lazily so that ``import structsplat`` stays cheap (no torch until needed).
+The public names are lazy attributes (PEP 562) on purpose, not a convenience: ``import structsplat``
+must not import torch, since the CLI imports this package for ``--version`` and ``--help`` and those
+answer in a fraction of a second; the first use of a name imports its module. ``tests/test_imports.py``
+holds which heavy modules each path imports.
 """
 
 from __future__ import annotations
