@@ -214,3 +214,18 @@ def output_folder(out: Path, force: bool) -> None:
         raise UsageError(f"{out}: cannot create the output folder ({ancestor} is not a folder)")
     if not os.access(ancestor, os.W_OK | os.X_OK):
         raise UsageError(f"{out}: cannot create the output folder ({ancestor} is not writable)")
+
+
+def refine(value: str, seconds: float | None) -> str | int:
+    """``--refine``: auto, off or a step count (returned as an int); ``--refine-seconds`` above 0."""
+    if seconds is not None and not (math.isfinite(seconds) and seconds > 0):
+        raise UsageError(f"--refine-seconds {seconds}: give a number of seconds above 0")
+    if value in ("auto", "off"):
+        return value
+    try:
+        steps = int(value)
+    except ValueError:
+        raise UsageError(f"--refine {value}: give auto, off or a number of steps") from None
+    if steps < 0:
+        raise UsageError(f"--refine {value}: give auto, off or a number of steps (0 or more)")
+    return steps

@@ -53,9 +53,15 @@ def eval_command(
                                 "Gaussians placed on it, each target registered against it; needs --align ours), "
                                 "network (the paper: the model's cameras, targets by --align) or matched (sources "
                                 "and targets solved from feature matches on the model's depths; needs --align ours)."),
-    refine: bool = typer.Option(False, "--refine", help="Test-time refinement of the target poses."),
-    refine_steps: int = typer.Option(100, "--refine-steps", min=1, help="Refinement iterations (Adam)."),
-    refine_lr: float = typer.Option(5e-3, "--refine-lr", help="Refinement learning rate."),
+    target_poses: bool = typer.Option(False, "--target-poses", help="The paper's test-time optimisation of the "
+                                      "target poses against the target images (Gaussians fixed)."),
+    target_pose_steps: int = typer.Option(100, "--target-pose-steps", min=1, help="Target-pose iterations (Adam)."),
+    target_pose_lr: float = typer.Option(5e-3, "--target-pose-lr", help="Target-pose learning rate."),
+    refine: bool = typer.Option(False, "--refine", help="With --hold-every: refine the Gaussians on the input "
+                                "frames (never a target), as reconstruct --refine does."),
+    refine_steps: int = typer.Option(300, "--refine-steps", min=1, help="With --refine: the most steps."),
+    refine_seconds: float | None = typer.Option(None, "--refine-seconds", help="With --refine: a time budget a "
+                                                "case, in seconds."),
     gap: int | None = typer.Option(None, "--gap", min=1, help="Without annotations: frames between consecutive "
                                    "sources (default 10)."),
     sources: int | None = typer.Option(None, "--sources", help="Without annotations: number of sources, at frames 0, "
@@ -96,13 +102,18 @@ def eval_command(
         checks.at_least("--views", views, 2, "views")
     elif views is not None:
         raise UsageError("--views is for --hold-every (the other protocols take --sources)")
-    checks.positive_number("--refine-lr", refine_lr)
+    if refine and hold_every is None:
+        raise UsageError("--refine refines on the input frames of --hold-every; the other protocols have two "
+                         "sources only (--target-poses is the paper's target-pose optimisation)")
+    checks.positive_number("--target-pose-lr", target_pose_lr)
+    checks.positive_number("--refine-seconds", refine_seconds)
     checks.device_and_dtype(device)
     checks.backend(backend, device)
-    report = _run(model, data, weights, annotations, align, refine, refine_steps, refine_lr,
+    scene_refine = (refine_steps, refine_seconds) if refine else None
+    report = _run(model, data, weights, annotations, align, target_poses, target_pose_steps, target_pose_lr,
                   10 if gap is None else gap, 4 if targets is None else targets, lpips_backbone, lpips_linear,
                   backend, device, quiet, resample, pose_free, cameras, 2 if sources is None else sources,
-                  hold_every, 2 if views is None else views)
+                  hold_every, 2 if views is None else views, scene_refine)
     if out is not None:
         from structsplat.train.evaluate import write_report
 
@@ -128,11 +139,11 @@ def _hold_every_options(gap, sources, targets, annotations, cameras: str, align:
 
 def _run(model, data, weights, annotations, align, refine, refine_steps, refine_lr, gap, targets, lpips_backbone,
          lpips_linear, backend, device, quiet, resample, pose_free=False, cameras="auto", sources=2, hold_every=None,
-         views=2):
+         views=2, scene_refine=None):
     from structsplat.metrics import LPIPS_EVAL_NET, load_lpips, lpips_available, lpips_missing_message
     from structsplat.models.presets import PRESETS, create_model
     from structsplat.train.checkpoint import find_latest
-    from structsplat.train.evaluate import RefineConfig, cases_from_data, evaluate
+    from structsplat.train.evaluate import RefineConfig, SceneRefine, cases_from_data, evaluate
 
     latest = find_latest(model) if Path(model).is_dir() else None
     if latest is not None:  # a training run folder: its latest checkpoint
@@ -151,12 +162,17 @@ def _run(model, data, weights, annotations, align, refine, refine_steps, refine_
               file=sys.stderr)
     net = create_model(model, weights=weights, progress=not quiet).model
     cfg = RefineConfig(iterations=refine_steps, lr=refine_lr) if refine else None
+    scene_cfg = None
+    if scene_refine is not None:
+        from structsplat.refine.loop import RefineOptions
+
+        scene_cfg = SceneRefine(RefineOptions(steps=scene_refine[0], seconds=scene_refine[1], backend=backend))
     from structsplat.progress import Reporter, RichReporter
 
     with Reporter() if quiet else RichReporter() as reporter:
         task = reporter.task(f"evaluating {len(cases)} cases", total=len(cases))
         report = evaluate(net, cases, align=align, refine=cfg, lpips=lp, render_backend=backend, device=device,
-                          progress=lambda i, res: reporter.advance(task), resample=resample, cameras=cameras)
+                          progress=lambda i, res: reporter.advance(task), resample=resample, cameras=cameras, scene_refine=scene_cfg)
         reporter.done(task)
     return report
 
@@ -168,7 +184,7 @@ def _print_table(report) -> None:
     held = report.settings.get("hold_every")
     protocol = f"hold-every {held}, views {report.settings['views']}, " if held is not None else ""
     table = Table(title=f"structsplat eval ({protocol}cameras {report.settings['cameras']}, align "
-                        f"{report.settings['align']}{', refined' if report.settings['refine'] else ''}, resample "
+                        f"{report.settings['align']}{', target poses optimised' if report.settings['refine'] else ''}{', Gaussians refined on the inputs' if report.settings.get('scene_refine') else ''}, resample "
                         f"{report.settings['resample']}; targets only, 256×256)")
     s = report.summary
     registration = "targets_registered" in s

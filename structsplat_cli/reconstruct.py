@@ -27,6 +27,9 @@ def reconstruct(
     dtype: str = opt.DTYPE,
     low_memory: bool = opt.LOW_MEMORY,
     cameras: str = opt.CAMERAS,
+    refine: str = opt.REFINE,
+    refine_seconds: float = opt.REFINE_SECONDS,
+    sh_degree: int = opt.SH_DEGREE,
     force: bool = typer.Option(False, "--force", help="Replace an existing output folder."),
     no_flythrough: bool = typer.Option(False, "--no-flythrough", help="Do not render the fly-through video."),
     no_depth: bool = typer.Option(False, "--no-depth", help="Do not write depth maps."),
@@ -61,6 +64,7 @@ def reconstruct(
     checks.prune(min_opacity, border, far_percentile, max_gaussians)
     checks.device_and_dtype(device, dtype)
     checks.cameras(cameras)
+    refine_value = checks.refine(refine, refine_seconds)
     checks.rerun(rerun)
     formats = checks.export(export)
     checks.output_folder(out, force)
@@ -71,6 +75,7 @@ def reconstruct(
         from structsplat.pipeline import auto_view_limit, dumps, load_views, summary
         from structsplat.pipeline import reconstruct as run
         from structsplat.postprocess import PruneOptions
+        from structsplat.refine.loop import RefineOptions
 
         t0 = time.perf_counter()
         task = reporter.task("structure from motion" if cameras in ("auto", "sfm") else "decoding views", total=1)
@@ -80,7 +85,8 @@ def reconstruct(
         reporter.done(task)
         rec = run(input, views=views, strategy=strategy, start=start, end=end, every=every, model=model,
                   device=device, dtype=dtype, skip_bad=skip_bad, reporter=reporter, low_memory=low_memory,
-                  cameras=cameras, max_views=limit,
+                  cameras=cameras, max_views=limit, refine=refine_value, refine_seconds=refine_seconds,
+                  refine_options=RefineOptions(sh_degree=sh_degree, backend=backend),
                   prune=PruneOptions(min_opacity, border, far_percentile, max_gaussians),
                   prepared=prepared, prepared_seconds=time.perf_counter() - t0)
         _print_frames(rec, quiet or json_out)

@@ -25,7 +25,7 @@ import torch
 
 from structsplat.io.frames import Frame, load_frames
 
-__all__ = ["RefineFrames", "frames_from_sfm", "frames_from_views", "split_frames"]
+__all__ = ["RefineFrames", "Similarity", "frames_from_sfm", "frames_from_views", "split_frames"]
 
 
 @dataclass
@@ -117,16 +117,49 @@ def _resize(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
 
 
-def frames_from_sfm(sfm, sfm_frames: list[Frame], reference: int, units_per_sfm: float, size: tuple[int, int],
-                    *, transposed: bool = False, view_positions: list[int] | None = None,
+@dataclass
+class Similarity:
+    """The map ``x_scene = s·Q·x_sfm + d`` from SfM's world to a scene's.
+
+    Args:
+        scale: s
+        rotation: Q [3, 3]
+        offset: d [3]
+    """
+
+    scale: float
+    rotation: np.ndarray
+    offset: np.ndarray
+
+    @staticmethod
+    def from_reference(w2c: np.ndarray, units_per_sfm: float) -> Similarity:
+        """The world of a scene placed on SfM: the reference view's camera, in scene units (module doc).
+
+        Args:
+            w2c: the reference view's SfM world-to-camera (in the scene's orientation) [4, 4]
+            units_per_sfm: the scene's units per SfM unit
+        """
+        return Similarity(units_per_sfm, w2c[:3, :3].copy(), units_per_sfm * w2c[:3, 3])
+
+    def camera(self, w2c: np.ndarray) -> np.ndarray:
+        """An SfM world-to-camera as the scene's: ``R' = R·Qᵀ``, ``t' = s·t − R·Qᵀ·d`` [4, 4] -> [4, 4]."""
+        out = np.eye(4)
+        out[:3, :3] = w2c[:3, :3] @ self.rotation.T
+        out[:3, 3] = self.scale * w2c[:3, 3] - out[:3, :3] @ self.offset
+        return out
+
+
+def frames_from_sfm(sfm, sfm_frames: list[Frame], reference: int | Similarity, units_per_sfm: float,
+                    size: tuple[int, int], *, transposed: bool = False, view_positions: list[int] | None = None,
                     max_frames: int | None = None, images: list[np.ndarray] | None = None) -> RefineFrames:
     """Every registered SfM frame as a refinement frame in the scene's world (the module doc).
 
     Args:
         sfm: the :class:`~structsplat.cameras.sfm.SfmResult` the scene was placed with
         sfm_frames: the frames it saw [F]
-        reference: position in ``sfm`` of the view that defines the world
-        units_per_sfm: the scene's units per SfM unit
+        reference: position in ``sfm`` of the view that defines the world, or the map from SfM's world to
+            the scene's (a scene saved earlier, aligned on its views)
+        units_per_sfm: the scene's units per SfM unit (the map's scale where a map is given)
         size: (height, width) of the refinement images, in the scene's orientation
         transposed: the scene is in the model's landscape grid of portrait frames (``eval``); False for a
             scene in the output orientation (``reconstruct``'s result)
@@ -139,7 +172,9 @@ def frames_from_sfm(sfm, sfm_frames: list[Frame], reference: int, units_per_sfm:
     """
     from structsplat.cameras.place import model_space_cameras, observations_in_model
 
-    if not sfm.registered[reference]:
+    if isinstance(reference, Similarity):
+        world = reference
+    elif not sfm.registered[reference]:
         raise ValueError("the reference view is not registered by SfM")
     registered = [i for i, r in enumerate(sfm.registered) if r]
     views = set(view_positions or []) & set(registered)
@@ -149,8 +184,8 @@ def frames_from_sfm(sfm, sfm_frames: list[Frame], reference: int, units_per_sfm:
         keep = [others[int(k)] for k in np.round(np.linspace(0, len(others) - 1, room))] if room else []
         registered = sorted(set(keep) | views)
     ks, es = model_space_cameras(sfm, registered, size, transposed)
-    _, e_ref = model_space_cameras(sfm, [reference], size, transposed)
-    inv_ref = np.linalg.inv(e_ref[0])
+    if not isinstance(reference, Similarity):
+        world = Similarity.from_reference(model_space_cameras(sfm, [reference], size, transposed)[1][0], units_per_sfm)
     swap = np.array([[0, 1, 0], [1, 0, 0], [0, 0, 1.0]]) if transposed else np.eye(3)
     world_points = sfm.points @ swap.T
     if images is None:
@@ -159,10 +194,9 @@ def frames_from_sfm(sfm, sfm_frames: list[Frame], reference: int, units_per_sfm:
         decoded = [images[i] for i in registered]
     ims, exts, pts = [], [], []
     for k, i in enumerate(registered):
-        e = es[k] @ inv_ref
-        e[:3, 3] *= units_per_sfm
+        e = world.camera(es[k])
         idx, uv = observations_in_model(sfm, i, size, transposed)
-        z = (world_points[idx] @ es[k][:3, :3].T + es[k][:3, 3])[:, 2] * units_per_sfm
+        z = (world_points[idx] @ es[k][:3, :3].T + es[k][:3, 3])[:, 2] * world.scale
         ok = z > 0
         pts.append((torch.from_numpy(uv[ok]).float(), torch.from_numpy(z[ok]).float()) if ok.any() else None)
         image = np.asarray(decoded[k], dtype=np.float32)

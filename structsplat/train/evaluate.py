@@ -1080,6 +1080,8 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         values = [getattr(r, key) for r in results]
         totals[key] = None if any(v is None for v in values) else sum(values) / len(values)
     settings = {"align": align, "refine": None if refine is None else asdict(refine),
+                "scene_refine": None if scene_refine is None else {"scale": scene_refine.scale, "val": scene_refine.val,
+                                                                   "options": asdict(scene_refine.options)},
                 "model_size": list(model.image_size), "eval_size": [256, 256], "resample": resample,
                 "lpips": "vgg" if lpips is not None else "unavailable (no LPIPS weight files given)",
                 "render_backend": render_backend, "cameras": "sfm" if held and len(held) == len(cases) else cameras}

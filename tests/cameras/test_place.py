@@ -138,3 +138,30 @@ def test_with_one_registered_view_the_others_are_placed_relative_to_it():
     ext = placed.extrinsics.double().numpy()
     truth = _relative(w2c)
     np.testing.assert_allclose(ext[1:, :, :3], truth[1:, :3, :3], atol=1e-5)
+
+
+def test_refinement_frames_take_the_cameras_the_views_were_placed_with():
+    """Every registered SfM frame comes into the placed scene's world by the same map as the views, given
+    as the reference view or as the similarity between the worlds (a saved scene)."""
+    from structsplat.io.frames import Frame
+    from structsplat.refine.frames import Similarity, frames_from_sfm
+
+    pred, w2c, k, size = _scene(s=4)
+    sfm = _sfm(w2c, k, size, [True, True, True, True])
+    placed = place_views(pred, sfm, [0, 1, 2, 3], transposed=False)
+    frames = [Frame(source=f"v{i}.png", index=i, timestamp=None, name=f"v{i}") for i in range(4)]
+    images = [np.full((size[0], size[1], 3), 0.5, np.float32)] * 4
+    fr = frames_from_sfm(sfm, frames, placed.reference, placed.units_per_sfm, size, view_positions=[1, 3],
+                         images=images)
+    assert placed.reference == 0
+    assert fr.names == ["v0", "v1", "v2", "v3"] and fr.views == [False, True, False, True]
+    np.testing.assert_allclose(fr.extrinsics.numpy(), placed.extrinsics.numpy(), atol=1e-5)
+    truth = _relative(w2c)
+    truth[:, :3, 3] *= placed.units_per_sfm * 2.0
+    np.testing.assert_allclose(fr.extrinsics.numpy(), truth[:, :3], atol=1e-4)
+    # the SfM points a frame sees lie at their depth in the placed units
+    uv, z = fr.points[0]
+    np.testing.assert_allclose(z.numpy(), 3.0 * 2.0 * placed.units_per_sfm, rtol=1e-5)
+    sim = Similarity.from_reference(sfm.extrinsics[0], placed.units_per_sfm)
+    again = frames_from_sfm(sfm, frames, sim, placed.units_per_sfm, size, images=images)
+    np.testing.assert_allclose(again.extrinsics.numpy(), fr.extrinsics.numpy(), atol=1e-6)

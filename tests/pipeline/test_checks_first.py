@@ -253,7 +253,7 @@ def test_batch_bad_option(fox, out, model_calls, options, needle):
 
 @pytest.mark.parametrize(("options", "needle"), [
     (["--backend", "vulkan"], "--backend must be one of"),
-    (["--refine-lr", "0"], "--refine-lr 0"),
+    (["--target-pose-lr", "0"], "--target-pose-lr 0"),
 ])
 def test_eval_bad_option(tmp_path, model_calls, options, needle):
     _expect(["eval", "structsplat-small", tmp_path, "--weights", tmp_path / "w.safetensors", "-q", *options],

@@ -12,7 +12,13 @@ from refine_scenes import frames_of, truth
 from structsplat.metrics import ssim
 from structsplat.refine.loop import _delta_matrix
 from structsplat.refine.loss import fast_ssim
-from structsplat.refine.params import GaussianParams, apply_pose_delta, axis_angle_to_quat, sh_basis, view_colors
+from structsplat.refine.params import (
+    GaussianParams,
+    apply_pose_delta,
+    axis_angle_to_quat,
+    sh_basis,
+    view_colors,
+)
 from structsplat.render import rasterize
 
 
