@@ -21,6 +21,8 @@ Prints one table (a CUDA column, a CPU column and their ratio) and, with ``--jso
   bundled structsplat-lite where the official weights are not cached) and ``Reconstruction.save`` with a
   ``--frames`` fly-through, after one warm-up run: the time split and the fly-through per frame with the
   backend ``auto`` took (gsplat on CUDA).
+- ``refine.<layout>.*``: ``bench/refine.py``'s refinement step (render, loss, backward, Adam) on the
+  lite and official layouts: gsplat on CUDA, the cpu backend on the CPU (lite only with ``--quick``).
 - ``gsplat.first_call_s``: the first gsplat render of the process (its CUDA extension built on first use
   and cached, or loaded from that cache); ``tests.gpu``: ``pytest -m gpu`` on this machine.
 
@@ -58,7 +60,7 @@ FOX = ROOT / "examples" / "fox"
 DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": torch.float32}
 VIEWS = (2, 8, 32)
 FULL_PRESET, QUICK_PRESET = "structsplat-dl3dv", "structsplat-small"
-RECONSTRUCT_STEPS = ("load_model", "decode", "inference", "write", "flythrough", "preview")
+RECONSTRUCT_STEPS = ("load_model", "decode", "inference", "refine", "write", "flythrough", "preview")
 NO_CUDA = "n/a (no CUDA)"
 
 
@@ -79,8 +81,10 @@ def row_ids(fixtures: list[str] | None = None) -> list[str]:
             ids += [f"model.{dt}.{views}v.ms", f"model.{dt}.{views}v.peak_gib"]
     ids += ["model.host_syncs"]
     ids += [f"reconstruct.{k}_s" for k in (*RECONSTRUCT_STEPS, "total")]
-    ids += ["reconstruct.flythrough_ms_per_frame", "reconstruct.flythrough_backend", "reconstruct.gaussians",
-            "tests.gpu"]
+    ids += ["reconstruct.flythrough_ms_per_frame", "reconstruct.flythrough_backend", "reconstruct.gaussians"]
+    for layout in REFINE_LAYOUTS:
+        ids += [f"refine.{layout}.step_ms", f"refine.{layout}.peak_gb"]
+    ids += ["tests.gpu"]
     return ids
 
 
@@ -427,6 +431,37 @@ def reconstruct_section(table: Table, column: str, frames: int, model: str) -> N
             table.set(rid, column, _error(exc))
 
 
+# ------------------------------------------------------------------------------------------- refine
+REFINE_LAYOUTS = ("lite", "official")
+
+
+def refine_rows(table: Table) -> None:
+    for layout in REFINE_LAYOUTS:
+        table.row(f"refine.{layout}.step_ms", f"refinement step, {layout} layout (bench/refine.py: render, "
+                  "loss, backward, Adam)", "ms")
+        table.row(f"refine.{layout}.peak_gb", f"refinement, {layout} layout: peak resident memory", "GB")
+
+
+def refine_section(table: Table, column: str, quick: bool) -> None:
+    """bench/refine.py's measurement per layout, in a subprocess (gsplat on CUDA, the cpu backend on the CPU)."""
+    import json
+
+    backend, device = ("gsplat", "cuda") if column == "cuda" else ("cpu", "cpu")
+    for layout in REFINE_LAYOUTS[:1] if quick else REFINE_LAYOUTS:
+        cmd = [sys.executable, str(ROOT / "bench" / "refine.py"), "--json", "--layouts", layout, "--backend", backend,
+               "--device", device, "--steps", "3" if quick else "10", "--warmup", "1" if quick else "3"]
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT, check=True)
+            r = json.loads(proc.stdout.strip().splitlines()[-1])
+            table.set(f"refine.{layout}.step_ms", column, 1e3 * r["step"])
+            table.set(f"refine.{layout}.peak_gb", column, r["peak_gb"])
+            table.rows[f"refine.{layout}.step_ms"]["note"] = f"{r['gaussians']:,} Gaussians at {r['size']}"
+        except Exception as exc:  # noqa: BLE001
+            detail = exc.stderr.strip().splitlines()[-1] if isinstance(exc, subprocess.CalledProcessError) and \
+                exc.stderr.strip() else str(exc)
+            table.set(f"refine.{layout}.step_ms", column, f"error: {detail[:200]}")
+
+
 # -------------------------------------------------------------------------------------------- tests
 def gpu_tests(table: Table, timeout: float) -> None:
     table.row("tests.gpu", "pytest -m gpu", "", "the CUDA tests of the suite")
@@ -535,6 +570,13 @@ def main(argv: list[str] | None = None) -> int:
             for rid in [r for r in table.rows if r.startswith("reconstruct.")]:
                 table.set(rid, column, SKIPPED)
         print(f"reconstruct {column} done ({clock.elapsed():.0f} s)", file=sys.stderr, flush=True)
+    table.save()
+
+    refine_rows(table)
+    for column in (["cuda"] if use_cuda else []) + ["cpu"]:
+        if clock.left():
+            refine_section(table, column, q)
+        print(f"refine {column} done ({clock.elapsed():.0f} s)", file=sys.stderr, flush=True)
     table.save()
 
     table.row("tests.gpu", "pytest -m gpu", "", "the CUDA tests of the suite")

@@ -19,6 +19,7 @@ _LAZY = {
     "Gaussians": "structsplat.types",
     "reconstruct": "structsplat.pipeline",
     "Reconstruction": "structsplat.pipeline",
+    "refine": "structsplat.refine",
     "create_model": "structsplat.models.presets",
     "list_presets": "structsplat.models.presets",
 }
@@ -27,6 +28,8 @@ __all__ = ["__version__", *_LAZY]
 
 
 def __getattr__(name: str):
+    if name == "refine":  # the callable subpackage itself (structsplat/refine/__init__.py says why)
+        return importlib.import_module("structsplat.refine")
     if name in _LAZY:
         return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'structsplat' has no attribute {name!r}")

@@ -30,7 +30,7 @@ from pathlib import Path
 #: Environment variable choosing the allocator: "mimalloc" (default), "system", or a library path.
 ENV_CHOICE = "STRUCTSPLAT_ALLOCATOR"
 #: The ``structsplat`` commands that allocate large tensors and so re-run under the preloaded allocator.
-HEAVY_COMMANDS: tuple[str, ...] = ("reconstruct", "render", "batch", "train", "eval")
+HEAVY_COMMANDS: tuple[str, ...] = ("reconstruct", "refine", "render", "batch", "train", "eval")
 #: Set in the re-run process, so that a failed preload is not retried in a loop.
 ENV_MARKER = "STRUCTSPLAT_ALLOCATOR_PRELOADED"
 #: mimalloc settings: arenas that hold a 1.56 GB map (the default reserve is 1 GiB, and larger blocks

@@ -9,6 +9,7 @@ from structsplat_cli.batch import batch
 from structsplat_cli.eval import eval_command
 from structsplat_cli.info import info
 from structsplat_cli.reconstruct import reconstruct
+from structsplat_cli.refine import refine
 from structsplat_cli.render import render
 from structsplat_cli.train import TRAIN_CONTEXT, train
 from structsplat_cli.view import view
@@ -39,6 +40,7 @@ def _root(
 
 app.command("info")(info)
 app.command("reconstruct")(reconstruct)
+app.command("refine")(refine)
 app.command("render")(render)
 app.command("batch")(batch)
 app.command("train", context_settings=TRAIN_CONTEXT)(train)

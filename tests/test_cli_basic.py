@@ -52,7 +52,7 @@ def test_info_json_reports_versions_devices_backends(monkeypatch):
     assert set(backends) == {"gsplat", "cpu", "torch"}
     assert backends["torch"]["usable"] is True
     alloc = data["allocator"]
-    assert alloc["commands"] == ["reconstruct", "render", "batch", "train", "eval"]
+    assert alloc["commands"] == ["reconstruct", "refine", "render", "batch", "train", "eval"]
     if sys.platform.startswith("linux"):  # what this process runs on, as the kernel has it mapped
         assert alloc["this_process"].startswith("mimalloc ") == _mimalloc_mapped()
     if not LINUX_WHEEL:

@@ -33,8 +33,10 @@ def _expected_rows() -> set[str]:
     for dt in ("bf16", "fp16", "fp32"):
         for views in (2, 8, 32):
             rows |= {f"model.{dt}.{views}v.ms", f"model.{dt}.{views}v.peak_gib"}
-    rows |= {f"reconstruct.{k}_s" for k in ("load_model", "decode", "inference", "write", "flythrough", "preview",
+    rows |= {f"reconstruct.{k}_s" for k in ("load_model", "decode", "inference", "refine", "write", "flythrough",
+                                            "preview",
                                             "total")}
+    rows |= {f"refine.{layout}.{k}" for layout in ("lite", "official") for k in ("step_ms", "peak_gb")}
     return rows
 
 
@@ -55,6 +57,7 @@ def test_gpu_check_runs_on_the_cpu_and_writes_every_row(tmp_path):
     no_cuda = "n/a (no CUDA)" if not torch.cuda.is_available() else "n/a (--device cpu)"
     assert {rid: r["cuda"] for rid, r in rows.items() if r["cuda"] != no_cuda} == {}
     assert rows["gsplat.first_call_s"]["cpu"] == "- (gsplat is CUDA only)" and rows["tests.gpu"]["cpu"] == "-"
+    assert rows["refine.lite.step_ms"]["cpu"] > 0 and rows["refine.lite.peak_gb"]["cpu"] > 0
     for name in FIXTURES:
         assert rows[f"raster.{name}.cpu_vs_ref"]["cpu"].startswith("ok "), rows[f"raster.{name}.cpu_vs_ref"]
         assert rows[f"raster.{name}.fwd_ms"]["cpu"] > 0

@@ -135,3 +135,40 @@ def test_hold_every_refuses_the_options_it_cannot_take(extra, says):
 def test_views_needs_hold_every():
     res = CliRunner().invoke(app, ["eval", LITE_PRESET, str(FOX), "--views", "4"])
     assert res.exit_code == 2 and "--views is for --hold-every" in res.stderr, res.output
+
+
+def test_hold_every_refine_fits_the_inputs_only_and_raises_the_targets(scene_dir, tmp_path, monkeypatch):
+    """``eval --hold-every 3 --refine``: the refinement sees the input frames and never a target (a refinement
+    that fitted or validated on a target fails here), and it raises the targets' PSNR."""
+    import structsplat.refine.loop as loop_module
+
+    torch.set_num_threads(2)
+    names = read_scene(scene_dir).names
+    inputs, targets = hold_out_split(len(names), 3)
+    seen = []
+    real = loop_module.refine_gaussians
+
+    def spy(gaussians, frames, options=None, **kwargs):
+        seen.append((list(frames.names), list(frames.roles)))
+        return real(gaussians, frames, options, **kwargs)
+
+    monkeypatch.setattr(loop_module, "refine_gaussians", spy)
+    import structsplat.refine as refine_package
+
+    monkeypatch.setattr(refine_package, "refine_gaussians", spy)
+    out = tmp_path / "metrics"
+    args = ["eval", LITE_PRESET, str(scene_dir), "--hold-every", "3", "--views", "2", "--resample", "area",
+            "--backend", "cpu", "--quiet", "--out"]
+    base = CliRunner().invoke(app, [*args, str(tmp_path / "base")])
+    res = CliRunner().invoke(app, [*args, str(out), "--refine", "--refine-steps", "60"])
+    assert base.exit_code == 0 and res.exit_code == 0, res.output
+    (names_seen, roles), = seen
+    assert set(names_seen) == {names[i] for i in inputs}  # all 8 inputs registered, no target
+    assert not set(names_seen) & {names[t] for t in targets}
+    assert roles.count("val") == 1
+    before = json.loads((tmp_path / "base" / "metrics.json").read_text())["cases"][0]
+    after = json.loads((out / "metrics.json").read_text())["cases"][0]
+    record = after["holdout"]["refine"]
+    assert record["steps"] == 60 and record["psnr_fit_after"] > record["psnr_fit_before"] + 1.0
+    assert after["psnr"] > before["psnr"] + 0.5, (before["psnr"], after["psnr"])
+    print(f"\nhold-every 3 --refine 60 steps: target PSNR {before['psnr']:.2f} -> {after['psnr']:.2f} dB")

@@ -79,7 +79,12 @@ def test_reconstruct_with_the_default_model_records_it(tmp_path, monkeypatch):
     assert rec.model == LITE_PRESET
     h, w = rec.views.shape[-2:]
     assert sorted((h, w)) == [112, 196]
-    assert len(rec.gaussians) == 2 * 3 * 112 * 196
+    assert rec.settings["gaussians_predicted"] == 2 * 3 * 112 * 196
+    # refined by default (--refine auto, the bundled model, 12 frames with cameras), never worse where held back
+    refined = rec.settings["refine"]
+    assert rec.settings["refine_plan"].startswith("auto") and refined["frames"] == 12 and refined["validation"] == 2
+    assert refined["psnr_val_after"] >= refined["psnr_val_before"] and refined["steps"] > 0
+    assert len(rec.gaussians) == refined["gaussians_after"] <= 2 * 3 * 112 * 196
     assert torch.isfinite(rec.gaussians.means).all() and torch.isfinite(rec.depths).all()
     paths = rec.save(tmp_path / "out", flythrough=None)
     assert Path(paths["gaussians"]).is_file() and Path(paths["preview"]).is_file()
