@@ -224,11 +224,11 @@ def reconstruct(inputs: str | os.PathLike, *, views: int | str = 2, strategy: st
         cameras: "auto" (SfM where it registers, the network's cameras elsewhere), "sfm" (SfM or fail),
             "network" or "matched" (:mod:`structsplat.camera_source`)
         max_views: the most views ``views="auto"`` gives (None: :func:`auto_view_limit` of the model)
-        refine: "auto" (the bundled lite model's output refined within a time budget where three or more
-            frames have cameras; the others as they come, :func:`structsplat.refine.scene.refine_plan`),
+        refine: "auto" (the bundled lite model's output refined for a fixed number of steps where three or
+            more frames have cameras; the others as they come, :func:`structsplat.refine.scene.refine_plan`),
             "off", or a step count: the Gaussians optimised on every registered frame
             (:mod:`structsplat.refine`)
-        refine_seconds: time budget of the refinement (None: auto's budget for "auto", none for a count)
+        refine_seconds: time budget of the refinement (None: none)
         refine_options: the refinement's other settings (its ``steps`` and ``seconds`` come from the above)
         reporter: progress reporter
         prepared: the views from :func:`load_views` (decoded ahead, e.g. by ``batch``; a plain

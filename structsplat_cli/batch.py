@@ -24,6 +24,9 @@ def batch(
     dtype: str = opt.DTYPE,
     low_memory: bool = opt.LOW_MEMORY,
     cameras: str = opt.CAMERAS,
+    refine: str = opt.REFINE,
+    refine_seconds: float = opt.REFINE_SECONDS,
+    sh_degree: int = opt.SH_DEGREE,
     workers: int = typer.Option(1, "--workers", help="Background threads decoding the next inputs."),
     no_flythrough: bool = typer.Option(False, "--no-flythrough", help="No fly-through videos."),
     no_preview: bool = typer.Option(False, "--no-preview", help="No preview.png sheets."),
@@ -51,6 +54,7 @@ def batch(
     checks.at_least("--frames", frames, 1, "frame")
     checks.device_and_dtype(device, dtype)
     checks.cameras(cameras)
+    refine_value = checks.refine(refine, refine_seconds)
     checks.backend(backend, device)
     _ray_options(ray, ray_cpus_per_worker, ray_workers, retries, gather)
     if out.exists() and not out.is_dir():
@@ -66,12 +70,14 @@ def batch(
         from structsplat.batch import run_batch
         from structsplat.flythrough import FlythroughOptions
         from structsplat.models.presets import create_model
+        from structsplat.refine.loop import RefineOptions
 
         fly = None if no_flythrough else FlythroughOptions(frames=frames, backend=backend)
         from structsplat.pipeline import auto_view_limit
 
         ropts = {"views": views, "strategy": strategy, "device": device, "dtype": dtype, "low_memory": low_memory,
-                 "cameras": cameras, "max_views": auto_view_limit(model, device, dtype)}
+                 "cameras": cameras, "max_views": auto_view_limit(model, device, dtype), "refine": refine_value,
+                 "refine_seconds": refine_seconds, "refine_options": RefineOptions(sh_degree=sh_degree, backend=backend)}
         sopts = {"flythrough": fly, "preview": not no_preview, "viewer": not no_viewer}
         if ray is not None:
             from structsplat.batch_ray import RayOptions, run_batch_ray

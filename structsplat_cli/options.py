@@ -30,9 +30,9 @@ QUIET = typer.Option(False, "--quiet", "-q", help="No progress bars.")
 JSON = typer.Option(False, "--json", help="Print a JSON summary on stdout.")
 DEBUG = typer.Option(False, "--debug", help="Show tracebacks.")
 REFINE = typer.Option("auto", "--refine", help="Optimise the Gaussians on every frame with a camera: auto (the "
-                      "bundled lite model's output, within a time budget, where three or more frames have "
+                      "bundled lite model's output, 60 steps, where three or more frames have "
                       "cameras; the official model's is kept as the paper has it), off, or a step count.")
-REFINE_SECONDS = typer.Option(None, "--refine-seconds", help="Time budget of the refinement in seconds (auto's "
-                              "default is 10).")
+REFINE_SECONDS = typer.Option(None, "--refine-seconds", help="Time budget of the refinement in seconds (none "
+                              "by default).")
 SH_DEGREE = typer.Option(0, "--sh-degree", min=0, max=3, help="Spherical-harmonic degree the refinement "
                          "optimises (0: one colour per Gaussian).")

@@ -15,6 +15,12 @@ opacity logits 5e-2; colours 2.5e-3 on the SH DC coefficient, i.e. ``C₀ · 2.5
 The extent is 1.1 times the largest distance of a frame's centre from their mean, at least a tenth of
 the median distance from the first frame to the Gaussians (two close frames would otherwise freeze them).
 
+Started wider: the network sizes its pixel-aligned Gaussians for its own grid (σ below half a pixel, the
+rasteriser's 0.3 px² dilation filling the rest), so seen larger than that grid they leave gaps (a screen
+door in the viewer). Before the first step the two larger axes of every Gaussian are raised to at least
+``footprint`` pixels (σ) of the nearest frame in front of it (``docs/refine.md`` has what it measures); the
+Gaussians as given stay the state to beat.
+
 Kept bounded: every ``prune_every`` steps Gaussians whose opacity fell below ``prune_opacity`` go (with
 their Adam moments), and at the end those no frame saw. Held back: the validation frames
 (:func:`structsplat.refine.frames.split_frames`) are rendered every ``val_every`` steps and the state
@@ -65,6 +71,9 @@ class RefineOptions:
         backend: rasteriser backend ("auto", "cpu", "torch", "gsplat")
         seed: seed of the frame order
         log_every: steps between entries of the loss curve
+        footprint: at the start, the two larger axes of every Gaussian are made at least this many pixels
+            (σ, at the frames' size) of the nearest frame that sees it in front, so that the pixel-aligned
+            Gaussians of the model's grid overlap when seen larger than that grid (no screen door); 0: off
     """
 
     steps: int = 300
@@ -80,6 +89,7 @@ class RefineOptions:
     backend: str = "auto"
     seed: int = 0
     log_every: int = 10
+    footprint: float = 1.0
 
     def __post_init__(self) -> None:
         if self.steps < 0:
@@ -159,6 +169,24 @@ def _extent(frames: RefineFrames, means: torch.Tensor) -> float:
     sub = means[:: max(1, len(means) // 20000)].double()
     typical = float((sub - centers[0]).norm(dim=1).median()) if len(sub) else 1.0
     return max(radius, 0.1 * typical, 1e-6)
+
+
+@torch.no_grad()
+def _floor_scales(g: Gaussians, frames: RefineFrames, pixels: float) -> Gaussians:
+    """Gaussians whose two larger axes are at least ``pixels`` pixels of their nearest frame (RefineOptions)."""
+    if pixels <= 0:
+        return g
+    w2c = frames.w2c_4x4().to(g.means)
+    focal = frames.intrinsics[:, :2, :2].diagonal(dim1=1, dim2=2).prod(-1).sqrt().to(g.means)
+    best = torch.full((len(g),), float("inf"), dtype=g.means.dtype, device=g.means.device)
+    for i in range(len(frames)):
+        z = g.means @ w2c[i, 2, :3] + w2c[i, 2, 3]
+        best = torch.where(z > 0, torch.minimum(best, z / focal[i]), best)
+    floor = torch.where(torch.isfinite(best), pixels * best, torch.zeros_like(best))
+    thin = g.scales.argmin(dim=1, keepdim=True)
+    raised = torch.maximum(g.scales, floor[:, None])
+    scales = torch.where(torch.arange(3, device=g.scales.device)[None] == thin, g.scales, raised)
+    return Gaussians(g.means, g.quats, scales, g.opacities, g.colors, g.sh_rest)
 
 
 def _optimizer(params: GaussianParams, extent: float, opts: RefineOptions, deltas: torch.Tensor | None):
@@ -253,7 +281,8 @@ def refine_gaussians(gaussians: Gaussians, frames: RefineFrames, options: Refine
     backend = resolve_backend(opts.backend, dev)
     frames_dev = frames.images.to(dev)
     fit, val = frames.indices("fit"), frames.indices("val")
-    params = GaussianParams(gaussians.to(dev), opts.sh_degree)
+    given = GaussianParams(gaussians.to(dev), opts.sh_degree)  # the PSNRs before and the state to beat
+    params = GaussianParams(_floor_scales(gaussians.to(dev), frames, opts.footprint), opts.sh_degree)
     w2c = frames.w2c_4x4().to(dev)
     ks = frames.intrinsics.to(dev)
     deltas = torch.nn.Parameter(torch.zeros(len(frames), 6, device=dev)) if opts.poses and len(frames) > 1 else None
@@ -267,10 +296,11 @@ def refine_gaussians(gaussians: Gaussians, frames: RefineFrames, options: Refine
                     "frames_val": [frames.names[i] for i in val], "size": list(frames.size),
                     "poses": deltas is not None, "sh_degree": opts.sh_degree, "extent": round(extent, 6),
                     "gaussians_before": n0}
-    record["psnr_val_before"] = _psnr_of(params, frames, val, deltas, backend, background)
-    record["psnr_fit_before"] = _psnr_of(params, frames, fit, deltas, backend, background)
+    record["psnr_val_before"] = _psnr_of(given, frames, val, None, backend, background)
+    record["psnr_fit_before"] = _psnr_of(given, frames, fit, None, backend, background)
     best_psnr = record["psnr_val_before"]
-    best = (params.state(), None if deltas is None else deltas.detach().clone(), 0)
+    best = (given.state(), None if deltas is None else deltas.detach().clone(), 0)
+    del given
     curve: list[list[float]] = []
     order: list[int] = []
     stopped, step, running = "steps", 0, None

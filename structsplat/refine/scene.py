@@ -7,8 +7,10 @@ for validation (:func:`default_validation`); the Gaussians are optimised
 (:func:`structsplat.refine.loop.refine_gaussians`); the views' cameras take their refined poses and their
 depth maps are rendered again from the refined Gaussians, so every output agrees with the scene.
 
-:func:`refine_plan` decides what ``--refine auto`` does: the bundled lite model's output is refined within
-a time budget (:data:`AUTO_SECONDS`); the official model's is left as the paper has it unless a step
+:func:`refine_plan` decides what ``--refine auto`` does: the bundled lite model's output is refined for
+:data:`AUTO_STEPS` steps, a count sized to keep ``make demo`` within 30 s on 2 cores (a fixed count, not a
+time budget, so that the same input gives the same scene on any machine and under any load; a budget is
+``--refine-seconds``); the official model's is left as the paper has it unless a step
 count is asked; a scene with fewer than :data:`MIN_AUTO_FRAMES` frames that have cameras is not refined
 (nothing would be left to validate on, and fitting two views alone does not help unseen ones).
 """
@@ -27,11 +29,11 @@ from structsplat.render import rasterize
 from .frames import RefineFrames, frames_from_sfm, frames_from_views, split_frames
 from .loop import RefineOptions, refine_gaussians
 
-__all__ = ["AUTO_SECONDS", "MIN_AUTO_FRAMES", "FrameSource", "RefinePlan", "default_validation", "refine_plan",
+__all__ = ["AUTO_STEPS", "MIN_AUTO_FRAMES", "FrameSource", "RefinePlan", "default_validation", "refine_plan",
            "refine_reconstruction"]
 
-#: time budget of ``--refine auto`` in seconds (keeps ``make demo`` within 30 s on 2 cores)
-AUTO_SECONDS = 10.0
+#: steps of ``--refine auto`` (module doc)
+AUTO_STEPS = 60
 #: fewest frames with cameras for ``--refine auto`` to refine
 MIN_AUTO_FRAMES = 3
 #: models whose output ``--refine auto`` refines
@@ -86,7 +88,7 @@ def refine_plan(refine: str | int, model: str, frames: int, seconds: float | Non
         refine: "auto", "off" or a step count
         model: the model's name
         frames: how many frames have cameras (registered SfM frames, or the views)
-        seconds: a time budget asked for (``--refine-seconds``), else auto's for auto
+        seconds: a time budget asked for (``--refine-seconds``; None: none)
 
     Returns:
         The plan.
@@ -103,8 +105,8 @@ def refine_plan(refine: str | int, model: str, frames: int, seconds: float | Non
     if frames < MIN_AUTO_FRAMES:
         return RefinePlan(None, None, f"auto: {frames} frames have cameras, fewer than {MIN_AUTO_FRAMES} "
                                       "(one is held back to validate)")
-    budget = AUTO_SECONDS if seconds is None else seconds
-    return RefinePlan(300, budget, f"auto: up to 300 steps or {budget:g} s on {frames} frames")
+    budget = "" if seconds is None else f" or {seconds:g} s"
+    return RefinePlan(AUTO_STEPS, seconds, f"auto: {AUTO_STEPS} steps{budget} on {frames} frames")
 
 
 def default_validation(frames: RefineFrames) -> int:

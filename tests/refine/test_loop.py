@@ -10,6 +10,7 @@ from refine_scenes import frames_of, perturbed, truth
 from structsplat.progress import Reporter
 from structsplat.refine import RefineOptions, refine_gaussians, render_frame, split_frames
 from structsplat.refine.params import GaussianParams
+from structsplat.types import Gaussians
 
 
 def _setup(count=7):
@@ -113,3 +114,18 @@ def test_pose_deltas_fix_the_reference_and_correct_a_moved_frame():
     err_before = float((moved[3, :, 3] - frames_of(t, count=5).extrinsics[3, :, 3]).norm())
     err_after = float((res.extrinsics[3, :, 3] - frames_of(t, count=5).extrinsics[3, :, 3]).norm())
     assert err_after < 0.85 * err_before, (err_before, err_after)
+
+
+def test_footprint_floor_widens_the_two_larger_axes_only():
+    from structsplat.refine.loop import _floor_scales
+
+    t = truth()
+    frames = frames_of(t, count=3)
+    tiny = Gaussians(t.means, t.quats, torch.full_like(t.scales, 1e-4) * torch.tensor([1.0, 2.0, 0.5]),
+                     t.opacities, t.colors)
+    out = _floor_scales(tiny, frames, 1.0)
+    # the nearest frame is at distance ~3 with focal 40: one pixel is ~3/40 units
+    assert float(out.scales[:, :2].min()) > 0.5 * 3 / 40 and torch.equal(out.scales[:, 2], tiny.scales[:, 2])
+    assert torch.equal(_floor_scales(tiny, frames, 0.0).scales, tiny.scales)
+    big = _floor_scales(t, frames, 1e-3)  # already wider than the floor: unchanged
+    assert torch.equal(big.scales, t.scales)
