@@ -9,10 +9,8 @@ at the model's size, textures mipmapped (``--point-sampled``: as stage 1 of the 
 model it prints target PSNR and SSIM, the nearest-source baseline
 (the closest source image shown at the target), source depth AbsRel (median-scaled; over the pixels
 that see a surface, and over every pixel with the sky dome at its drawn radius), and the
-rotation and centre-direction errors of the target cameras, with the network's cameras and with
-the cameras solved from feature matches on its depths (``--cameras``; what ``reconstruct`` uses for
-structsplat-lite, :mod:`structsplat.camera_source`); the same model with random weights (same seed)
-is the untrained reference. ``examples/fox`` (real photos with COLMAP poses; never
+rotation and centre-direction errors of the target cameras, with the network's cameras; the same
+model with random weights (same seed) is the untrained reference. ``examples/fox`` (real photos with COLMAP poses; never
 trained on) is evaluated the same way, without depth (it has no ground-truth depth), and the
 bundled video ``examples/apple_video/apple.mp4`` (no poses: sources at frames 0 and 10, 4 targets
 between, rendering metrics only, read as ``reconstruct`` reads it).
@@ -51,9 +49,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-video", action="store_true", help="skip examples/apple_video/apple.mp4")
     ap.add_argument("--point-sampled", action="store_true",
                     help="draw the held-out scenes with point-sampled textures (as stage 1 of the recipe drew them)")
-    ap.add_argument("--cameras", default="both", choices=("network", "matched", "both"),
-                    help="the network's cameras, those solved from matches (what reconstruct uses for "
-                         "structsplat-lite), or both (default)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None, help="also write the summaries here")
     args = ap.parse_args(argv)
@@ -84,16 +79,14 @@ def main(argv: list[str] | None = None) -> int:
           "depth AbsRel, sky dome too | target rot. err (°) | no-rotation baseline (°) | "
           "target centre err (× scene depth) |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
-    modes = ("network", "matched") if args.cameras == "both" else (args.cameras,)
+    modes = ("network",)
     for label, net, cs in runs:
         for mode in modes:
             t0 = time.perf_counter()
             report = evaluate(net, cs, align="ours", render_backend="cpu", cameras=mode)
             report.summary["seconds"] = round(time.perf_counter() - t0, 1)
             name = f"{label}, {mode} cameras"
-            if mode == "matched":
-                name += f" ({100 * report.summary['matched_solved']:.0f} % of views solved)"
-            results[f"{label}, {mode} cameras"] = report.summary
+            results[name] = report.summary
             print(_row(name, report.summary), flush=True)
     print()
     for mode in modes:

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from structsplat.allocator import active as active_allocator
-from structsplat.camera_source import CAMERA_CHOICES, choose_cameras, matched_scene
+from structsplat.cameras.choice import CAMERA_CHOICES, choose_cameras, undeprecated_cameras
 from structsplat.cameras.place import place_prediction
 from structsplat.cameras.prepare import SFM_CAMERAS, PreparedViews, prepare_views
 from structsplat.cpu import bf16_slow_note, cpu_info
@@ -222,7 +222,8 @@ def reconstruct(inputs: str | os.PathLike, *, views: int | str = 2, strategy: st
             outputs within about 1e-6 of the default, not bit-identical); bf16 on the CPU always does
             (see ``head_view_by_view``)
         cameras: "auto" (SfM where it registers, the network's cameras elsewhere), "sfm" (SfM or fail),
-            "network" or "matched" (:mod:`structsplat.camera_source`)
+            or "network" (:mod:`structsplat.cameras.choice`); "matched" is a deprecated alias of "auto"
+            (a DeprecationWarning)
         max_views: the most views ``views="auto"`` gives (None: :func:`auto_view_limit` of the model)
         refine: "auto" (the bundled lite model's output refined for a fixed number of steps where three or
             more frames have cameras; the others as they come, :func:`structsplat.refine.scene.refine_plan`),
@@ -239,6 +240,7 @@ def reconstruct(inputs: str | os.PathLike, *, views: int | str = 2, strategy: st
         The reconstruction; call ``.save(dir)`` to write the files.
     """
     reporter = reporter or Reporter()
+    cameras = undeprecated_cameras(cameras)
     if cameras not in CAMERA_CHOICES and not Path(cameras).exists():
         raise StructsplatError(f"cameras must be one of {', '.join(CAMERA_CHOICES)} or a camera file or folder, "
                                f"got {cameras!r}")
@@ -302,21 +304,6 @@ def reconstruct(inputs: str | os.PathLike, *, views: int | str = 2, strategy: st
                  "seconds": round(prepared.seconds, 3),
                  "distortion": _distortion_note(sfm, prepared.positions)}
         timings["sfm"] = prepared.seconds
-    elif camera_mode == "matched":
-        t3 = time.perf_counter()
-        task = reporter.task("solving cameras from matches", total=1)
-        matched = matched_scene(pred, pre.images, match_images=_match_images(images, pre))
-        reporter.done(task)
-        timings["cameras"] = time.perf_counter() - t3
-        gaussians = replace(gaussians, means=matched.means.float(), quats=matched.quats.float(),
-                            scales=matched.scales.float())
-        extrinsics, intrinsics, depths = matched.extrinsics, matched.intrinsics, matched.depth
-        own_depth = (own_depth.view(s, -1) * matched.solved.depth_scale.to(own_depth)[:, None]).reshape(-1)
-        solve = matched.solved.summary()
-        if not all(matched.solved.solved):
-            missing = [names[i] for i, ok in enumerate(matched.solved.solved) if not ok]
-            reporter.note(f"cameras: {len(missing)} of {s} views could not be placed from feature matches and "
-                          f"keep the network's camera ({', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''})")
     cameras = Cameras(extrinsics.float(), intrinsics.float(), w, h, names, ["source"] * s)
     _check_cameras(cameras, loaded.name)
     prune = prune or PruneOptions()
@@ -419,14 +406,6 @@ def _distortion_note(sfm, positions: list[int]) -> str | None:
         return None
     coeffs = ", ".join(f"{k}={v:.4g}" for k, v in found.items())
     return f"ignored: SfM estimated {coeffs}; the views are used as decoded, not undistorted"
-
-
-def _match_images(images: Sequence[np.ndarray], pre) -> torch.Tensor | None:
-    """The views preprocessed as the model's, at the largest multiple (up to 4) of its size all of them hold."""
-    h, w = pre.size
-    sides = [(w0, h0) if pre.transposed else (h0, w0) for h0, w0 in pre.original_sizes]
-    f = min(4, *(min(mh // h, mw // w) for mh, mw in sides))
-    return None if f < 2 else preprocess_images(images, (h * f, w * f)).images
 
 
 def _own_view_depths(pred, s: int, g: int, h: int, w: int) -> torch.Tensor:

@@ -53,7 +53,7 @@ def batch(
     views = checks.views(views)
     checks.at_least("--frames", frames, 1, "frame")
     checks.device_and_dtype(device, dtype)
-    checks.cameras(cameras)
+    cameras = checks.cameras(cameras)
     refine_value = checks.refine(refine, refine_seconds)
     checks.backend(backend, device)
     _ray_options(ray, ray_cpus_per_worker, ray_workers, retries, gather)

@@ -8,9 +8,13 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 from pathlib import Path
 
 from structsplat_cli.errors import UsageError
+
+#: ``structsplat.cameras.choice.MATCHED_NOTICE`` (not imported: cv2)
+MATCHED_NOTICE = "--cameras matched is deprecated: the cameras come from structure from motion (auto)"
 
 
 def choice(option: str, value: str, choices: tuple[str, ...]) -> str:
@@ -173,13 +177,18 @@ def device_and_dtype(device: str, dtype: str = "auto") -> None:
         raise UsageError(f"--device {device!r}: use auto, cpu, cuda or cuda:N") from None
 
 
-def cameras(value: str) -> None:
-    """``--cameras``: auto, sfm, network, matched (``structsplat.camera_source.CAMERA_CHOICES``, not imported: torch)
-    or an existing camera file or folder (read once the input is found)."""
-    if value in ("auto", "sfm", "network", "matched"):
-        return
+def cameras(value: str) -> str:
+    """``--cameras``: auto, sfm, network (``structsplat.cameras.choice.CAMERA_CHOICES``, not imported: cv2)
+    or an existing camera file or folder (read once the input is found). Returns the value to run with:
+    ``matched``, deprecated for one release, prints one notice line on stderr and runs as ``auto``."""
+    if value == "matched":
+        print(MATCHED_NOTICE, file=sys.stderr)
+        return "auto"
+    if value in ("auto", "sfm", "network"):
+        return value
     if not Path(value).exists():
-        raise UsageError(f"--cameras {value}: not auto, sfm, network or matched, and no such camera file or folder")
+        raise UsageError(f"--cameras {value}: not auto, sfm or network, and no such camera file or folder")
+    return value
 
 
 def rerun(value: str | None) -> None:

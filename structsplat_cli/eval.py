@@ -5,7 +5,7 @@ from frame 0 and ``--targets`` targets spread evenly between the first and the l
 Gaussians from the sources; cameras from SfM on the source photos alone, each target registered against
 it (``--cameras auto``, the default, where SfM registers the sources; ``sfm`` insists), or the model's own
 with the targets by the two-stream alignment (``--cameras network``, or ``--align anysplat`` /
-``umeyama``), or solved from matches (``matched``); frames resized to the model size as the official
+``umeyama``); frames resized to the model size as the official
 loader does (``--resample official``, the default; ``area`` for ours), renders and ground truth resized
 and centre-cropped to 256×256, PSNR / SSIM (and LPIPS-VGG when its files are given) on the targets only,
 ATE of the target cameras (Sim(3) fitted on all cameras of a case, centres and orientations). Writes
@@ -18,7 +18,7 @@ scene are the targets, every other frame an input; SfM runs on the inputs (up to
 and each target is registered against the inputs' SfM, rendered and scored (targets that do not
 register are skipped and counted). It takes scenes with cameras (camera errors against them) and
 inputs without (a photo folder, a video); it implies ``--cameras sfm`` and refuses ``--gap``,
-``--sources``, ``--targets``, ``--annotations``, ``--cameras network|matched`` and ``--align`` other
+``--sources``, ``--targets``, ``--annotations``, ``--cameras network`` and ``--align`` other
 than ours. The table then adds the nearest-input baseline (the better PSNR of the two input frames
 nearest in index to each target).
 """
@@ -51,8 +51,7 @@ def eval_command(
     cameras: str = typer.Option("auto", "--cameras", help="auto (sfm where SfM registers a case's sources and "
                                 "--align is ours, network otherwise), sfm (SfM on the source photos alone, the "
                                 "Gaussians placed on it, each target registered against it; needs --align ours), "
-                                "network (the paper: the model's cameras, targets by --align) or matched (sources "
-                                "and targets solved from feature matches on the model's depths; needs --align ours)."),
+                                "or network (the paper: the model's cameras, targets by --align)."),
     target_poses: bool = typer.Option(False, "--target-poses", help="The paper's test-time optimisation of the "
                                       "target poses against the target images (Gaussians fixed)."),
     target_pose_steps: int = typer.Option(100, "--target-pose-steps", min=1, help="Target-pose iterations (Adam)."),
@@ -90,8 +89,11 @@ def eval_command(
     from structsplat.train.evaluate import ALIGNMENTS, CAMERA_SOURCES, RESAMPLE_MODES
 
     checks.choice("--align", align, ALIGNMENTS)  # options before LPIPS or the model load
+    if cameras == "matched":  # deprecated for one release: auto
+        print(checks.MATCHED_NOTICE, file=sys.stderr)
+        cameras = "auto"
     checks.choice("--cameras", cameras, CAMERA_SOURCES)
-    if cameras in ("matched", "sfm") and align != "ours":
+    if cameras == "sfm" and align != "ours":
         raise UsageError(f"--cameras {cameras} solves the target cameras itself: it needs --align ours, not {align}")
     checks.choice("--resample", resample, RESAMPLE_MODES)
     if pose_free and align != "ours":
@@ -128,7 +130,7 @@ def _hold_every_options(gap, sources, targets, annotations, cameras: str, align:
                                       ("--annotations", annotations)) if value is not None]
     if given:
         raise UsageError(f"--hold-every chooses the inputs and targets itself: drop {', '.join(given)}")
-    if cameras in ("network", "matched"):
+    if cameras == "network":
         raise UsageError(f"--hold-every registers the targets against the inputs' SfM: it needs --cameras sfm "
                          f"(or auto), not {cameras}")
     if align != "ours":

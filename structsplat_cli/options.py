@@ -16,8 +16,8 @@ LOW_MEMORY = typer.Option(False, "--low-memory", help="Decode one view at a time
                           "on the CPU.")
 CAMERAS = typer.Option("auto", "--cameras", help="auto (structure from motion over the input's frames where it "
                        "registers them, the model's cameras elsewhere), sfm (SfM or fail), network (the model's "
-                       "predicted cameras), matched (solved from feature matches on the model's depths), or a camera file "
-                       "or folder: nerfstudio transforms.json, a COLMAP model, or a cameras.json.")
+                       "predicted cameras), or a camera file or folder: nerfstudio transforms.json, a COLMAP model, or "
+                       "a cameras.json.")
 
 TRAJECTORY = typer.Option("interpolate", "--trajectory", help="interpolate, orbit, spiral or wander.")
 FRAMES = typer.Option(60, "--frames", help="Fly-through frames.")

@@ -63,7 +63,7 @@ def reconstruct(
     views = checks.views(views)
     checks.prune(min_opacity, border, far_percentile, max_gaussians)
     checks.device_and_dtype(device, dtype)
-    checks.cameras(cameras)
+    cameras = checks.cameras(cameras)
     refine_value = checks.refine(refine, refine_seconds)
     checks.rerun(rerun)
     formats = checks.export(export)

@@ -3,6 +3,7 @@ a file, or the network's own; and what each view's depth is fitted to.
 
 Modules, in the order a reconstruction uses them:
 
+- :mod:`structsplat.cameras.choice`: which source a reconstruction uses (``--cameras``), and why;
 - :mod:`structsplat.cameras.prepare`: the input stage: the frames SfM sees, SfM (cached per process),
   the model's views chosen and decoded, before the model loads;
 - :mod:`structsplat.cameras.sfm`: COLMAP's incremental SfM through pycolmap over every frame the input

@@ -2,7 +2,7 @@
 
 :func:`prepare_views` is the input stage of ``reconstruct`` (and of ``batch``, which runs it ahead):
 
-- ``cameras="network"`` or ``"matched"``: the views are sampled from the input as before (no SfM);
+- ``cameras="network"``: the views are sampled from the input as before (no SfM);
 - ``cameras="sfm"`` or ``"auto"``: up to ``max_frames`` frames, evenly over the range the options keep,
   are decoded at most ``SfmOptions.max_side`` pixels on the longer side and given to
   :func:`structsplat.cameras.sfm.run_sfm` (one shared camera for a video, or for photos of one size);
@@ -15,6 +15,8 @@
   are matched to its cameras by file name before anything is decoded (a missing or extra image, or a
   size that differs, fails with one line), and points are triangulated with the given cameras
   (:mod:`structsplat.cameras.triangulate`); the views are then chosen as with SfM.
+
+``cameras="matched"`` is a deprecated alias of ``"auto"`` (:mod:`structsplat.cameras.choice`).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from structsplat.errors import StructsplatError
 from structsplat.io.frames import DECODE_MIN_SIDE, Frame, gather_frames, load_frames, load_image, with_reason
 from structsplat.io.sampling import check_distinct, in_range, sample_views
 
+from .choice import CAMERA_CHOICES, undeprecated_cameras
 from .known import match_known_cameras, read_known_cameras
 from .sfm import SfmError, SfmOptions, SfmResult, run_sfm
 from .triangulate import sfm_from_known
@@ -42,7 +45,7 @@ __all__ = ["CAMERA_KEYWORDS", "SFM_CAMERAS", "PreparedViews", "cached_sfm", "dec
 #: camera choices that run SfM
 SFM_CAMERAS = ("auto", "sfm")
 #: the camera choices that are not a file
-CAMERA_KEYWORDS = ("auto", "sfm", "network", "matched")
+CAMERA_KEYWORDS = CAMERA_CHOICES
 #: most frames SfM sees (evenly chosen beyond it)
 MAX_SFM_FRAMES = 60
 
@@ -112,7 +115,7 @@ def prepare_views(inputs: str | os.PathLike, *, views: int | str = 2, strategy: 
         end: last frame or time considered
         every: consider only every K-th frame
         skip_bad: skip unreadable images instead of failing
-        cameras: "auto", "sfm", "network", "matched", or a camera file or folder
+        cameras: "auto", "sfm", "network", or a camera file or folder ("matched": "auto", deprecated)
         sfm_options: SfM settings
         max_frames: most frames SfM sees
         max_views: the most views "auto" gives (:func:`structsplat.models.view_budget.auto_views`)
@@ -120,6 +123,7 @@ def prepare_views(inputs: str | os.PathLike, *, views: int | str = 2, strategy: 
     Returns:
         The views and the SfM they came from.
     """
+    cameras = undeprecated_cameras(cameras)
     auto = views == "auto"
     if auto:
         views = 2  # at least; resolved once SfM says how many frames it placed

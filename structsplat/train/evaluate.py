@@ -40,8 +40,6 @@ trivial baseline that shows the nearest source image (by frame index) at each ta
 Camera sources (``cameras``):
 
 - ``network``: the paper's: the model's source cameras, the targets by ``align``;
-- ``matched``: sources and targets solved from feature matches on the model's depths
-  (:mod:`structsplat.camera_source`);
 - ``sfm``: COLMAP's SfM (:func:`structsplat.cameras.sfm.run_sfm`) on the **source photos alone**,
   decoded at their own size (``run_sfm`` shrinks them to ``SfmOptions.max_side``); the model runs on the
   sources as for ``network`` and :func:`structsplat.cameras.place.place_views` moves its Gaussians onto
@@ -57,7 +55,8 @@ Camera sources (``cameras``):
   reference source. ``CaseResult.targets_registered`` counts the registered ones. Needs ``align="ours"``
   and photos (scenes from disk or pose-free inputs, not procedural scenes);
 - ``auto`` (the default): ``sfm`` for a case whose sources SfM registers, all of them, with
-  ``align="ours"`` on photos; ``network`` otherwise (``CaseResult.cameras`` says which).
+  ``align="ours"`` on photos; ``network`` otherwise (``CaseResult.cameras`` says which);
+- ``matched``: a deprecated alias of ``auto`` (a DeprecationWarning; :mod:`structsplat.cameras.choice`).
 
 Hold-out cases (``cases_from_data(hold_every=K)``, :func:`hold_out_case`): the video-to-splat protocol of the
 3DGS literature. Frames ``K // 2 + j·K`` of a scene are the targets, every other frame an input
@@ -98,7 +97,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from structsplat.camera_source import matched_scene
+from structsplat.cameras.choice import undeprecated_cameras
 from structsplat.cameras.place import PlacedScene, model_space_cameras, place_prediction
 from structsplat.cameras.prepare import MAX_SFM_FRAMES, cached_sfm
 from structsplat.cameras.register import register_image
@@ -120,7 +119,6 @@ from structsplat.data.synthetic import SPEC_PREFIX, SyntheticConfig, SyntheticSc
 from structsplat.geometry.alignment import ate, umeyama_sim3
 from structsplat.geometry.pose_encoding import camera_centers, pose_encoding_to_cameras
 from structsplat.geometry.quaternions import matrix_to_quat, quat_angle
-from structsplat.geometry.target_cameras import solve_target_cameras
 from structsplat.io.atomic import write_json_atomic
 from structsplat.io.frames import Frame, load_frames, load_image
 from structsplat.io.preprocess import preprocess_images
@@ -139,8 +137,7 @@ __all__ = ["ALIGNMENTS", "CAMERA_SOURCES", "RESAMPLE_MODES", "CaseResult", "Eval
 
 ALIGNMENTS = ("ours", "anysplat", "umeyama")
 #: where the cameras come from (the module doc); "auto" is the default
-CAMERA_SOURCES = ("network", "matched", "sfm", "auto")
-MATCH_DETAIL = 2  # cameras="matched": keypoints on the views at twice the model size
+CAMERA_SOURCES = ("network", "sfm", "auto")
 #: how the frames are resized to the model size: the official loader's resize (default) or ours
 RESAMPLE_MODES = ("official", "area")
 #: cases with fewer targets report no ATE (None)
@@ -219,7 +216,7 @@ class CaseResult:
         rot_identity_deg: the rotation error a model would have that predicts no rotation at all
             (every target as the first source; see :func:`identity_rotation_error`): the baseline
             for ``rot_err_deg``
-        cameras: the camera source the case used ("network", "matched" or "sfm")
+        cameras: the camera source the case used ("network" or "sfm")
         targets_registered: with ``sfm`` cameras, the targets registered against the sources' SfM
             (the others keep the alignment's camera; in a hold-out case they are skipped, and the
             metrics are those of the registered targets); None otherwise
@@ -602,33 +599,6 @@ def _umeyama_targets(src_ext: torch.Tensor, tar_ext: torch.Tensor, gt: torch.Ten
     return torch.cat([r_new, t_new[..., None]], dim=-1).float()
 
 
-def _match_views(case: EvalCase, size: tuple[int, int], resample: str) -> torch.Tensor:
-    """The case's views at :data:`MATCH_DETAIL` times the model size, for the keypoints of ``cameras="matched"``.
-
-    ``reconstruct`` detects them on the photos (up to 4× the model size); here the frames are read, or
-    the procedural scene rendered, at twice the size.
-    """
-    big = (size[0] * MATCH_DETAIL, size[1] * MATCH_DETAIL)
-    if isinstance(case.scene, PoseFreeScene):
-        return case.scene.images(case.views.indices, big)
-    if isinstance(case.scene, SyntheticScene):
-        scene = SyntheticScene(case.scene.seed, replace(case.scene.config, size=big))
-        return scene.views(case.views, big)[0].images
-    return load_views(case.scene, case.views, big, resample=resample).images
-
-
-def _matched(pred, src: torch.Tensor, tar: torch.Tensor, tar_ext: torch.Tensor, tar_k: torch.Tensor,
-             detail: torch.Tensor):
-    """Gaussians and cameras re-solved from matches (:mod:`structsplat.camera_source`)."""
-    s = src.shape[0]
-    scene = matched_scene(pred, src, match_images=detail[:s])
-    targets = solve_target_cameras(tar, scene.solved, pred.depth[0].float(), tar_ext.float(), tar_k.float(),
-                                   match_images=detail[s:], source_images=detail[:s])
-    g = (scene.means, scene.quats, scene.scales, pred.opacities[0], pred.colors[0])
-    counts = (sum(scene.solved.solved[1:]) + sum(targets.solved), src.shape[0] - 1 + tar.shape[0])
-    return g, scene.extrinsics, targets.extrinsics, targets.intrinsics, counts, scene.depth
-
-
 @dataclass
 class SfmCameras:
     """A case's sources placed on their own SfM and its targets registered against it (``cameras="sfm"``).
@@ -951,11 +921,7 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
             with ``align="ours"``, "network" otherwise), "sfm" (the module doc: the sources' SfM, the
             targets registered against it; needs ``align="ours"`` and photos; a case whose sources SfM
             cannot register is an error), "network" (the paper: the predicted cameras, targets by
-            ``align``) or "matched" (:mod:`structsplat.geometry.matched_cameras`: the sources' cameras
-            and depth scales solved from feature matches on the predicted depths, each target's camera
-            from its matches to the sources, else turned from a placed target it overlaps; views that
-            do not solve keep the network's camera; needs ``align="ours"``; keypoints are detected on
-            the views at twice the model size, :func:`_match_views`). With "matched" and "sfm" the
+            ``align``); "matched" is a deprecated alias of "auto" (a DeprecationWarning). With "sfm" the
             depth AbsRel is that of the depths the Gaussians are placed with
         scene_refine: refinement of the Gaussians on the input frames of hold-out cases
             (:mod:`structsplat.refine`; never on a target), or None
@@ -969,10 +935,9 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         raise ValueError(f"resample must be one of {', '.join(RESAMPLE_MODES)}, got {resample!r}")
     if not cases:
         raise ValueError("no evaluation cases")
+    cameras = undeprecated_cameras(cameras)
     if cameras not in CAMERA_SOURCES:
         raise ValueError(f"cameras must be one of {', '.join(CAMERA_SOURCES)}, got {cameras!r}")
-    if cameras == "matched" and align != "ours":
-        raise ValueError("cameras 'matched' solves the target cameras itself: use align 'ours'")
     if cameras == "sfm" and align != "ours":
         raise ValueError("cameras 'sfm' registers the target cameras itself: use align 'ours'")
     held = [c for c in cases if c.holdout is not None]
@@ -984,7 +949,6 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
     model = model.eval().to(device)
     summary = EvalSummary()
     results: list[CaseResult] = []
-    matched_solved = [0, 0]  # views solved from matches, views solved for (all but each case's first)
     for ci, case in enumerate(cases):
         n_src = len(case.views.sources)
         if not case.views.targets:
@@ -1034,11 +998,6 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
                  pred.colors[0])
             src_ext, src_depth = placed.extrinsics.to(device), placed.depth.to(device)
             ext, k = _with_fallback(on_sfm, pred, ext, k)
-        if cameras == "matched":
-            detail = _match_views(case, model.image_size, resample).to(src.device)
-            g, src_ext, ext, k, solve_counts, src_depth = _matched(pred, src[0], tar[0], ext, k, detail)
-            matched_solved[0] += solve_counts[0]
-            matched_solved[1] += solve_counts[1]
         refine_loss = None
         if refine is not None:
             r = refine_target_poses(*g, ext, k, tar[0], config=refine, lpips=lpips, backend=render_backend)
@@ -1065,7 +1024,7 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
             absrel = depth_absrel(src_depth.float().cpu(), gt_depth[:n_src], sky_near[:n_src] == 0)
         size = None if gt_depth is None else float(gt_depth[:n_src].median())
         geo = (None, None) if gt is None else camera_errors(used, gt, n_src, size)
-        used_cameras = "sfm" if on_sfm is not None else "matched" if cameras == "matched" else "network"
+        used_cameras = "sfm" if on_sfm is not None else "network"
         res = CaseResult(case.name, [names[i] for i in case.views.sources], [names[i] for i in case.views.targets],
                          means["psnr"], means["ssim"], means["lpips"], rot_err, pos_err, refine_loss,
                          geo[0], geo[1], absrel, base["psnr"], base["ssim"],
@@ -1088,8 +1047,6 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
     if held:  # one value, or the sorted values where the cases differ
         for key, values in (("hold_every", {c.holdout.every for c in held}), ("views", {len(c.views.sources) for c in held})):
             settings[key] = min(values) if len(values) == 1 else sorted(values)
-    if cameras == "matched":
-        totals["matched_solved"] = matched_solved[0] / max(matched_solved[1], 1)
     if cameras in ("sfm", "auto"):  # hold-out cases included
         on = [r for r in results if r.cameras == "sfm"]
         totals["cases_sfm"] = len(on)

@@ -121,7 +121,6 @@ def test_hold_every_without_cameras_skips_a_target_that_does_not_register(tmp_pa
     (["--sources", "3"], "drop --sources"),
     (["--targets", "2"], "drop --targets"),
     (["--cameras", "network"], "not network"),
-    (["--cameras", "matched"], "not matched"),
     (["--align", "umeyama"], "--align ours"),
     (["--views", "1"], "--views 1"),
 ])
