@@ -6,6 +6,8 @@
 # (make install TORCH_INDEX=https://download.pytorch.org/whl/cu126), TORCH_INDEX=configured skips the probe.
 # Where nvidia-smi answers: the configured index's normal wheel (on PyPI the CUDA build) and the cuda extra
 # (gsplat, which compiles its kernels with the CUDA toolkit's nvcc on first use, once, then loads the cache).
+# The install ends by compiling the cpu rasteriser's numba kernels (structsplat/render/warmup.py, ~45 s on
+# 2 cores, cached on disk), which the first reconstruct would otherwise pay.
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -25,6 +27,7 @@ $(PY):
 $(STAMP): $(PY) pyproject.toml
 	$(PY) -m pip install -q "$(TORCH)" $$(TORCH_INDEX="$(TORCH_INDEX)" $(PY) tools/torch_index.py $(if $(HAS_CUDA),--cuda))
 	$(PY) -m pip install -q -e ".[$(EXTRAS)]"
+	$(PY) -m structsplat.render.warmup
 	@if command -v npm >/dev/null 2>&1; then \
 		npm install --silent --no-audit --no-fund --prefix tools/npm >/dev/null 2>&1 \
 		|| echo "note: npm could not install @playcanvas/splat-transform; its PLY cross-check will fail"; \
