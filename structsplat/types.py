@@ -12,6 +12,13 @@ from dataclasses import dataclass, field, replace
 import torch
 
 
+def homogeneous(extrinsics: torch.Tensor) -> torch.Tensor:
+    """``[R | t]`` with the row ``[0, 0, 0, 1]`` below: [..., 3, 4] -> [..., 4, 4]."""
+    bottom = torch.zeros_like(extrinsics[..., :1, :])
+    bottom[..., 0, 3] = 1.0
+    return torch.cat([extrinsics, bottom], dim=-2)
+
+
 @dataclass
 class Gaussians:
     """A set of 3D Gaussians in world space.
@@ -143,9 +150,7 @@ class Cameras:
     @property
     def w2c_4x4(self) -> torch.Tensor:
         """World-to-camera matrices [S, 4, 4]."""
-        bottom = torch.zeros_like(self.extrinsics[:, :1, :])
-        bottom[:, 0, 3] = 1.0
-        return torch.cat([self.extrinsics, bottom], dim=1)
+        return homogeneous(self.extrinsics)
 
     @property
     def c2w_4x4(self) -> torch.Tensor:

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from structsplat.io.frames import Frame, load_frames
+from structsplat.types import homogeneous
 
 __all__ = ["RefineFrames", "Similarity", "frames_from_sfm", "frames_from_views", "split_frames"]
 
@@ -82,9 +83,7 @@ class RefineFrames:
 
     def w2c_4x4(self) -> torch.Tensor:
         """World-to-camera matrices [F, 4, 4]."""
-        bottom = torch.zeros_like(self.extrinsics[:, :1, :])
-        bottom[:, 0, 3] = 1.0
-        return torch.cat([self.extrinsics, bottom], dim=1)
+        return homogeneous(self.extrinsics)
 
 
 def split_frames(frames: RefineFrames, val: int) -> RefineFrames:

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from structsplat.geometry.quaternions import quat_to_matrix
 from structsplat.metrics import psnr
 from structsplat.progress import Reporter
 from structsplat.render import rasterize, resolve_backend
@@ -46,7 +47,7 @@ from structsplat.types import Gaussians
 
 from .frames import RefineFrames
 from .loss import photometric_loss
-from .params import GaussianParams, apply_pose_delta, view_colors
+from .params import GaussianParams, apply_pose_delta, axis_angle_to_quat, view_colors
 
 __all__ = ["RefineOptions", "RefineResult", "refine_gaussians", "render_frame"]
 
@@ -120,10 +121,8 @@ class RefineResult:
 
 def _delta_matrix(delta: torch.Tensor) -> torch.Tensor:
     """exp(δ) as a 4×4 matrix (rotation vector, translation) [4, 4]."""
-    from .params import _quat_matrix, axis_angle_to_quat
-
     m = torch.eye(4, dtype=delta.dtype)
-    m[:3, :3] = _quat_matrix(axis_angle_to_quat(delta[:3]))
+    m[:3, :3] = quat_to_matrix(axis_angle_to_quat(delta[:3]))
     m[:3, 3] = delta[3:]
     return m
 
@@ -340,22 +339,18 @@ def refine_gaussians(gaussians: Gaussians, frames: RefineFrames, options: Refine
             if bar:
                 reporter.advance(task)
                 reporter.describe(task, f"refining: loss {float(loss.detach()):.4f}, PSNR {running:.2f} dB")
-            if val and (step % opts.val_every == 0 or step == opts.steps):
+            prune_now = step % opts.prune_every == 0 and step < opts.steps
+            # a pruning step is validated first: the kept state is compared on the same Gaussians
+            if val and (step % opts.val_every == 0 or step == opts.steps or prune_now):
                 v = _psnr_of(params, frames, val, deltas, backend, background)
                 if v is not None and (best_psnr is None or v > best_psnr):
                     best_psnr = v
                     best = (params.state(), None if deltas is None else deltas.detach().clone(), step)
-            if step % opts.prune_every == 0 and step < opts.steps:
+            if prune_now:
                 with torch.no_grad():
                     keep = torch.sigmoid(params.logit_opacities) >= opts.prune_opacity
                 if not bool(keep.all()):
-                    if val:  # the kept state refers to the old count: compare on the same Gaussians
-                        v = _psnr_of(params, frames, val, deltas, backend, background)
-                        if v is not None and v > best_psnr:
-                            best_psnr = v
-                            best = (params.state(), None if deltas is None else deltas.detach().clone(), step)
-                        best = (_subset_state(best[0], keep) if best[0]["means"].shape[0] == keep.shape[0]
-                                else best[0], best[1], best[2])
+                    best = (_subset_state(best[0], keep), best[1], best[2])
                     _prune(params, opt, keep)
     except KeyboardInterrupt:
         stopped = "interrupted"

@@ -19,6 +19,7 @@ import math
 
 import torch
 
+from structsplat.geometry.quaternions import quat_to_matrix
 from structsplat.types import Gaussians
 
 __all__ = ["GaussianParams", "apply_pose_delta", "axis_angle_to_quat", "sh_basis", "view_colors"]
@@ -91,15 +92,6 @@ def axis_angle_to_quat(v: torch.Tensor) -> torch.Tensor:
     return torch.cat([torch.cos(half)[None], v * k])
 
 
-def _quat_matrix(q: torch.Tensor) -> torch.Tensor:
-    w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
-        torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
-        torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]),
-    ])
-
-
 def apply_pose_delta(means: torch.Tensor, quats: torch.Tensor, w2c: torch.Tensor,
                      delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Gaussians moved so that the camera ``w2c`` sees them as the camera ``exp(δ)·w2c`` sees the originals.
@@ -115,7 +107,7 @@ def apply_pose_delta(means: torch.Tensor, quats: torch.Tensor, w2c: torch.Tensor
     """
     r, t = w2c[:3, :3], w2c[:3, 3]
     q_d = axis_angle_to_quat(delta[:3])
-    r_d = _quat_matrix(q_d)
+    r_d = quat_to_matrix(q_d)
     # M = T⁻¹·D·T: x ↦ Rᵀ(R_d(R x + t) + t_d − t)
     rot = r.T @ r_d @ r
     shift = r.T @ (r_d @ t + delta[3:] - t)

@@ -208,8 +208,8 @@ class CaseResult:
             (median true source depth, or the source baseline without depth; see :func:`camera_errors`)
         depth_absrel: source depth AbsRel (median-scaled) over pixels that see a surface (synthetic:
             the sky dome left out, as real benchmarks have no depth there), or None without ground-truth depth
-        depth_absrel_all: the same over every pixel, the dome at its drawn radius (the figure before
-            session 12), or None without ground-truth depth
+        depth_absrel_all: the same over every pixel, the dome at its drawn radius, or None without
+            ground-truth depth
         nearest_psnr: PSNR of the nearest source shown at each target (baseline); in a hold-out case the
             better PSNR of the two input frames nearest in index to each registered target
         nearest_ssim: SSIM of that baseline (hold-out: of the input frame with the better PSNR)
