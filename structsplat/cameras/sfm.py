@@ -377,15 +377,15 @@ def verified_pairs(db) -> list[tuple[int, int, np.ndarray]]:
     return out
 
 
-def _best_pair(db) -> tuple[int, int, np.ndarray]:
-    """The verified image pair with the most inlier matches: ``(image_id1, image_id2, matches [M, 2])``."""
-    return max(verified_pairs(db), key=lambda p: len(p[2]), default=(0, 0, np.zeros((0, 2), np.uint32)))
-
-
 def _pair_from_id(pair_id: int) -> tuple[int, int]:
     """COLMAP's pair id (``2147483647·id1 + id2``) back to the two image ids."""
     image_id2 = pair_id % 2147483647
     return (pair_id - image_id2) // 2147483647, image_id2
+
+
+TWO_VIEW_TRIES = 5
+"""Verified pairs tried, most inlier matches first, before the two-view path gives up: the pair with the
+most matches is often two near-identical frames (a video's neighbours) that triangulate nothing."""
 
 
 def _two_view_from_database(db_path: Path, files: list[str], names: list[str], sizes: list[tuple[int, int]],
@@ -394,22 +394,29 @@ def _two_view_from_database(db_path: Path, files: list[str], names: list[str], s
 
     db = pycolmap.Database.open(str(db_path))
     try:
-        id1, id2, matches = _best_pair(db)
-        if len(matches) < 15:
-            raise SfmError(f"structure from motion registered no two frames ({len(matches)} verified matches at "
-                           "best; textureless, static or unrelated frames)")
+        pairs = sorted(verified_pairs(db), key=lambda p: -len(p[2]))
         by_id = {img.image_id: img.name for img in db.read_all_images()}
-        kp1 = np.asarray(db.read_keypoints(id1))[:, :2].astype(np.float64)
-        kp2 = np.asarray(db.read_keypoints(id2))[:, :2].astype(np.float64)
-        d1 = np.asarray(db.read_descriptors(id1).data)[matches[:, 0]]
-        d2 = np.asarray(db.read_descriptors(id2).data)[matches[:, 1]]
+        error: SfmError | None = None  # the best pair's, where every pair tried fails
+        for id1, id2, matches in pairs[:TWO_VIEW_TRIES]:
+            if len(matches) < 15:
+                break
+            kp1 = np.asarray(db.read_keypoints(id1))[:, :2].astype(np.float64)
+            kp2 = np.asarray(db.read_keypoints(id2))[:, :2].astype(np.float64)
+            i, j = files.index(by_id[id1]), files.index(by_id[id2])
+            try:
+                result = two_view_sfm(kp1[matches[:, 0]], kp2[matches[:, 1]], sizes, i, j, names, prior_focal)
+            except SfmError as exc:
+                error = error or exc
+                continue
+            d1 = np.asarray(db.read_descriptors(id1).data)[matches[:, 0]]
+            d2 = np.asarray(db.read_descriptors(id2).data)[matches[:, 1]]
+            result.pair = (i, j, kp1[matches[:, 0]], kp2[matches[:, 1]])
+            result.descriptors = _pair_descriptors(result, i, j, d1, d2)
+            return result
+        raise error or SfmError(f"structure from motion registered no two frames ({len(pairs[0][2]) if pairs else 0} "
+                                "verified matches at best; textureless, static or unrelated frames)")
     finally:
         db.close()
-    i, j = files.index(by_id[id1]), files.index(by_id[id2])
-    result = two_view_sfm(kp1[matches[:, 0]], kp2[matches[:, 1]], sizes, i, j, names, prior_focal)
-    result.pair = (i, j, kp1[matches[:, 0]], kp2[matches[:, 1]])
-    result.descriptors = _pair_descriptors(result, i, j, d1, d2)
-    return result
 
 
 def _pair_descriptors(result: SfmResult, i: int, j: int, d1: np.ndarray, d2: np.ndarray) -> list[np.ndarray]:

@@ -73,6 +73,21 @@ def test_two_frames_take_the_two_view_path_with_the_focal_prior(fox):
     assert not np.allclose(again.extrinsics, sfm.extrinsics)
 
 
+def test_the_two_view_path_moves_past_a_pair_without_parallax(fox, tmp_path):
+    """The pair with the most matches (a frame and its copy) shows no motion: the next pair is solved."""
+    from structsplat.cameras.sfm import SfmOptions, _two_view_from_database, extract_and_match
+
+    images, names, c2w, focal = fox
+    frames = [images[0], images[0].copy(), images[3]]
+    db, _, files, sizes = extract_and_match(tmp_path, frames, SfmOptions(), video=False, shared_camera=True,
+                                            seconds={}, prior_focal=focal)
+    sfm = _two_view_from_database(db, files, ["a", "a-copy", "b"], sizes, focal)
+    assert sfm.method == "two-view" and sfm.registered[2] and sum(sfm.registered) == 2
+    first = sfm.registered.index(True)
+    (err,) = _relative_rotation_errors(sfm.extrinsics[[first, 2]], c2w[[0, 3]], [(0, 1)])
+    assert err < 2.0, err
+
+
 def test_textureless_frames_raise_sfm_error():
     rng = np.random.default_rng(0)
     flat = [np.full((240, 320, 3), 0.5, np.float32) + rng.normal(0, 0.002, (240, 320, 3)).astype(np.float32)
