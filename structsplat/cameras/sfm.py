@@ -15,9 +15,11 @@ tracks by default). :func:`two_view_sfm` then takes the verified matches from th
 pycolmap's ``estimate_two_view_geometry`` with ``compute_relative_pose`` on two pinhole cameras whose
 focal length is a prior (the network's, or 1.2× the longer side as COLMAP assumes without EXIF), and
 triangulates the inliers with OpenCV's ``triangulatePoints`` (kept only in front of both cameras,
-within 4 px and at 1° of parallax or more). The mapper's initial-pair calls were the other way; they
-refine the focal length freely on two views, which drifts (590 for a true 400 in pycolmap's own
-check), so the prior is held fixed here instead.
+within 4 px and at 1° of parallax or more). The verified pairs are tried by their number of inlier
+matches, up to :data:`TWO_VIEW_TRIES`, until one triangulates: where the mapper keeps no model of more
+frames either, the best pair is often two near-identical frames. The mapper's initial-pair calls were
+the other way; they refine the focal length freely on two views, which drifts (590 for a true 400 in
+pycolmap's own check), so the prior is held fixed here instead.
 
 Conventions (``docs/conventions.md``): intrinsics in pixels of the image SfM saw
 (``SfmResult.sizes``), pixel (0, 0)'s centre at (0.5, 0.5) as in COLMAP; extrinsics world-to-camera,
