@@ -46,6 +46,7 @@ from structsplat.render import rasterize, resolve_backend
 from structsplat.types import Gaussians
 
 from .frames import RefineFrames
+from .grow import DensifyStats, densify, prune
 from .loss import photometric_loss
 from .params import GaussianParams, apply_pose_delta, axis_angle_to_quat, view_colors
 
@@ -72,6 +73,12 @@ class RefineOptions:
         backend: rasteriser backend ("auto", "cpu", "torch", "gsplat")
         seed: seed of the frame order
         log_every: steps between entries of the loss curve
+        densify_every: steps between densifications (clone and split, :mod:`.grow`; 0: off)
+        densify_until: the fraction of ``steps`` after which no densification runs (3DGS: half)
+        grad_threshold: mean view-space positional gradient (NDC) from which a Gaussian grows
+        dense_fraction: largest axis, as a fraction of the scene extent, up to which a growing Gaussian is
+            cloned (split beyond)
+        max_gaussians: the most Gaussians densification may reach (None: twice the starting count)
         footprint: at the start, the two larger axes of every Gaussian are made at least this many pixels
             (σ, at the frames' size) of the nearest frame that sees it in front, so that the pixel-aligned
             Gaussians of the model's grid overlap when seen larger than that grid (no screen door); 0: off
@@ -91,6 +98,11 @@ class RefineOptions:
     seed: int = 0
     log_every: int = 10
     footprint: float = 1.0
+    densify_every: int = 0
+    densify_until: float = 0.5
+    grad_threshold: float = 2e-4
+    dense_fraction: float = 0.01
+    max_gaussians: int | None = None
 
     def __post_init__(self) -> None:
         if self.steps < 0:
@@ -102,6 +114,10 @@ class RefineOptions:
         for name in ("val_every", "prune_every", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.densify_every < 0:
+            raise ValueError(f"densify_every must be at least 0, got {self.densify_every}")
+        if self.max_gaussians is not None and self.max_gaussians < 1:
+            raise ValueError(f"max_gaussians must be at least 1, got {self.max_gaussians}")
 
 
 @dataclass
@@ -205,29 +221,6 @@ def _optimizer(params: GaussianParams, extent: float, opts: RefineOptions, delta
 
 
 @torch.no_grad()
-def _prune(params: GaussianParams, opt: torch.optim.Optimizer, keep: torch.Tensor) -> None:
-    """Drop Gaussians (and their Adam moments) where ``keep`` is False; every tensor swapped at once."""
-    new = {name: torch.nn.Parameter(p.detach()[keep].clone()) for name, p in params.named_parameters()}
-    moved = {}
-    for group in opt.param_groups:
-        old = group["params"][0]
-        name = group["name"]
-        if name not in new:
-            continue
-        state = opt.state.pop(old, None)
-        if state:
-            moved[name] = {k: (v[keep].clone() if torch.is_tensor(v) and v.ndim and v.shape[0] == keep.shape[0]
-                               else v) for k, v in state.items()}
-    for name, p in new.items():
-        setattr(params, name, p)
-    for group in opt.param_groups:
-        if group["name"] in new:
-            group["params"] = [new[group["name"]]]
-            if group["name"] in moved:
-                opt.state[new[group["name"]]] = moved[group["name"]]
-
-
-@torch.no_grad()
 def _psnr_of(params: GaussianParams, frames: RefineFrames, idx: list[int], deltas, backend: str,
              background, visible: torch.Tensor | None = None) -> float | None:
     if not idx:
@@ -298,8 +291,14 @@ def refine_gaussians(gaussians: Gaussians, frames: RefineFrames, options: Refine
     record["psnr_val_before"] = _psnr_of(given, frames, val, None, backend, background)
     record["psnr_fit_before"] = _psnr_of(given, frames, fit, None, backend, background)
     best_psnr = record["psnr_val_before"]
+    # the state kept, and the layout of the Gaussians it was taken in (a count changes it)
     best = (given.state(), None if deltas is None else deltas.detach().clone(), 0)
+    layout = best_layout = 0
     del given
+    cap = opts.max_gaussians if opts.max_gaussians is not None else 2 * n0
+    grow_until = int(opts.densify_until * opts.steps)
+    stats = DensifyStats.zeros(n0, dev) if opts.densify_every else None
+    grown: list[list[int]] = []
     curve: list[list[float]] = []
     order: list[int] = []
     stopped, step, running = "steps", 0, None
@@ -317,8 +316,9 @@ def refine_gaussians(gaussians: Gaussians, frames: RefineFrames, options: Refine
             opt.param_groups[0]["lr"] = lr0 * math.exp(math.log(0.01) * frac)
             pts = frames.points[i] if opts.depth_weight > 0 else None
             d = None if deltas is None else deltas[i]
+            seen = torch.zeros(len(params), dtype=torch.bool, device=dev) if stats is not None else None
             image, ed, alpha = render_frame(params, w2c[i], ks[i], frames.size, d, backend, depth=pts is not None,
-                                            background=background)
+                                            background=background, visible=seen)
             target = frames_dev[i]
             loss = photometric_loss(image, target, opts.ssim_weight)
             if pts is not None:
@@ -329,6 +329,8 @@ def refine_gaussians(gaussians: Gaussians, frames: RefineFrames, options: Refine
             loss.backward()
             if deltas is not None and reference is not None and deltas.grad is not None:
                 deltas.grad[reference] = 0
+            if stats is not None and step < grow_until and params.means.grad is not None:
+                stats.add(params.means.detach(), params.means.grad, w2c[i], ks[i], frames.size, seen)
             opt.step()
             step += 1
             with torch.no_grad():
@@ -340,18 +342,29 @@ def refine_gaussians(gaussians: Gaussians, frames: RefineFrames, options: Refine
                 reporter.advance(task)
                 reporter.describe(task, f"refining: loss {float(loss.detach()):.4f}, PSNR {running:.2f} dB")
             prune_now = step % opts.prune_every == 0 and step < opts.steps
-            # a pruning step is validated first: the kept state is compared on the same Gaussians
-            if val and (step % opts.val_every == 0 or step == opts.steps or prune_now):
+            grow_now = stats is not None and step % opts.densify_every == 0 and step <= grow_until
+            # a pruning or growing step is validated first: the kept state is compared on the same Gaussians
+            if val and (step % opts.val_every == 0 or step == opts.steps or prune_now or grow_now):
                 v = _psnr_of(params, frames, val, deltas, backend, background)
                 if v is not None and (best_psnr is None or v > best_psnr):
                     best_psnr = v
                     best = (params.state(), None if deltas is None else deltas.detach().clone(), step)
+                    best_layout = layout
+            if grow_now:
+                counts = densify(params, opt, stats, extent, grad_threshold=opts.grad_threshold,
+                                 dense_fraction=opts.dense_fraction, max_gaussians=cap, generator=gen)
+                grown.append([step, counts["cloned"], counts["split"]])
+                stats = DensifyStats.zeros(len(params), dev)
+                layout += 1
             if prune_now:
-                with torch.no_grad():
-                    keep = torch.sigmoid(params.logit_opacities) >= opts.prune_opacity
-                if not bool(keep.all()):
-                    best = (_subset_state(best[0], keep), best[1], best[2])
-                    _prune(params, opt, keep)
+                keep = prune(params, opt, opts.prune_opacity)
+                if keep is not None:
+                    if best_layout == layout:
+                        best = (_subset_state(best[0], keep), best[1], best[2])
+                        best_layout += 1
+                    layout += 1
+                    if stats is not None:
+                        stats = stats.subset(keep)
     except KeyboardInterrupt:
         stopped = "interrupted"
     if bar:
@@ -389,6 +402,8 @@ def refine_gaussians(gaussians: Gaussians, frames: RefineFrames, options: Refine
         "steps": step, "kept_step": kept_step, "stopped": stopped, "seconds": round(time.perf_counter() - t0, 3),
         "gaussians_after": len(g), "loss_curve": curve,
     })
+    if stats is not None or grown:
+        record["densified"] = grown  # [step, cloned, split] each time it ran
     return RefineResult(gaussians=g, extrinsics=ext.cpu(), record=record)
 
 
