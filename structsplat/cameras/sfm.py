@@ -5,9 +5,11 @@ longer side) into a temporary folder and runs COLMAP's own steps on them: SIFT e
 (``extract_features``, one shared camera where the frames come from one video or one camera and
 size), matching (``match_exhaustive`` for small sets, ``match_sequential`` without loop detection for a
 video's frames beyond that) and incremental mapping (``incremental_mapping``). The largest model is
-kept. Its poses, intrinsics, lens distortion and points come back as :class:`SfmResult`, in the
-order of the frames given, with each frame's observations (which point, where) so that views can be
-chosen by overlap (:mod:`structsplat.cameras.views`) and depths fitted to the points each view sees
+kept. Beyond :attr:`SfmOptions.upsample_up_to` frames SIFT runs on the images as they are (about 7×
+faster), and again on doubled ones where that registered too few of them (a sparse photo set). Its
+poses, intrinsics, lens distortion and points come back as :class:`SfmResult`, in the order of the
+frames given, with each frame's observations (which point, where) so that views can be chosen by
+overlap (:mod:`structsplat.cameras.views`) and depths fitted to the points each view sees
 (:mod:`structsplat.cameras.depth_fit`).
 
 Two frames: COLMAP's mappers return no model for two images (the initial pair keeps no two-view
@@ -32,7 +34,7 @@ import shutil
 import tempfile
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -56,6 +58,11 @@ class SfmOptions:
             points), 0 (as it is: extraction about 7× and the whole SfM about 4× faster on 50 video
             frames, ``bench/sfm.py``), or None: -1 up to ``upsample_up_to`` frames, 0 beyond
         upsample_up_to: the most frames for which ``first_octave=None`` doubles the images
+        upsample_retry_below: with ``first_octave=None`` and more frames than ``upsample_up_to``, SfM runs
+            again on doubled images where it registered fewer than this fraction of the frames, and the
+            result that registers more is kept: sparse photo sets need the features (10 of 17 frames of
+            a wide-baseline capture registered instead of 5), a video's overlapping frames do not, so only
+            a poor first run pays for the slower extraction
         exhaustive_up_to: match every pair up to this many frames, sequentially beyond (videos only;
             photos are always matched exhaustively)
         sequential_overlap: sequential matching pairs each frame with this many following ones
@@ -72,17 +79,18 @@ class SfmOptions:
     max_features: int = 4096
     first_octave: int | None = None
     upsample_up_to: int = 16
+    upsample_retry_below: float = 0.8
+    exhaustive_up_to: int = 40
+    sequential_overlap: int = 10
+    min_model_size: int = 2
+    seed: int = 0
+    threads: int = 1
 
     def octave_for(self, frames: int) -> int:
         """SIFT's first octave for a set of ``frames`` frames (see ``first_octave``)."""
         if self.first_octave is not None:
             return self.first_octave
         return -1 if frames <= self.upsample_up_to else 0
-    exhaustive_up_to: int = 40
-    sequential_overlap: int = 10
-    min_model_size: int = 2
-    seed: int = 0
-    threads: int = 1
 
 
 @dataclass
@@ -249,16 +257,43 @@ def run_sfm(images: Sequence[np.ndarray], names: Sequence[str], *, video: bool =
             camera's starting value for the mapper, and the two-view path's (None: 1.2× the longer side)
 
     Returns:
-        The largest model, or the two-view result where the mapper keeps none.
+        The largest model, or the two-view result where the mapper keeps none (the better of two runs
+        where ``SfmOptions.upsample_retry_below`` asks for a second one on doubled images).
 
     Raises:
         SfmError: fewer than two frames could be registered.
     """
-    import pycolmap
-
     opts = options or SfmOptions()
     if len(images) < 2:
         raise SfmError(f"structure from motion needs two frames or more, got {len(images)}")
+    octave = opts.octave_for(len(images))
+    try:
+        result = _solve(images, names, replace(opts, first_octave=octave), video, shared_camera, prior_focal)
+    except SfmError:
+        if opts.first_octave is not None or octave == -1:
+            raise
+        result = None
+    if opts.first_octave is None and octave == 0 and (
+            result is None or result.num_registered < opts.upsample_retry_below * len(images)):
+        try:
+            again = _solve(images, names, replace(opts, first_octave=-1), video, shared_camera, prior_focal)
+        except SfmError:
+            if result is None:
+                raise
+            again = None
+        if again is not None and (result is None or (again.num_registered, len(again.points))
+                                  > (result.num_registered, len(result.points))):
+            again.seconds = {**{f"{k}_octave0": v for k, v in (result.seconds if result else {}).items()},
+                             **again.seconds}
+            result = again
+    return result
+
+
+def _solve(images: Sequence[np.ndarray], names: Sequence[str], opts: SfmOptions, video: bool, shared_camera: bool,
+           prior_focal: float | None) -> SfmResult:
+    """One run of the pipeline at ``opts.first_octave`` (set)."""
+    import pycolmap
+
     work = Path(tempfile.mkdtemp(prefix="structsplat-sfm-"))
     seconds: dict[str, float] = {}
     level = pycolmap.logging.minloglevel

@@ -88,6 +88,22 @@ def test_the_two_view_path_moves_past_a_pair_without_parallax(fox, tmp_path):
     assert err < 2.0, err
 
 
+def test_a_poor_run_on_the_images_as_they_are_runs_again_on_doubled_ones(fox):
+    """Beyond ``upsample_up_to`` frames SIFT starts at octave 0; a run that registers too few runs again at -1."""
+    from structsplat.cameras.sfm import SfmOptions
+
+    images, names, _, _ = fox
+    four = [images[i] for i in (0, 3, 6, 9)]
+    plain = run_sfm(four, names[:4], options=SfmOptions(upsample_up_to=2, upsample_retry_below=0.0))
+    assert plain.first_octave == 0 and "extract_octave0" not in plain.seconds
+    again = run_sfm(four, names[:4], options=SfmOptions(upsample_up_to=2, upsample_retry_below=1.01))
+    assert again.first_octave == -1 and "extract_octave0" in again.seconds  # both runs paid, the better kept
+    assert (again.num_registered, len(again.points)) > (plain.num_registered, len(plain.points))
+    fixed = run_sfm(four, names[:4], options=SfmOptions(upsample_up_to=2, first_octave=0,
+                                                        upsample_retry_below=1.01))
+    assert fixed.first_octave == 0  # an octave given is kept
+
+
 def test_textureless_frames_raise_sfm_error():
     rng = np.random.default_rng(0)
     flat = [np.full((240, 320, 3), 0.5, np.float32) + rng.normal(0, 0.002, (240, 320, 3)).astype(np.float32)
