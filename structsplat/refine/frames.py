@@ -9,7 +9,8 @@ again by :func:`structsplat.postprocess.transpose_scene`).
 
 Each frame is decoded at the refinement size (the scene's view size times ``scale``, so the frames
 share the views' pixel grid up to that factor; the intrinsics are scaled per axis as the model's resize
-does) and keeps the SfM points it observes, in its own camera, for the depth term of the loss.
+does) and keeps the SfM points it observes, in its own camera, for the depth term of the loss. The
+SfM points that no model view observes come along in the scene's world (``RefineFrames.seeds``).
 
 Which frames are held back: :func:`split_frames` keeps ``val`` frames out of the fit, evenly among the
 frames that are not model views (the model already saw those), so the state kept is the one that does
@@ -42,6 +43,9 @@ class RefineFrames:
         points: per frame, the SfM points it observes as (pixel positions [K, 2], camera depths [K]),
             or None where there are none [F]
         views: per frame, whether it is one of the model's views [F]
+        seeds: the SfM points that no model view observes, in the scene's world, with their colours in
+            [0, 1] (``(positions [P, 3], colours [P, 3])``), or None: where the views' Gaussians have
+            nothing, :class:`~.loop.RefineOptions` ``seed_points`` starts Gaussians from them
     """
 
     images: torch.Tensor
@@ -51,6 +55,7 @@ class RefineFrames:
     roles: list[str]
     points: list[tuple[torch.Tensor, torch.Tensor] | None] = field(default_factory=list)
     views: list[bool] = field(default_factory=list)
+    seeds: tuple[torch.Tensor, torch.Tensor] | None = None
 
     def __post_init__(self) -> None:
         f = self.images.shape[0]
@@ -140,6 +145,10 @@ class Similarity:
         """
         return Similarity(units_per_sfm, w2c[:3, :3].copy(), units_per_sfm * w2c[:3, 3])
 
+    def points(self, x: np.ndarray) -> np.ndarray:
+        """SfM-world points in the scene's world [P, 3] -> [P, 3]."""
+        return self.scale * x @ self.rotation.T + self.offset
+
     def camera(self, w2c: np.ndarray) -> np.ndarray:
         """An SfM world-to-camera as the scene's: ``R' = R·Qᵀ``, ``t' = s·t − R·Qᵀ·d`` [4, 4] -> [4, 4]."""
         out = np.eye(4)
@@ -192,6 +201,14 @@ def frames_from_sfm(sfm, sfm_frames: list[Frame], reference: int | Similarity, u
     else:
         decoded = [images[i] for i in registered]
     ims, exts, pts = [], [], []
+    seen_by_views = np.zeros(len(world_points), dtype=bool)
+    for i in views:
+        seen_by_views[sfm.observations[i][0]] = True
+    seeds = None
+    if views and len(world_points) and not seen_by_views.all():
+        rest = ~seen_by_views
+        seeds = (torch.from_numpy(world.points(world_points[rest])).float(),
+                 torch.from_numpy(np.asarray(sfm.colors)[rest] / 255.0).float())
     for k, i in enumerate(registered):
         e = world.camera(es[k])
         idx, uv = observations_in_model(sfm, i, size, transposed)
@@ -205,7 +222,8 @@ def frames_from_sfm(sfm, sfm_frames: list[Frame], reference: int | Similarity, u
         exts.append(torch.from_numpy(e[:3]).float())
     return RefineFrames(images=torch.stack(ims).clamp(0, 1), extrinsics=torch.stack(exts),
                         intrinsics=torch.from_numpy(ks).float(), names=[sfm_frames[i].name for i in registered],
-                        roles=["fit"] * len(registered), points=pts, views=[i in views for i in registered])
+                        roles=["fit"] * len(registered), points=pts, views=[i in views for i in registered],
+                        seeds=seeds)
 
 
 def frames_from_views(views: torch.Tensor, extrinsics: torch.Tensor, intrinsics: torch.Tensor,

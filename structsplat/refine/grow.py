@@ -16,6 +16,10 @@ camera's axes, its x and y components times ``z / f`` (the inverse of the projec
 image plane, ignoring the small part that reaches the centre through the projected covariance), then
 times ``W / 2`` and ``H / 2``. Where the candidates would take the count past ``max_gaussians``, those with
 the largest gradients are kept.
+
+Seeds (:func:`seed_gaussians`): SfM points that no model view observes start Gaussians as 3DGS starts
+every Gaussian from its SfM points: isotropic, σ the root mean square distance to the three nearest
+points, opacity 0.1, the point's colour.
 """
 
 from __future__ import annotations
@@ -25,10 +29,11 @@ from dataclasses import dataclass
 import torch
 
 from structsplat.geometry.quaternions import quat_to_matrix
+from structsplat.types import Gaussians
 
 from .params import GaussianParams
 
-__all__ = ["DensifyStats", "densify", "prune", "resize"]
+__all__ = ["DensifyStats", "densify", "prune", "resize", "seed_gaussians"]
 
 SPLIT_SHRINK = 1.6
 """Axes of a split Gaussian's two children over the parent's (3DGS's 0.8·N with N = 2)."""
@@ -182,3 +187,35 @@ def densify(params: GaussianParams, opt: torch.optim.Optimizer, stats: DensifySt
         extra[name] = torch.cat([extra[name], children[0][name], children[1][name]])
     resize(params, opt, ~split, extra)
     return {"cloned": int(clone.sum()), "split": int(split.sum())}
+
+
+@torch.no_grad()
+def seed_gaussians(positions: torch.Tensor, colors: torch.Tensor, opacity: float = 0.1,
+                   chunk: int = 1024) -> Gaussians:
+    """Gaussians started from points (the module doc).
+
+    Args:
+        positions: the points [P, 3]
+        colors: their colours in [0, 1] [P, 3]
+        opacity: every seed's opacity
+        chunk: rows of the distance matrix computed at once (memory: chunk × P floats)
+
+    Returns:
+        The seeds [P]
+    """
+    p = positions.float()
+    n = len(p)
+    k = min(3, n - 1)
+    if k < 1:
+        sigma = torch.full((n,), 1e-3)
+    else:
+        sq = []
+        for a in range(0, n, chunk):
+            d = torch.cdist(p[a:a + chunk], p)
+            d[torch.arange(d.shape[0]), torch.arange(a, a + d.shape[0])] = float("inf")
+            sq.append(d.topk(k, dim=1, largest=False).values.pow(2).mean(1))
+        sigma = torch.cat(sq).sqrt().clamp_min(1e-7)
+    quats = torch.zeros(n, 4)
+    quats[:, 0] = 1
+    return Gaussians(p.clone(), quats, sigma[:, None].expand(n, 3).clone(), torch.full((n,), float(opacity)),
+                     colors.float().clamp(0, 1).clone())

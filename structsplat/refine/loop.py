@@ -46,7 +46,7 @@ from structsplat.render import rasterize, resolve_backend
 from structsplat.types import Gaussians
 
 from .frames import RefineFrames
-from .grow import DensifyStats, densify, prune
+from .grow import DensifyStats, densify, prune, seed_gaussians
 from .loss import photometric_loss
 from .params import GaussianParams, apply_pose_delta, axis_angle_to_quat, view_colors
 
@@ -79,6 +79,8 @@ class RefineOptions:
         dense_fraction: largest axis, as a fraction of the scene extent, up to which a growing Gaussian is
             cloned (split beyond)
         max_gaussians: the most Gaussians densification may reach (None: twice the starting count)
+        seed_points: start Gaussians from the SfM points that no model view observes
+            (``RefineFrames.seeds``; :func:`.grow.seed_gaussians`) besides the given ones
         footprint: at the start, the two larger axes of every Gaussian are made at least this many pixels
             (σ, at the frames' size) of the nearest frame that sees it in front, so that the pixel-aligned
             Gaussians of the model's grid overlap when seen larger than that grid (no screen door); 0: off
@@ -103,6 +105,7 @@ class RefineOptions:
     grad_threshold: float = 2e-4
     dense_fraction: float = 0.01
     max_gaussians: int | None = None
+    seed_points: bool = False
 
     def __post_init__(self) -> None:
         if self.steps < 0:
@@ -274,7 +277,12 @@ def refine_gaussians(gaussians: Gaussians, frames: RefineFrames, options: Refine
     frames_dev = frames.images.to(dev)
     fit, val = frames.indices("fit"), frames.indices("val")
     given = GaussianParams(gaussians.to(dev), opts.sh_degree)  # the PSNRs before and the state to beat
-    params = GaussianParams(_floor_scales(gaussians.to(dev), frames, opts.footprint), opts.sh_degree)
+    start = _floor_scales(gaussians.to(dev), frames, opts.footprint)
+    seeded = 0
+    if opts.seed_points and frames.seeds is not None and len(frames.seeds[0]):
+        seeds = seed_gaussians(*frames.seeds).to(dev)
+        start, seeded = _concat(start, seeds), len(seeds)
+    params = GaussianParams(start, opts.sh_degree)
     w2c = frames.w2c_4x4().to(dev)
     ks = frames.intrinsics.to(dev)
     deltas = torch.nn.Parameter(torch.zeros(len(frames), 6, device=dev)) if opts.poses and len(frames) > 1 else None
@@ -287,13 +295,16 @@ def refine_gaussians(gaussians: Gaussians, frames: RefineFrames, options: Refine
     record: dict = {"backend": backend, "frames_fit": [frames.names[i] for i in fit],
                     "frames_val": [frames.names[i] for i in val], "size": list(frames.size),
                     "poses": deltas is not None, "sh_degree": opts.sh_degree, "extent": round(extent, 6),
-                    "gaussians_before": n0}
+                    "gaussians_before": len(gaussians)}
+    if opts.seed_points:
+        record["seeded"] = seeded
     record["psnr_val_before"] = _psnr_of(given, frames, val, None, backend, background)
     record["psnr_fit_before"] = _psnr_of(given, frames, fit, None, backend, background)
     best_psnr = record["psnr_val_before"]
     # the state kept, and the layout of the Gaussians it was taken in (a count changes it)
     best = (given.state(), None if deltas is None else deltas.detach().clone(), 0)
-    layout = best_layout = 0
+    best_layout = 0
+    layout = 1 if seeded else 0  # seeds: not the given Gaussians' layout
     del given
     cap = opts.max_gaussians if opts.max_gaussians is not None else 2 * n0
     grow_until = int(opts.densify_until * opts.steps)
@@ -405,6 +416,17 @@ def refine_gaussians(gaussians: Gaussians, frames: RefineFrames, options: Refine
     if stats is not None or grown:
         record["densified"] = grown  # [step, cloned, split] each time it ran
     return RefineResult(gaussians=g, extrinsics=ext.cpu(), record=record)
+
+
+def _concat(a: Gaussians, b: Gaussians) -> Gaussians:
+    rest = None
+    if a.sh_rest is not None or b.sh_rest is not None:
+        k = (a.sh_rest if a.sh_rest is not None else b.sh_rest).shape[1]
+        pad = [x.sh_rest if x.sh_rest is not None else torch.zeros(len(x), k, 3, dtype=x.means.dtype,
+                                                                      device=x.means.device) for x in (a, b)]
+        rest = torch.cat(pad)
+    return Gaussians(torch.cat([a.means, b.means]), torch.cat([a.quats, b.quats]), torch.cat([a.scales, b.scales]),
+                     torch.cat([a.opacities, b.opacities]), torch.cat([a.colors, b.colors]), rest)
 
 
 def _subset_state(state: dict[str, torch.Tensor], keep: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -162,6 +162,14 @@ def test_refinement_frames_take_the_cameras_the_views_were_placed_with():
     # the SfM points a frame sees lie at their depth in the placed units
     uv, z = fr.points[0]
     np.testing.assert_allclose(z.numpy(), 3.0 * 2.0 * placed.units_per_sfm, rtol=1e-5)
+    # the points no view observes (frames 0 and 2 see their own 40 each) come as seeds in the scene's world
+    seeds, colours = fr.seeds
+    assert seeds.shape == (80, 3) and colours.shape == (80, 3)
+    cam0 = seeds[:40] @ fr.extrinsics[0, :, :3].T + fr.extrinsics[0, :, 3]
+    np.testing.assert_allclose(cam0[:, 2].numpy(), 3.0 * 2.0 * placed.units_per_sfm, rtol=1e-4)
+    proj = cam0 @ fr.intrinsics[0].T
+    np.testing.assert_allclose((proj[:, :2] / proj[:, 2:]).numpy(), uv.numpy(), atol=1e-3)
     sim = Similarity.from_reference(sfm.extrinsics[0], placed.units_per_sfm)
-    again = frames_from_sfm(sfm, frames, sim, placed.units_per_sfm, size, images=images)
+    again = frames_from_sfm(sfm, frames, sim, placed.units_per_sfm, size, images=images, view_positions=[1, 3])
     np.testing.assert_allclose(again.extrinsics.numpy(), fr.extrinsics.numpy(), atol=1e-6)
+    np.testing.assert_allclose(again.seeds[0].numpy(), seeds.numpy(), atol=1e-5)

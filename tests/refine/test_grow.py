@@ -8,7 +8,7 @@ import torch
 from refine_scenes import frames_of, look_at, truth
 
 from structsplat.refine import RefineOptions, refine_gaussians, split_frames
-from structsplat.refine.grow import SPLIT_SHRINK, DensifyStats, densify, prune, resize
+from structsplat.refine.grow import SPLIT_SHRINK, DensifyStats, densify, prune, resize, seed_gaussians
 from structsplat.refine.params import GaussianParams
 from structsplat.types import Gaussians
 
@@ -140,3 +140,33 @@ def test_densify_options_are_checked():
         RefineOptions(densify_every=-1)
     with pytest.raises(ValueError, match="max_gaussians"):
         RefineOptions(max_gaussians=0)
+
+
+def test_seeds_are_isotropic_at_the_distance_of_their_three_nearest_points():
+    grid = torch.stack(torch.meshgrid(torch.arange(5.0), torch.arange(5.0), torch.arange(2.0) * 10, indexing="ij"),
+                       -1).reshape(-1, 3) * 0.5
+    colours = torch.rand(len(grid), 3)
+    g = seed_gaussians(grid, colours, opacity=0.2, chunk=7)  # chunks that do not divide the count
+    # an inner point of each 5×5 layer has 4 neighbours at 0.5: σ = 0.5; a corner has 2 at 0.5 and 1 at 0.5·√2
+    corner = int(((grid == torch.tensor([0.0, 0.0, 0.0])).all(1)).nonzero())
+    inner = int(((grid == torch.tensor([1.0, 1.0, 0.0])).all(1)).nonzero())
+    assert torch.allclose(g.scales[inner], torch.full((3,), 0.5))
+    assert torch.allclose(g.scales[corner], torch.full((3,), ((0.25 + 0.25 + 0.5) / 3) ** 0.5))
+    assert torch.equal(g.colors, colours) and bool((g.opacities == 0.2).all())
+    assert torch.equal(g.quats[:, 0], torch.ones(len(grid)))
+
+
+def test_seed_points_join_the_start_and_are_recorded():
+    from dataclasses import replace
+
+    t = truth()
+    frames = split_frames(frames_of(t, count=5), 1)
+    half = t.subset(t.means[:, 0] < 0)  # the left half given; the right half's centres are the seeds
+    right = t.subset(t.means[:, 0] >= 0)
+    frames = replace(frames, seeds=(right.means, right.colors))
+    opts = RefineOptions(steps=60, backend="cpu", poses=False, lr_scale=3.0, val_every=20, seed_points=True)
+    res = refine_gaussians(half, frames, opts)
+    assert res.record["seeded"] == len(right) and res.record["gaussians_before"] == len(half)
+    plain = refine_gaussians(half, frames, replace(opts, seed_points=False))
+    assert "seeded" not in plain.record
+    assert res.record["psnr_val_after"] > plain.record["psnr_val_after"] + 1.0, (res.record, plain.record)
