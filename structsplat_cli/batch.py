@@ -27,6 +27,7 @@ def batch(
     refine: str = opt.REFINE,
     refine_seconds: float = opt.REFINE_SECONDS,
     sh_degree: int = opt.SH_DEGREE,
+    densify: bool = opt.DENSIFY,
     workers: int = typer.Option(1, "--workers", help="Background threads decoding the next inputs."),
     no_flythrough: bool = typer.Option(False, "--no-flythrough", help="No fly-through videos."),
     no_preview: bool = typer.Option(False, "--no-preview", help="No preview.png sheets."),
@@ -77,7 +78,8 @@ def batch(
 
         ropts = {"views": views, "strategy": strategy, "device": device, "dtype": dtype, "low_memory": low_memory,
                  "cameras": cameras, "max_views": auto_view_limit(model, device, dtype), "refine": refine_value,
-                 "refine_seconds": refine_seconds, "refine_options": RefineOptions(sh_degree=sh_degree, backend=backend)}
+                 "refine_seconds": refine_seconds, "refine_options": RefineOptions(sh_degree=sh_degree, backend=backend,
+                                                                densify=densify)}
         sopts = {"flythrough": fly, "preview": not no_preview, "viewer": not no_viewer}
         if ray is not None:
             from structsplat.batch_ray import RayOptions, run_batch_ray

@@ -61,6 +61,8 @@ def eval_command(
     refine_steps: int = typer.Option(300, "--refine-steps", min=1, help="With --refine: the most steps."),
     refine_seconds: float | None = typer.Option(None, "--refine-seconds", help="With --refine: a time budget a "
                                                 "case, in seconds."),
+    densify: bool = typer.Option(False, "--densify", help="With --refine: clone and split Gaussians as "
+                                 "reconstruct --densify does."),
     gap: int | None = typer.Option(None, "--gap", min=1, help="Without annotations: frames between consecutive "
                                    "sources (default 10)."),
     sources: int | None = typer.Option(None, "--sources", help="Without annotations: number of sources, at frames 0, "
@@ -104,6 +106,8 @@ def eval_command(
         checks.at_least("--views", views, 2, "views")
     elif views is not None:
         raise UsageError("--views is for --hold-every (the other protocols take --sources)")
+    if densify and not refine:
+        raise UsageError("--densify is a setting of --refine")
     if refine and hold_every is None:
         raise UsageError("--refine refines on the input frames of --hold-every; the other protocols have two "
                          "sources only (--target-poses is the paper's target-pose optimisation)")
@@ -111,7 +115,7 @@ def eval_command(
     checks.positive_number("--refine-seconds", refine_seconds)
     checks.device_and_dtype(device)
     checks.backend(backend, device)
-    scene_refine = (refine_steps, refine_seconds) if refine else None
+    scene_refine = (refine_steps, refine_seconds, densify) if refine else None
     report = _run(model, data, weights, annotations, align, target_poses, target_pose_steps, target_pose_lr,
                   10 if gap is None else gap, 4 if targets is None else targets, lpips_backbone, lpips_linear,
                   backend, device, quiet, resample, pose_free, cameras, 2 if sources is None else sources,
@@ -168,7 +172,8 @@ def _run(model, data, weights, annotations, align, refine, refine_steps, refine_
     if scene_refine is not None:
         from structsplat.refine.loop import RefineOptions
 
-        scene_cfg = SceneRefine(RefineOptions(steps=scene_refine[0], seconds=scene_refine[1], backend=backend))
+        steps, seconds, densify = scene_refine
+        scene_cfg = SceneRefine(RefineOptions(steps=steps, seconds=seconds, backend=backend, densify=densify))
     from structsplat.progress import Reporter, RichReporter
 
     with Reporter() if quiet else RichReporter() as reporter:

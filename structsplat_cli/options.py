@@ -34,5 +34,7 @@ REFINE = typer.Option("auto", "--refine", help="Optimise the Gaussians on every 
                       "cameras; the official model's is kept as the paper has it), off, or a step count.")
 REFINE_SECONDS = typer.Option(None, "--refine-seconds", help="Time budget of the refinement in seconds (none "
                               "by default).")
+DENSIFY = typer.Option(False, "--densify", help="During refinement, clone and split Gaussians where the frames "
+                       "ask for more (3DGS's densification), up to twice the starting count (or --max-gaussians).")
 SH_DEGREE = typer.Option(0, "--sh-degree", min=0, max=3, help="Spherical-harmonic degree the refinement "
                          "optimises (0: one colour per Gaussian).")

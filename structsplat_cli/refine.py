@@ -21,6 +21,8 @@ def refine(
     steps: int = typer.Option(300, "--steps", min=1, help="The most optimisation steps."),
     seconds: float = typer.Option(None, "--seconds", help="A time budget in seconds."),
     sh_degree: int = opt.SH_DEGREE,
+    densify: bool = opt.DENSIFY,
+    max_gaussians: int = typer.Option(None, "--max-gaussians", min=1, help="With --densify: the most Gaussians."),
     scale: float = typer.Option(2.0, "--scale", help="Refinement image size over the scene's view size."),
     backend: str = opt.BACKEND,
     device: str = typer.Option("auto", "--device", help="Where the Gaussians are optimised: auto (CUDA when "
@@ -54,7 +56,8 @@ def refine(
         size = (max(16, round(rec.cameras.height * scale)), max(16, round(rec.cameras.width * scale)))
         fr = frames_for_scene(rec, source, size)
         reporter.done(task)
-        opts = RefineOptions(steps=steps, seconds=seconds, sh_degree=sh_degree, backend=backend)
+        opts = RefineOptions(steps=steps, seconds=seconds, sh_degree=sh_degree, backend=backend,
+                             densify=densify, max_gaussians=max_gaussians)
         new = refine_reconstruction(rec, fr, opts, scale=scale, reporter=reporter)
         new.settings["refine"]["frames_input"] = str(source)
         paths = new.save(out, force=force, reporter=reporter)

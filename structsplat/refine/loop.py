@@ -73,7 +73,8 @@ class RefineOptions:
         backend: rasteriser backend ("auto", "cpu", "torch", "gsplat")
         seed: seed of the frame order
         log_every: steps between entries of the loss curve
-        densify_every: steps between densifications (clone and split, :mod:`.grow`; 0: off)
+        densify: clone and split Gaussians during the run (:mod:`.grow`)
+        densify_every: steps between densifications
         densify_until: the fraction of ``steps`` after which no densification runs (3DGS: half)
         grad_threshold: mean view-space positional gradient (NDC) from which a Gaussian grows
         dense_fraction: largest axis, as a fraction of the scene extent, up to which a growing Gaussian is
@@ -100,7 +101,8 @@ class RefineOptions:
     seed: int = 0
     log_every: int = 10
     footprint: float = 1.0
-    densify_every: int = 0
+    densify: bool = False
+    densify_every: int = 50
     densify_until: float = 0.5
     grad_threshold: float = 2e-4
     dense_fraction: float = 0.01
@@ -114,11 +116,9 @@ class RefineOptions:
             raise ValueError(f"seconds must be at least 0, got {self.seconds}")
         if not 0 <= self.ssim_weight <= 1:
             raise ValueError(f"ssim_weight must be in [0, 1], got {self.ssim_weight}")
-        for name in ("val_every", "prune_every", "log_every"):
+        for name in ("val_every", "prune_every", "log_every", "densify_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if self.densify_every < 0:
-            raise ValueError(f"densify_every must be at least 0, got {self.densify_every}")
         if self.max_gaussians is not None and self.max_gaussians < 1:
             raise ValueError(f"max_gaussians must be at least 1, got {self.max_gaussians}")
 
@@ -308,7 +308,7 @@ def refine_gaussians(gaussians: Gaussians, frames: RefineFrames, options: Refine
     del given
     cap = opts.max_gaussians if opts.max_gaussians is not None else 2 * n0
     grow_until = int(opts.densify_until * opts.steps)
-    stats = DensifyStats.zeros(n0, dev) if opts.densify_every else None
+    stats = DensifyStats.zeros(n0, dev) if opts.densify else None
     grown: list[list[int]] = []
     curve: list[list[float]] = []
     order: list[int] = []

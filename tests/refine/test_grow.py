@@ -121,7 +121,7 @@ def test_a_sparse_start_grows_and_fits_better_within_the_cap():
     sparse = t.subset(torch.arange(len(t)) % 4 == 0)  # a quarter of the Gaussians: holes
     base = RefineOptions(steps=120, backend="cpu", poses=False, lr_scale=3.0, val_every=20)
     plain = refine_gaussians(sparse, frames, base)
-    opts = RefineOptions(steps=120, backend="cpu", poses=False, lr_scale=3.0, val_every=20, densify_every=20,
+    opts = RefineOptions(steps=120, backend="cpu", poses=False, lr_scale=3.0, val_every=20, densify=True, densify_every=20,
                          densify_until=0.7, grad_threshold=1e-4, max_gaussians=2 * len(sparse) - 10)
     grown = refine_gaussians(sparse, frames, opts)
     rec = grown.record
@@ -137,7 +137,7 @@ def test_a_sparse_start_grows_and_fits_better_within_the_cap():
 
 def test_densify_options_are_checked():
     with pytest.raises(ValueError, match="densify_every"):
-        RefineOptions(densify_every=-1)
+        RefineOptions(densify_every=0)
     with pytest.raises(ValueError, match="max_gaussians"):
         RefineOptions(max_gaussians=0)
 
