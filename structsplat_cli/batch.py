@@ -28,6 +28,7 @@ def batch(
     refine_seconds: float = opt.REFINE_SECONDS,
     sh_degree: int = opt.SH_DEGREE,
     densify: bool = opt.DENSIFY,
+    seeds: bool = opt.SEEDS,
     workers: int = typer.Option(1, "--workers", help="Background threads decoding the next inputs."),
     no_flythrough: bool = typer.Option(False, "--no-flythrough", help="No fly-through videos."),
     no_preview: bool = typer.Option(False, "--no-preview", help="No preview.png sheets."),
@@ -79,7 +80,7 @@ def batch(
         ropts = {"views": views, "strategy": strategy, "device": device, "dtype": dtype, "low_memory": low_memory,
                  "cameras": cameras, "max_views": auto_view_limit(model, device, dtype), "refine": refine_value,
                  "refine_seconds": refine_seconds, "refine_options": RefineOptions(sh_degree=sh_degree, backend=backend,
-                                                                densify=densify)}
+                                                                densify=densify, seed_points=seeds)}
         sopts = {"flythrough": fly, "preview": not no_preview, "viewer": not no_viewer}
         if ray is not None:
             from structsplat.batch_ray import RayOptions, run_batch_ray

@@ -63,6 +63,8 @@ def eval_command(
                                                 "case, in seconds."),
     densify: bool = typer.Option(False, "--densify", help="With --refine: clone and split Gaussians as "
                                  "reconstruct --densify does."),
+    seeds: bool = typer.Option(True, "--seeds/--no-seeds", help="With --refine: a Gaussian at each SfM point of "
+                               "the inputs that no view sees, as reconstruct --seeds does."),
     gap: int | None = typer.Option(None, "--gap", min=1, help="Without annotations: frames between consecutive "
                                    "sources (default 10)."),
     sources: int | None = typer.Option(None, "--sources", help="Without annotations: number of sources, at frames 0, "
@@ -115,7 +117,7 @@ def eval_command(
     checks.positive_number("--refine-seconds", refine_seconds)
     checks.device_and_dtype(device)
     checks.backend(backend, device)
-    scene_refine = (refine_steps, refine_seconds, densify) if refine else None
+    scene_refine = (refine_steps, refine_seconds, densify, seeds) if refine else None
     report = _run(model, data, weights, annotations, align, target_poses, target_pose_steps, target_pose_lr,
                   10 if gap is None else gap, 4 if targets is None else targets, lpips_backbone, lpips_linear,
                   backend, device, quiet, resample, pose_free, cameras, 2 if sources is None else sources,
@@ -172,8 +174,9 @@ def _run(model, data, weights, annotations, align, refine, refine_steps, refine_
     if scene_refine is not None:
         from structsplat.refine.loop import RefineOptions
 
-        steps, seconds, densify = scene_refine
-        scene_cfg = SceneRefine(RefineOptions(steps=steps, seconds=seconds, backend=backend, densify=densify))
+        steps, seconds, densify, seeds = scene_refine
+        scene_cfg = SceneRefine(RefineOptions(steps=steps, seconds=seconds, backend=backend, densify=densify,
+                                              seed_points=seeds))
     from structsplat.progress import Reporter, RichReporter
 
     with Reporter() if quiet else RichReporter() as reporter:

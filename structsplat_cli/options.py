@@ -36,5 +36,7 @@ REFINE_SECONDS = typer.Option(None, "--refine-seconds", help="Time budget of the
                               "by default).")
 DENSIFY = typer.Option(False, "--densify", help="During refinement, clone and split Gaussians where the frames "
                        "ask for more (3DGS's densification), up to twice the starting count (or --max-gaussians).")
+SEEDS = typer.Option(True, "--seeds/--no-seeds", help="Refinement starts a Gaussian at each SfM point that no "
+                     "model view sees, so that what only the other frames show can be fitted.")
 SH_DEGREE = typer.Option(0, "--sh-degree", min=0, max=3, help="Spherical-harmonic degree the refinement "
                          "optimises (0: one colour per Gaussian).")

@@ -31,6 +31,7 @@ def reconstruct(
     refine_seconds: float = opt.REFINE_SECONDS,
     sh_degree: int = opt.SH_DEGREE,
     densify: bool = opt.DENSIFY,
+    seeds: bool = opt.SEEDS,
     force: bool = typer.Option(False, "--force", help="Replace an existing output folder."),
     no_flythrough: bool = typer.Option(False, "--no-flythrough", help="Do not render the fly-through video."),
     no_depth: bool = typer.Option(False, "--no-depth", help="Do not write depth maps."),
@@ -88,7 +89,7 @@ def reconstruct(
                   device=device, dtype=dtype, skip_bad=skip_bad, reporter=reporter, low_memory=low_memory,
                   cameras=cameras, max_views=limit, refine=refine_value, refine_seconds=refine_seconds,
                   refine_options=RefineOptions(sh_degree=sh_degree, backend=backend,
-                                               densify=densify, max_gaussians=max_gaussians),
+                                               densify=densify, seed_points=seeds, max_gaussians=max_gaussians),
                   prune=PruneOptions(min_opacity, border, far_percentile, max_gaussians),
                   prepared=prepared, prepared_seconds=time.perf_counter() - t0)
         _print_frames(rec, quiet or json_out)

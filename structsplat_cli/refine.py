@@ -22,6 +22,7 @@ def refine(
     seconds: float = typer.Option(None, "--seconds", help="A time budget in seconds."),
     sh_degree: int = opt.SH_DEGREE,
     densify: bool = opt.DENSIFY,
+    seeds: bool = opt.SEEDS,
     max_gaussians: int = typer.Option(None, "--max-gaussians", min=1, help="With --densify: the most Gaussians."),
     scale: float = typer.Option(2.0, "--scale", help="Refinement image size over the scene's view size."),
     backend: str = opt.BACKEND,
@@ -57,7 +58,7 @@ def refine(
         fr = frames_for_scene(rec, source, size)
         reporter.done(task)
         opts = RefineOptions(steps=steps, seconds=seconds, sh_degree=sh_degree, backend=backend,
-                             densify=densify, max_gaussians=max_gaussians)
+                             densify=densify, seed_points=seeds, max_gaussians=max_gaussians)
         new = refine_reconstruction(rec, fr, opts, scale=scale, reporter=reporter)
         new.settings["refine"]["frames_input"] = str(source)
         paths = new.save(out, force=force, reporter=reporter)

@@ -19,10 +19,13 @@ Started wider: the network sizes its pixel-aligned Gaussians for its own grid (�
 rasteriser's 0.3 px² dilation filling the rest), so seen larger than that grid they leave gaps (a screen
 door in the viewer). Before the first step the two larger axes of every Gaussian are raised to at least
 ``footprint`` pixels (σ) of the nearest frame in front of it (``docs/refine.md`` has what it measures); the
-Gaussians as given stay the state to beat.
+Gaussians as given stay the state to beat. Where the frames carry SfM points that no model view observes
+(``seed_points``), a Gaussian starts at each of them: the model's views may cover a small part of what
+the frames show, and no gradient reaches a region that holds no Gaussian.
 
 Kept bounded: every ``prune_every`` steps Gaussians whose opacity fell below ``prune_opacity`` go (with
-their Adam moments), and at the end those no frame saw. Held back: the validation frames
+their Adam moments), and at the end those no frame saw; ``densify`` clones and splits them
+(:mod:`.grow`) under ``max_gaussians``. Held back: the validation frames
 (:func:`structsplat.refine.frames.split_frames`) are rendered every ``val_every`` steps and the state
 with their best PSNR is kept (the start counts: refinement never ends worse than it began on them).
 Without validation frames the last state is kept.
@@ -81,7 +84,8 @@ class RefineOptions:
             cloned (split beyond)
         max_gaussians: the most Gaussians densification may reach (None: twice the starting count)
         seed_points: start Gaussians from the SfM points that no model view observes
-            (``RefineFrames.seeds``; :func:`.grow.seed_gaussians`) besides the given ones
+            (``RefineFrames.seeds``; :func:`.grow.seed_gaussians`) besides the given ones, so that what the
+            frames see and the views do not can be fitted (``docs/refine.md`` has what it measures)
         footprint: at the start, the two larger axes of every Gaussian are made at least this many pixels
             (σ, at the frames' size) of the nearest frame that sees it in front, so that the pixel-aligned
             Gaussians of the model's grid overlap when seen larger than that grid (no screen door); 0: off
@@ -107,7 +111,7 @@ class RefineOptions:
     grad_threshold: float = 2e-4
     dense_fraction: float = 0.01
     max_gaussians: int | None = None
-    seed_points: bool = False
+    seed_points: bool = True
 
     def __post_init__(self) -> None:
         if self.steps < 0:

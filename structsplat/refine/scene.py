@@ -145,6 +145,8 @@ def refine_reconstruction(rec, frames: RefineFrames | None = None, options: Refi
     """
     t0 = time.perf_counter()
     opts = options or RefineOptions()
+    if rec.settings.get("refine"):  # refined before: its seeds are among its Gaussians already
+        opts = replace(opts, seed_points=False)
     cams = rec.cameras
     size = (max(16, round(cams.height * scale)), max(16, round(cams.width * scale)))
     if frames is None:
