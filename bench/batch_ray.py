@@ -78,7 +78,7 @@ def call_overhead(cluster, calls: int = 200) -> float:
     """Mean seconds of a trivial worker-actor call, in a driver process of its own."""
     code = f"""
 import time, ray
-from structsplat.ray_worker import SceneWorker
+from structsplat.batch.ray_worker import SceneWorker
 ray.init(address={cluster.address!r}, logging_level="ERROR", log_to_driver=False)
 w = ray.remote(SceneWorker).options(num_cpus=1).remote("structsplat-lite", 1)
 ray.get(w.info.remote())

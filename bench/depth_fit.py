@@ -37,7 +37,7 @@ def scene(path: str, views: int, model: str, seed: int) -> None:
     from structsplat.cameras.depth_fit import fit_depth, sample_map
     from structsplat.cameras.place import model_space_cameras, observations_in_model
     from structsplat.cameras.prepare import prepare_views
-    from structsplat.io.preprocess import preprocess_images
+    from structsplat.inputs.preprocess import preprocess_images
     from structsplat.models.presets import create_model
     from structsplat.pipeline import run_model
 

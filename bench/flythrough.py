@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from structsplat.flythrough import FlythroughOptions, write_flythrough
+from structsplat.outputs.flythrough import FlythroughOptions, write_flythrough
 from structsplat.types import Cameras, Gaussians
 
 

@@ -123,7 +123,7 @@ class Table:
 
     def save(self) -> None:
         if self.json_path is not None:
-            from structsplat.io.atomic import write_json_atomic
+            from structsplat.runtime.atomic import write_json_atomic
 
             write_json_atomic(self.json_path, self.as_json())
 
@@ -407,7 +407,7 @@ def reconstruct_rows(table: Table, frames: int) -> None:
 
 def reconstruct_section(table: Table, column: str, frames: int, model: str) -> None:
     import structsplat
-    from structsplat.flythrough import FlythroughOptions
+    from structsplat.outputs.flythrough import FlythroughOptions
     from structsplat.render import resolve_backend
 
     device = "cuda" if column == "cuda" else "cpu"

@@ -12,7 +12,7 @@
 Then it compares the bf16 outputs with the fp32 ones (max/mean |diff| of means, colours, opacities)
 and runs the ``structsplat_small`` golden fixture through the bf16 path against its stored outputs.
 
-Children run under mimalloc, as the CLI's heavy commands do (``structsplat/allocator.py``);
+Children run under mimalloc, as the CLI's heavy commands do (``structsplat/runtime/allocator.py``);
 ``--allocator system`` measures the system malloc instead. "first pass" is the first forward of the
 process (it also pays for faulting in the peak memory once); the other rows are the best of ``--repeat``.
 
@@ -51,7 +51,7 @@ LABELS = {"aggregator": "aggregator", "camera_head": "camera head", "sem_encoder
 def child_environment(allocator: str) -> dict[str, str]:
     """The children's environment: mimalloc preloaded as ``structsplat`` does for its heavy commands."""
     sys.path.insert(0, str(ROOT))
-    from structsplat.allocator import child_environment as environment
+    from structsplat.runtime.allocator import child_environment as environment
 
     try:
         return environment(allocator)
@@ -221,7 +221,7 @@ def main() -> None:
         child(args.child, args.views, args.repeat, args.save, args.from_checkpoint)
         return
 
-    from structsplat.cpu import cpu_info
+    from structsplat.runtime.cpu import cpu_info
 
     cpu = cpu_info()
     print(f"CPU: {cpu.model}; capability {cpu.capability}; bf16 "

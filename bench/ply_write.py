@@ -1,4 +1,4 @@
-"""Benchmark: write and read 3DGS PLY files (structsplat.io.ply), with plyfile as a reference.
+"""Benchmark: write and read 3DGS PLY files (structsplat.formats.ply), with plyfile as a reference.
 
 Run: ``python bench/ply_write.py [--n 100000] [--repeat 7]``. Prints, for SH degree 0 and 3,
 the best and median wall time of ``write_ply`` (conversion + atomic write + fsync) and
@@ -19,7 +19,13 @@ import torch
 from plyfile import PlyData, PlyElement
 from timing import timed
 
-from structsplat.io.ply import gaussians_to_ply_array, read_ply, read_ply_array, write_ply, write_ply_array
+from structsplat.formats.ply import (
+    gaussians_to_ply_array,
+    read_ply,
+    read_ply_array,
+    write_ply,
+    write_ply_array,
+)
 from structsplat.types import Gaussians
 
 

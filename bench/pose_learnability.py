@@ -29,10 +29,10 @@ import time
 import torch
 import torch.nn.functional as F
 
-from structsplat.cpu import cpu_info
 from structsplat.geometry.pose_encoding import camera_quats_from_pose_encoding
 from structsplat.geometry.quaternions import quat_angle, quat_canonical
 from structsplat.models.presets import create_model
+from structsplat.runtime.cpu import cpu_info
 from structsplat.train.correspondence import patch_centres
 from structsplat.train.loop import set_layer_scale
 from structsplat.train.losses import GeometryLoss

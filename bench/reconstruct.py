@@ -44,7 +44,7 @@ def _child(args: argparse.Namespace) -> None:
     import torch
 
     import structsplat
-    from structsplat.flythrough import FlythroughOptions
+    from structsplat.outputs.flythrough import FlythroughOptions
 
     t0 = time.perf_counter()
     if args.make_checkpoint:
@@ -96,7 +96,7 @@ def main() -> None:
            str(args.frames), "--input", args.input, "--dtype", args.dtype] + (["--random-init"] if args.random_init else []) \
         + (["--low-memory"] if args.low_memory else [])
     sys.path.insert(0, str(ROOT))
-    from structsplat.allocator import child_environment
+    from structsplat.runtime.allocator import child_environment
 
     try:
         env = child_environment(args.allocator)

@@ -23,8 +23,8 @@ import time
 def main() -> None:
     from structsplat.cameras.prepare import MAX_SFM_FRAMES, decode_small
     from structsplat.cameras.sfm import SfmOptions, run_sfm
-    from structsplat.io.frames import gather_frames
-    from structsplat.io.sampling import sample_views
+    from structsplat.inputs.frames import gather_frames
+    from structsplat.inputs.selection import sample_views
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("inputs", nargs="+")

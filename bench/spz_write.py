@@ -1,4 +1,4 @@
-"""Benchmark: write SPZ files (structsplat.io.spz) of 2.13 M Gaussians; sizes against the PLY.
+"""Benchmark: write SPZ files (structsplat.formats.spz) of 2.13 M Gaussians; sizes against the PLY.
 
 Run: ``python bench/spz_write.py [--n 2132088] [--repeat 3] [--threads 2] [--demo PLY]``.
 
@@ -34,8 +34,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from ply_write import make_gaussians  # noqa: E402
 from render import make_scene  # noqa: E402
 
-from structsplat.io.ply import read_ply, write_ply  # noqa: E402
-from structsplat.io.spz import fractional_bits_for, write_spz  # noqa: E402
+from structsplat.formats.ply import read_ply, write_ply  # noqa: E402
+from structsplat.formats.spz import fractional_bits_for, write_spz  # noqa: E402
 from structsplat.types import Gaussians  # noqa: E402
 
 

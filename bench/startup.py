@@ -5,7 +5,7 @@ demo is ``make demo``'s command (``structsplat reconstruct examples/fox --force`
 folder); its stages are the ``timings`` of the ``report.json`` it writes (model loading, decoding and
 structure from motion, inference, writing, fly-through, preview, viewer), and "outside the stages" is
 its wall time less their sum: interpreter start-up, imports, the allocator's re-exec
-(``structsplat/allocator.py``), the CLI's checks and the exit.
+(``structsplat/runtime/allocator.py``), the CLI's checks and the exit.
 
     .venv/bin/python bench/startup.py                   # every figure (about a minute on 2 cores)
     .venv/bin/python bench/startup.py --no-demo         # the imports and --help only

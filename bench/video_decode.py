@@ -23,9 +23,11 @@ import av
 import cv2
 import numpy as np
 
-from structsplat.io import video as video_io
-from structsplat.io.frames import gather_frames, load_frames, sample_views
-from structsplat.io.video import VideoWriter, probe_video
+from structsplat.inputs import video as video_io
+from structsplat.inputs.frames import gather_frames, load_frames
+from structsplat.inputs.selection import sample_views
+from structsplat.inputs.video import probe_video
+from structsplat.outputs.video import VideoWriter
 
 WIDTH, HEIGHT, FPS, SECONDS = 1920, 1080, 30, 60
 

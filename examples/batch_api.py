@@ -16,7 +16,7 @@ import argparse
 from pathlib import Path
 
 import structsplat
-from structsplat.flythrough import FlythroughOptions
+from structsplat.outputs.flythrough import FlythroughOptions
 
 VIDEO_SUFFIXES = {".mp4", ".mov", ".mkv", ".avi", ".webm"}
 

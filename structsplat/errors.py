@@ -6,6 +6,14 @@ This module imports nothing heavy, so the command-line tool can report errors wi
 from __future__ import annotations
 
 
+def first_line(exc: BaseException, limit: int | None = None) -> str:
+    """The first line of an exception's message (its type's name where the message is empty), cut to
+    ``limit`` characters where one is given."""
+    text = str(exc).strip().splitlines()
+    line = text[0] if text else type(exc).__name__
+    return line if limit is None or not text else line[:limit]
+
+
 class StructsplatError(Exception):
     """Base of every error the library raises on purpose (bad input or a failed step)."""
 
@@ -33,3 +41,7 @@ class PartialOutputError(StructsplatError):
         self.paths = dict(paths)
         what = "; ".join(f"{kind} failed: {reason}" for kind, reason in self.failures.items())
         super().__init__(f"{out}: the scene is saved, but {what}")
+
+
+class CamerasFileError(ValueError):
+    """A camera file that does not follow its format; the message names the file and the problem."""

@@ -20,27 +20,24 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from structsplat.allocator import active as active_allocator
 from structsplat.cameras.choice import CAMERA_CHOICES, choose_cameras, undeprecated_cameras
 from structsplat.cameras.place import place_prediction
 from structsplat.cameras.prepare import SFM_CAMERAS, PreparedViews, prepare_views
-from structsplat.cpu import bf16_slow_note, cpu_info
-from structsplat.errors import PartialOutputError, StructsplatError
-from structsplat.flythrough import FlythroughOptions, write_flythrough
-from structsplat.io.atomic import replace_folder, write_bytes_atomic, write_json_atomic
-from structsplat.io.cameras import ViewMeta, write_cameras_json
-from structsplat.io.colmap import write_colmap_text
-from structsplat.io.depth import robust_near_far, write_depth_maps
-from structsplat.io.exports import DEFAULT_EXPORT, write_exports
-from structsplat.io.frames import Frame
-from structsplat.io.nerfstudio import write_transforms_json
-from structsplat.io.preprocess import preprocess_images
-from structsplat.io.video import VideoError
+from structsplat.errors import PartialOutputError, StructsplatError, first_line
+from structsplat.formats.cameras import ViewMeta, write_cameras_json
+from structsplat.formats.colmap import write_colmap_text
+from structsplat.formats.depth import robust_near_far, write_depth_maps
+from structsplat.formats.nerfstudio import write_transforms_json
+from structsplat.inputs.frames import Frame
+from structsplat.inputs.preprocess import preprocess_images
+from structsplat.inputs.video import VideoError
+from structsplat.models.postprocess import PruneOptions, prune_mask, transpose_scene
 from structsplat.models.presets import AUTO_MODEL, LoadedModel, create_model
 from structsplat.models.view_budget import auto_views
-from structsplat.outputs import (
+from structsplat.outputs.exports import DEFAULT_EXPORT, write_exports
+from structsplat.outputs.flythrough import FlythroughOptions, write_flythrough
+from structsplat.outputs.folder import (
     OutputWriteError,
-    first_line,
     first_missing,
     image_u8,
     log_rerun,
@@ -51,10 +48,12 @@ from structsplat.outputs import (
     write_reconstruction_preview,
     write_reconstruction_viewer,
 )
-from structsplat.postprocess import PruneOptions, prune_mask, transpose_scene
-from structsplat.progress import Reporter
 from structsplat.refine.loop import RefineOptions
 from structsplat.refine.scene import FrameSource, refine_plan, refine_reconstruction
+from structsplat.runtime.allocator import active as active_allocator
+from structsplat.runtime.atomic import replace_folder, write_bytes_atomic, write_json_atomic
+from structsplat.runtime.cpu import bf16_slow_note, cpu_info
+from structsplat.runtime.progress import Reporter
 from structsplat.types import Cameras, Gaussians
 
 
@@ -131,10 +130,10 @@ class Reconstruction:
             flythrough: fly-through settings, or None for no video
             rerun: None, "save" (writes ``scene.rrd``), "spawn" or "connect[=ADDR]"
             reporter: progress reporter
-            preview: write ``preview.png`` (views, depths, four novel views; :mod:`structsplat.io.preview`)
+            preview: write ``preview.png`` (views, depths, four novel views; :mod:`structsplat.outputs.preview`)
             export: Gaussian files, from ``ply`` (``gaussians.ply``) and ``spz`` (``scene.spz``);
-                see :mod:`structsplat.io.exports`
-            viewer: write ``viewer.html``, the scene in one offline web page (:mod:`structsplat.io.viewer`)
+                see :mod:`structsplat.outputs.exports`
+            viewer: write ``viewer.html``, the scene in one offline web page (:mod:`structsplat.outputs.viewer`)
 
         Returns:
             output kind -> path (inside the final folder)

@@ -67,9 +67,9 @@ def batch(
     partial: list = []
 
     def job(reporter):
-        from structsplat.batch import run_batch
-        from structsplat.flythrough import FlythroughOptions
+        from structsplat.batch.local import run_batch
         from structsplat.models.presets import create_model
+        from structsplat.outputs.flythrough import FlythroughOptions
         from structsplat.refine.loop import RefineOptions
 
         fly = None if no_flythrough else FlythroughOptions(frames=frames, backend=backend)
@@ -80,7 +80,7 @@ def batch(
                  "refine_seconds": refine_seconds, "refine_options": RefineOptions(sh_degree=sh_degree, backend=backend)}
         sopts = {"flythrough": fly, "preview": not no_preview, "viewer": not no_viewer}
         if ray is not None:
-            from structsplat.batch_ray import RayOptions, run_batch_ray
+            from structsplat.batch.ray_driver import RayOptions, run_batch_ray
 
             items = run_batch_ray(inputs, out, model=model, reconstruct_options=ropts, save_options=sopts,
                                   options=RayOptions(address=ray, cpus_per_worker=ray_cpus_per_worker,
@@ -144,8 +144,8 @@ def _unusable_inputs(inputs: list[str], out: Path, views: int | str) -> list[str
     ends, the video's frame table). When any input is finished or usable the batch runs, and an
     unusable one is recorded as failed there, before the model is created.
     """
-    from structsplat.batch import expand_inputs, output_names
-    from structsplat.io.frames import gather_frames
+    from structsplat.batch.local import expand_inputs, output_names
+    from structsplat.inputs.frames import gather_frames
 
     expanded = expand_inputs(inputs)
     if any((out / name / "report.json").is_file() for name in output_names(expanded)):

@@ -146,7 +146,7 @@ def views(value: str | int) -> int | str:
 def sampling(views_value: int | str, strategy: str, start: str | None = None, end: str | None = None,
              every: int = 1) -> None:
     """``--views``, ``--strategy``, ``--start``/``--end`` and ``--every``."""
-    from structsplat.io.sampling import STRATEGIES
+    from structsplat.inputs.selection import STRATEGIES
 
     views(views_value)
     choice("--strategy", strategy, ("auto", *STRATEGIES))
@@ -200,7 +200,7 @@ def rerun(value: str | None) -> None:
 
 def export(value: str) -> tuple[str, ...]:
     """``--export``: a comma list of Gaussian file formats (ply, spz) -> the formats."""
-    from structsplat.io.exports import parse_export
+    from structsplat.outputs.exports import parse_export
 
     try:
         return parse_export(value)

@@ -144,7 +144,7 @@ def guarded(command: Callable | None = None, *, interrupted: str = INTERRUPTED) 
 
 def run_guarded(job: Callable, *, quiet: bool, debug: bool, interrupted: str = INTERRUPTED) -> None:
     """Run ``job(reporter)`` with a progress reporter (silent when ``quiet``) under :func:`guard`."""
-    from structsplat.progress import Reporter, RichReporter
+    from structsplat.runtime.progress import Reporter, RichReporter
 
     with guard(debug=debug, interrupted=interrupted):
         reporter = Reporter() if quiet else RichReporter()

@@ -142,8 +142,8 @@ def _hold_every_options(gap, sources, targets, annotations, cameras: str, align:
 def _run(model, data, weights, annotations, align, refine, refine_steps, refine_lr, gap, targets, lpips_backbone,
          lpips_linear, backend, device, quiet, resample, pose_free=False, cameras="auto", sources=2, hold_every=None,
          views=2, scene_refine=None):
-    from structsplat.metrics import LPIPS_EVAL_NET, load_lpips, lpips_available, lpips_missing_message
     from structsplat.models.presets import PRESETS, create_model
+    from structsplat.render.metrics import LPIPS_EVAL_NET, load_lpips, lpips_available, lpips_missing_message
     from structsplat.train.checkpoint import find_latest
     from structsplat.train.evaluate import RefineConfig, SceneRefine, cases_from_data, evaluate
 
@@ -169,7 +169,7 @@ def _run(model, data, weights, annotations, align, refine, refine_steps, refine_
         from structsplat.refine.loop import RefineOptions
 
         scene_cfg = SceneRefine(RefineOptions(steps=scene_refine[0], seconds=scene_refine[1], backend=backend))
-    from structsplat.progress import Reporter, RichReporter
+    from structsplat.runtime.progress import Reporter, RichReporter
 
     with Reporter() if quiet else RichReporter() as reporter:
         task = reporter.task(f"evaluating {len(cases)} cases", total=len(cases))

@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.table import Table
 
 import structsplat
-from structsplat.cpu import cpu_info
+from structsplat.runtime.cpu import cpu_info
 from structsplat_cli import options as opt
 from structsplat_cli.errors import guarded
 
@@ -57,7 +57,7 @@ def collect() -> dict:
             missing = [f"{role}/{f}" for role in preset.official_weights for f, p in cached[role].items() if p is None]
             weights = "present in the cache" if not missing else "missing: " + ", ".join(missing)
         presets[name] = {"description": preset.description, "weights": weights}
-    from structsplat.allocator import HEAVY_COMMANDS, script_preload_line, status
+    from structsplat.runtime.allocator import HEAVY_COMMANDS, script_preload_line, status
 
     alloc = status()
     allocator = {"this_process": alloc.active, "heavy_commands": str(alloc.preload) if alloc.preload else "system",

@@ -52,7 +52,7 @@ app.add_typer(weights_app, name="weights")
 def main() -> None:
     import sys
 
-    from structsplat.allocator import HEAVY_COMMANDS, rerun_under_preload
+    from structsplat.runtime.allocator import HEAVY_COMMANDS, rerun_under_preload
 
     args = sys.argv[1:]
     if args and args[0] in HEAVY_COMMANDS:

@@ -71,10 +71,10 @@ def reconstruct(
 
     def job(reporter):
         from structsplat.errors import PartialOutputError
-        from structsplat.flythrough import FlythroughOptions
+        from structsplat.models.postprocess import PruneOptions
+        from structsplat.outputs.flythrough import FlythroughOptions
         from structsplat.pipeline import auto_view_limit, dumps, load_views, summary
         from structsplat.pipeline import reconstruct as run
-        from structsplat.postprocess import PruneOptions
         from structsplat.refine.loop import RefineOptions
 
         t0 = time.perf_counter()

@@ -49,25 +49,26 @@ def render(
         raise fail(f"{target}: output folder exists and is not empty; pass --force to replace its files")
 
     def job(reporter):
-        from structsplat.flythrough import FlythroughOptions
+        from structsplat.formats.scene import load_scene
+        from structsplat.outputs.flythrough import FlythroughOptions
+        from structsplat.outputs.rerender import render_flythrough, write_views
         from structsplat.pipeline import resolve_device
-        from structsplat.rerender import load_scene, render_flythrough, render_views
 
         host, cams = load_scene(scene, ply=ply, cameras=cameras)
         gaussians = host.to(resolve_device(device))  # the files are read on the CPU; rendered there
         written = []
         if views:
-            written += [str(p) for p in render_views(gaussians, cams, target, backend=backend, reporter=reporter)]
+            written += [str(p) for p in write_views(gaussians, cams, target, backend=backend, reporter=reporter)]
         if flythrough:
             opts = FlythroughOptions(trajectory, frames, fps, fly_size, depth_video, backend)
             written.append(str(render_flythrough(gaussians, cams, target / "flythrough.mp4", opts, reporter)))
         if formats:
-            from structsplat.io.exports import write_exports
+            from structsplat.outputs.exports import write_exports
 
             target.mkdir(parents=True, exist_ok=True)
             written += [str(target / name) for name in write_exports(target, host, formats).values()]
         if viewer:
-            from structsplat.io.viewer import scene_target, spz_bytes, write_viewer
+            from structsplat.outputs.viewer import scene_target, spz_bytes, write_viewer
 
             target.mkdir(parents=True, exist_ok=True)
             spz = target / "scene.spz" if "spz" in formats else spz_bytes(host)

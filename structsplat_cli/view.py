@@ -1,6 +1,6 @@
 """``structsplat view SCENE``: show a scene folder in the web browser, served from this machine.
 
-The server is :mod:`structsplat.serve`: Python's ``http.server`` (``ThreadingHTTPServer``) on 127.0.0.1,
+The server is :mod:`structsplat.outputs.serve`: Python's ``http.server`` (``ThreadingHTTPServer``) on 127.0.0.1,
 so the command needs no dependency beyond Python itself; the page is the folder's ``viewer.html`` (or one
 made on the fly that fetches the scene file). The URL goes to stdout; Ctrl-C stops the server (exit 0).
 """
@@ -28,7 +28,7 @@ def view(
     """Serve a scene folder on 127.0.0.1 and open its viewer page in the browser (Ctrl-C stops)."""
     if not 0 <= port <= 65535:
         raise fail(f"--port {port}: give 0 (a free port) or 1-65535")
-    from structsplat.serve import make_server, scene_page
+    from structsplat.outputs.serve import make_server, scene_page
 
     page = scene_page(scene)  # a folder without a scene file: one line naming it, exit 2
     try:

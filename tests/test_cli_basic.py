@@ -8,7 +8,7 @@ import sys
 from typer.testing import CliRunner
 
 import structsplat
-from structsplat import allocator
+from structsplat.runtime import allocator
 from structsplat_cli.main import app
 
 runner = CliRunner()

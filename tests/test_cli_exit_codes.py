@@ -26,19 +26,19 @@ def _reconstruct(tmp_path, monkeypatch, raiser):
 
 
 def _render(tmp_path, monkeypatch, raiser):
-    import structsplat.rerender as rerender
+    import structsplat.formats.scene as scene_files
 
-    monkeypatch.setattr(rerender, "load_scene", raiser)
+    monkeypatch.setattr(scene_files, "load_scene", raiser)
     (tmp_path / "scene").mkdir()
     return ["render", str(tmp_path / "scene"), "-q"]
 
 
 def _batch(tmp_path, monkeypatch, raiser):
-    import structsplat.batch
+    import structsplat.batch.local
     import structsplat.models.presets as presets
 
     monkeypatch.setattr(presets, "create_model", lambda *a, **k: object())
-    monkeypatch.setattr(structsplat.batch, "run_batch", raiser)
+    monkeypatch.setattr(structsplat.batch.local, "run_batch", raiser)
     return ["batch", str(FOX), "--out", str(tmp_path / "out"), "-q"]
 
 

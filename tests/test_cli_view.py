@@ -20,9 +20,9 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from structsplat.io.cameras import ViewMeta, write_cameras_json
-from structsplat.io.spz import write_spz
-from structsplat.io.viewer import write_viewer
+from structsplat.formats.cameras import ViewMeta, write_cameras_json
+from structsplat.formats.spz import write_spz
+from structsplat.outputs.viewer import write_viewer
 from structsplat_cli.main import app
 
 sys.path.insert(0, str(Path(__file__).resolve().parent / "io"))

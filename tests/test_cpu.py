@@ -6,7 +6,7 @@ import os
 import subprocess
 import sys
 
-from structsplat.cpu import _BF16_ISA_CAPS, CpuInfo, bf16_slow_note, cpu_info
+from structsplat.runtime.cpu import _BF16_ISA_CAPS, CpuInfo, bf16_slow_note, cpu_info
 
 
 def test_this_cpu_is_described():
@@ -19,7 +19,7 @@ def test_this_cpu_is_described():
 
 def test_an_avx2_cap_on_onednn_makes_bf16_emulated():
     """ONEDNN_MAX_CPU_ISA=AVX2 (how an AVX2 machine is simulated) must not count as native bf16."""
-    code = "from structsplat.cpu import cpu_info, bf16_slow_note; i = cpu_info(); print(i.bf16_native, i.onednn_isa_cap); " \
+    code = "from structsplat.runtime.cpu import cpu_info, bf16_slow_note; i = cpu_info(); print(i.bf16_native, i.onednn_isa_cap); " \
            "print(bf16_slow_note(i))"
     for cap, native in (("AVX2", "False"), ("avx512_core", "False"), ("AVX512_CORE_AMX", None)):
         env = {**os.environ, "ONEDNN_MAX_CPU_ISA": cap}

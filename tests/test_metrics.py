@@ -10,7 +10,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from structsplat.metrics import (
+from structsplat.render.metrics import (
     LPIPS,
     LPIPS_FILES,
     LpipsUnavailable,
@@ -80,7 +80,7 @@ def test_ssim_matches_reference(padding, sample_cov):
 
 def test_ssim_large_images_take_the_convolution_path():
     # a side above 1024 switches from banded matrix products to convolution; both must agree
-    from structsplat.metrics import _blur
+    from structsplat.render.metrics import _blur
 
     a, b = _pair(6, (1, 3, 12, 1030))
     got = ssim(a, b, sample_covariance=True)

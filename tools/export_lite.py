@@ -18,8 +18,8 @@ from pathlib import Path
 from safetensors.torch import save_file
 
 from structsplat.data.textures import PHOTO_SOURCES
-from structsplat.io.atomic import atomic_path, write_json_atomic
 from structsplat.models.presets import BUNDLED_DIR, LITE_PRESET, load_checkpoint
+from structsplat.runtime.atomic import atomic_path, write_json_atomic
 from structsplat.train.checkpoint import find_latest
 from structsplat.train.runtime import read_metrics
 from structsplat.weights.sources import sha256_file

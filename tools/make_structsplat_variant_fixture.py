@@ -4,7 +4,7 @@
 
 The folder has the layout of ``tests/fixtures/structsplat_small`` (``config.json`` with
 ``constructors``, ``weights.safetensors`` under the official key names, ``io.safetensors``), but
-another configuration, so that ``python -m structsplat.compat`` is tested on a folder that is not the
+another configuration, so that ``python -m structsplat.models.compat`` is tested on a folder that is not the
 shipped one: 28x42 images, 3 source and 2 target views interleaved in the joint run's frame
 order, a 5-layer aggregator that caches layers 0-3 (and the last, as the official Aggregator does) while the
 decoder reads layers (0, 2, 3, 4), 2 Gaussians a pixel, other widths and another seed.
@@ -35,7 +35,7 @@ import safetensors
 import torch
 from safetensors.torch import save_file
 
-from structsplat.compat import structsplat_config_from_fixture, structsplat_outputs
+from structsplat.models.compat import structsplat_config_from_fixture, structsplat_outputs
 from structsplat.models.structsplat import StructSplat
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -180,7 +180,7 @@ def generate(out: Path) -> dict:
                              "clamp(0.5 + 0.35 sin(2pi((1 + 0.7s + 0.4c)x + (0.5 + 0.9s)y) + 1.3c + 0.8s) "
                              "+ 0.15 cos(2pi(3xy + 0.3s)), 0, 1) in float64, then float32 (the stored "
                              "tensors are authoritative)"},
-        "calls": ["the model in float64 on the float32 inputs: structsplat.compat.structsplat_outputs "
+        "calls": ["the model in float64 on the float32 inputs: structsplat.models.compat.structsplat_outputs "
                   "(sources forward, two-stream target cameras on the sorted joint run)",
                   f"geo_tokens_i: aggregator layers {CACHED_LAYERS} + last, named by layer index",
                   "crops: NAME_crop_v{view}_r{first}to{last} = NAME[:, view, ..., first:last+1, :]",

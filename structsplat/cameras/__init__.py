@@ -22,7 +22,8 @@ OpenCV is imported here, before any module imports pycolmap: with pycolmap loade
 PNG writer aborts with a double free (pycolmap 4.2.1's wheel and opencv-python-headless 4.x share
 libpng symbols). A program that imports pycolmap itself should import cv2 (or structsplat) first.
 
-This package may import :mod:`structsplat.geometry`, :mod:`structsplat.io`, :mod:`structsplat.types` and
+This package may import :mod:`structsplat.geometry`, :mod:`structsplat.formats`, :mod:`structsplat.inputs`,
+:mod:`structsplat.types` and
 :mod:`structsplat.data.scenes` (image sizes from headers);
 it never imports the pipeline.
 """

@@ -11,7 +11,7 @@ Accepted inputs (:func:`read_known_cameras`):
   needed (nor read). Models PINHOLE, SIMPLE_PINHOLE, SIMPLE_RADIAL (``k1``), RADIAL (``k1, k2``) and
   OPENCV (``k1, k2, p1, p2``); images without a pose are skipped. The view's name is COLMAP's NAME;
 - our ``cameras.json`` (the file, or a folder holding one), validated by
-  :func:`structsplat.io.cameras.read_cameras_json`. The view's name is its ``source_file`` (when it is
+  :func:`structsplat.formats.cameras.read_cameras_json`. The view's name is its ``source_file`` (when it is
   a still image), else its ``name``.
 
 A folder is searched in that order of files: ``cameras.json``, ``transforms.json``, then a COLMAP model
@@ -46,8 +46,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from structsplat.io.cameras import CamerasFileError, read_cameras_json
-from structsplat.io.nerfstudio import (
+from structsplat.formats.cameras import CamerasFileError, read_cameras_json
+from structsplat.formats.nerfstudio import (
     _DISTORTION_KEYS,
     _frame_intrinsics,
     _number,
@@ -63,7 +63,7 @@ _COLMAP_MODELS: dict[str, tuple[str, ...]] = {
     "OPENCV": ("k1", "k2", "p1", "p2"),
 }
 _COLMAP_FILES = ("cameras", "images", "rigs", "frames", "points3D")
-_ROT_TOL = 1e-4  # orthonormality of a transforms.json rotation (as structsplat.io.nerfstudio)
+_ROT_TOL = 1e-4  # orthonormality of a transforms.json rotation (as structsplat.formats.nerfstudio)
 
 
 class KnownCamerasError(ValueError):

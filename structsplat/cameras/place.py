@@ -5,7 +5,7 @@ Given one prediction on S views and the SfM result of the frames they came from:
 - **cameras**: each registered view's SfM intrinsics are scaled per axis from the size SfM saw to
   the model's size (the model's resize does not keep the aspect ratio); for a transposed (portrait)
   set, x and y swap in the image and in the world (``K → P K P``, ``[R | t] → [P R P | P t]``,
-  :mod:`structsplat.io.preprocess`). The world becomes the reference view's camera (the first
+  :mod:`structsplat.inputs.preprocess`). The world becomes the reference view's camera (the first
   registered view; ``docs/conventions.md``: world = first view's camera) and SfM's arbitrary scale is
   set so that the SfM points the reference view sees have the median depth the network gave them, so
   the scene keeps the model's units;

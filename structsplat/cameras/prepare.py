@@ -28,10 +28,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from structsplat.data.scenes import image_size
 from structsplat.errors import StructsplatError
-from structsplat.io.frames import DECODE_MIN_SIDE, Frame, gather_frames, load_frames, load_image, with_reason
-from structsplat.io.sampling import check_distinct, in_range, sample_views
+from structsplat.inputs.frames import (
+    DECODE_MIN_SIDE,
+    Frame,
+    gather_frames,
+    image_size,
+    load_frames,
+    load_image,
+    with_reason,
+)
+from structsplat.inputs.selection import check_distinct, in_range, sample_views
 
 from .choice import CAMERA_CHOICES, undeprecated_cameras
 from .known import match_known_cameras, read_known_cameras
@@ -84,7 +91,7 @@ def decode_small(frames: list[Frame], max_side: int) -> list[np.ndarray]:
     import cv2
 
     if frames and frames[0].video:
-        from structsplat.io.video import probe_video
+        from structsplat.inputs.video import probe_video
 
         info = probe_video(frames[0].source)
         f = min(1.0, max_side / max(info.width, info.height))

@@ -2,7 +2,7 @@
 
 - :mod:`structsplat.data.scenes`: scene folders with ground-truth cameras (``read_scene``) and the
   official annotation files (``read_eval_annotations``, ``read_train_annotations``);
-- :mod:`structsplat.data.sampling`: the official training view sampling and ``load_views``
+- :mod:`structsplat.data.sampling`: the official training view sampling and ``load_scene_views``
   (model-size images with their ground-truth cameras);
 - :mod:`structsplat.data.eval_crop`: the evaluation transform (resize + centre crop to 256×256)
   and the target-view metrics after it.
@@ -15,6 +15,7 @@ from structsplat.data.sampling import (
     OFFICIAL_NUM_TARGETS,
     Views,
     ViewSample,
+    load_scene_views,
     load_views,
     sample_training_views,
     step_rng,
@@ -43,6 +44,7 @@ __all__ = [
     "ViewSample",
     "Views",
     "eval_crop",
+    "load_scene_views",
     "load_views",
     "read_eval_annotations",
     "read_scene",

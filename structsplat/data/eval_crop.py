@@ -14,7 +14,7 @@ ground truth, which upstream has at the model size (294×518 → 256×451 → 25
 :func:`target_metrics` is the official evaluation of one case: clip both to [0, 1], apply the
 transform, then per target PSNR (MSE over channels and pixels), SSIM as
 ``skimage.metrics.structural_similarity(win_size=11, gaussian_weights=True, data_range=1)``
-(valid windows, sample covariance; see :mod:`structsplat.metrics`) and LPIPS-VGG with inputs in
+(valid windows, sample covariance; see :mod:`structsplat.render.metrics`) and LPIPS-VGG with inputs in
 [0, 1]. Upstream averages these over the targets of a case, then over cases.
 """
 
@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import torch
 import torch.nn.functional as F
 
-from structsplat.metrics import LPIPS, psnr, ssim
+from structsplat.render.metrics import LPIPS, psnr, ssim
 
 __all__ = ["EVAL_SIZE", "EvalSummary", "TargetMetrics", "eval_crop", "eval_resize_shape", "target_metrics"]
 

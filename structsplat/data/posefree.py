@@ -3,9 +3,9 @@
 The paper's protocol renders the targets from the model's own cameras (the two-stream
 alignment, ``align="ours"``), so target PSNR / SSIM need no ground-truth poses; only the camera
 errors and the other alignments do. A :class:`PoseFreeScene` is such an input: its frames are
-gathered and decoded exactly as ``reconstruct`` reads its input (:func:`structsplat.io.frames.gather_frames`,
-:func:`~structsplat.io.frames.load_frames`) and resized to the model as ``reconstruct`` does
-(:func:`structsplat.io.preprocess.preprocess_images`, a mostly-portrait set transposed), so what
+gathered and decoded exactly as ``reconstruct`` reads its input (:func:`structsplat.inputs.frames.gather_frames`,
+:func:`~structsplat.inputs.frames.load_frames`) and resized to the model as ``reconstruct`` does
+(:func:`structsplat.inputs.preprocess.preprocess_images`, a mostly-portrait set transposed), so what
 is measured is what a user of the CLI gets.
 """
 
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 
-from structsplat.io.frames import Frame, gather_frames, load_frames
+from structsplat.inputs.frames import Frame, gather_frames, load_frames
 
 __all__ = ["PoseFreeScene", "read_pose_free"]
 
@@ -54,7 +54,7 @@ class PoseFreeScene:
         Returns:
             RGB in [0, 1] [K, 3, size[0], size[1]].
         """
-        from structsplat.io.preprocess import preprocess_images
+        from structsplat.inputs.preprocess import preprocess_images
 
         if max(indices) >= len(self):
             raise IndexError(f"frame {max(indices)} is out of range: {self.root} has {len(self)} frames")

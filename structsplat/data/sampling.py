@@ -14,8 +14,8 @@ from the start and T targets spread evenly between the first and the last, none 
 2 sources those are the training positions above. The hold-out protocol (:func:`hold_out_split`)
 makes every K-th frame a target and every other frame an input.
 
-:func:`load_views` decodes the chosen frames and resizes them with
-:func:`structsplat.io.preprocess.preprocess_images` (resize, never crop; a mostly-portrait set is
+:func:`load_scene_views` decodes the chosen frames and resizes them with
+:func:`structsplat.inputs.preprocess.preprocess_images` (resize, never crop; a mostly-portrait set is
 transposed to landscape), and returns the matching ground-truth cameras for the model images:
 
 - intrinsics scaled from each frame's image size to the model size, per axis
@@ -24,19 +24,20 @@ transposed to landscape), and returns the matching ground-truth cameras for the 
 - for a transposed set, K's x and y swap (``fx ↔ fy``, ``cx ↔ cy``) and the cameras are given in
   the mirrored world ``X' = P·X`` (``P`` swaps x and y), where they are proper rotations:
   ``R' = P R P``, ``t' = P t``. This is the scene the model reconstructs from transposed images
-  (see :mod:`structsplat.io.preprocess`); map points back with ``X = P·X'``;
+  (see :mod:`structsplat.inputs.preprocess`); map points back with ``X = P·X'``;
 - with ``rebase=True`` (default) the world is the first view's camera (the first source), as the
   model's predictions are (``docs/conventions.md``); scale stays the dataset's.
 
 ``resample="official"`` swaps the resize for the official loader's (torch bilinear with
 ``align_corners=True`` and antialiasing), to reproduce the paper's numbers; K then scales by
-``(n − 1)/(n₀ − 1)`` (see :func:`load_views`). The official loader decides the transposition per
+``(n − 1)/(n₀ − 1)`` (see :func:`load_scene_views`). The official loader decides the transposition per
 image; here it is decided for the set in both modes, so that all views share one geometry.
 """
 
 from __future__ import annotations
 
 import random
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -44,8 +45,8 @@ import torch
 import torch.nn.functional as F
 
 from structsplat.data.scenes import EvalEntry, Scene
-from structsplat.io.frames import load_image
-from structsplat.io.preprocess import MODEL_SIZE, Preprocessed, preprocess_images
+from structsplat.inputs.frames import load_image
+from structsplat.inputs.preprocess import MODEL_SIZE, Preprocessed, preprocess_images
 from structsplat.types import Cameras
 
 __all__ = [
@@ -56,6 +57,7 @@ __all__ = [
     "Views",
     "evaluation_views",
     "hold_out_split",
+    "load_scene_views",
     "load_views",
     "nearest_inputs",
     "rebase_on_first",
@@ -353,7 +355,7 @@ def rebase_on_first(ext: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def load_views(scene: Scene, views: ViewSample | Sequence[int], size: tuple[int, int] = MODEL_SIZE, *,
+def load_scene_views(scene: Scene, views: ViewSample | Sequence[int], size: tuple[int, int] = MODEL_SIZE, *,
                rebase: bool = True, transpose_portrait: bool = True, resample: str = "area") -> Views:
     """Decode frames, resize them to the model size and give their ground-truth cameras there.
 
@@ -415,3 +417,11 @@ def load_views(scene: Scene, views: ViewSample | Sequence[int], size: tuple[int,
     cameras = Cameras(extrinsics=ext.float(), intrinsics=k.float(), width=w, height=h,
                       names=[scene.cameras.names[i] for i in idx], roles=sample.roles)
     return Views(images=pre.images, cameras=cameras, indices=idx, preprocessed=pre, rebased=rebase)
+
+
+def load_views(*args, **kwargs) -> Views:
+    """Deprecated name of :func:`load_scene_views` (``structsplat.pipeline.load_views`` is the input's views);
+    removed in the next release."""
+    warnings.warn("structsplat.data.sampling.load_views is deprecated: use load_scene_views (removed in the next "
+                  "release)", DeprecationWarning, stacklevel=2)
+    return load_scene_views(*args, **kwargs)

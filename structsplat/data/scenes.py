@@ -3,14 +3,14 @@
 A scene is a folder of frames plus cameras in one of these forms (first match wins):
 
 1. ``cameras.json`` written by structsplat (``"format": "structsplat.cameras"``), read with
-   :func:`structsplat.io.cameras.read_scene_cameras`;
+   :func:`structsplat.formats.cameras.read_scene_cameras`;
 2. ``cameras.json`` in the data-folder form used by ``shared/data`` and ``tests/fixtures/scenes``:
    ``{"frames": [{"file", "w", "h", "fx", "fy", "cx", "cy", "c2w"}, ...]}`` with ``c2w`` the 4×4
    OpenCV camera-to-world and K in pixels of a ``w``×``h`` image (sizes may differ per frame);
 3. nerfstudio / instant-ngp ``transforms.json``, read with
-   :func:`structsplat.io.nerfstudio.read_transforms_json`;
+   :func:`structsplat.formats.nerfstudio.read_transforms_json`;
 4. a COLMAP text model in ``sparse/0``, ``colmap/sparse/0``, ``colmap`` or ``sparse``, read with
-   :func:`structsplat.io.colmap.read_colmap_text`, images in ``images/``.
+   :func:`structsplat.formats.colmap.read_colmap_text`, images in ``images/``.
 
 Lens distortion is refused unless ``allow_distortion=True`` (then it is ignored and a note says so).
 The folder may also be the image folder itself (``scene/images_4``, as the official annotations
@@ -18,12 +18,12 @@ name scenes): the cameras are then taken from its parent and each frame is looke
 in the given folder. When an image's size differs from the size its camera was written for (a
 downscaled copy such as DL3DV's ``images_4``), K is rescaled per axis, ``fx, cx`` by
 ``W_image / W_camera`` and ``fy, cy`` by ``H_image / H_camera`` (pixel-corner convention, as
-:mod:`structsplat.io.preprocess`). Sizes are read from the PNG/JPEG headers (EXIF orientation
-applied, as :func:`structsplat.io.frames.load_image` does); other formats are decoded.
+:mod:`structsplat.inputs.preprocess`). Sizes are read from the PNG/JPEG headers (EXIF orientation
+applied, as :func:`structsplat.inputs.frames.load_image` does); other formats are decoded.
 
 Frames are returned in natural order of their file names, as the official loader sorts them, so
 frame index = time order for video-like captures. Poses stay in the dataset's world frame and
-units; :func:`structsplat.data.sampling.load_views` re-bases them on the first view.
+units; :func:`structsplat.data.sampling.load_scene_views` re-bases them on the first view.
 
 Official annotations (``dataset_annotations/*.json`` in the StructSplat code): evaluation files are
 a JSON list of ``{"path": "data/dl3dv/2K/<hash>/images_4", "src": ["frame_00001.png", ...],
@@ -38,8 +38,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import re
-import struct
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -48,11 +46,12 @@ from typing import Any
 
 import torch
 
-from structsplat.io.atomic import write_json_atomic
-from structsplat.io.cameras import FORMAT_NAME, CamerasFileError, read_scene_cameras
-from structsplat.io.colmap import read_colmap_text
-from structsplat.io.frames import IMAGE_EXTENSIONS, exif_orientation, load_image
-from structsplat.io.nerfstudio import read_transforms_json, transforms_from_json
+from structsplat.errors import CamerasFileError
+from structsplat.formats.cameras import FORMAT_NAME, read_scene_cameras
+from structsplat.formats.colmap import read_colmap_text
+from structsplat.formats.nerfstudio import read_transforms_json, transforms_from_json
+from structsplat.inputs.frames import IMAGE_EXTENSIONS, image_size, natural_key
+from structsplat.runtime.atomic import write_json_atomic
 from structsplat.types import Cameras
 
 __all__ = [
@@ -61,7 +60,6 @@ __all__ = [
     "Scene",
     "TrainEntry",
     "eval_entries_from_json",
-    "image_size",
     "read_eval_annotations",
     "read_scene",
     "read_train_annotations",
@@ -70,7 +68,6 @@ __all__ = [
 
 COLMAP_FOLDERS = ("sparse/0", "colmap/sparse/0", "colmap", "sparse")
 _DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
-_HEAD_BYTES = 1 << 18  # image_size reads this much first; headers and EXIF sit there
 
 
 @dataclass
@@ -114,57 +111,6 @@ class Scene:
             return self.cameras.names.index(frame)
         raise KeyError(f"scene {self.name!r} has no frame {frame!r} (it has {len(self)} frames, "
                        f"e.g. {self.frame_paths[0].name!r})")
-
-
-def _natural_key(path: Path) -> list:
-    return [int(tok) if tok.isdigit() else tok.lower() for tok in re.split(r"(\d+)", str(path))]
-
-
-def _jpeg_size(data: bytes) -> tuple[int, int] | None:
-    pos = 2
-    while pos + 9 <= len(data):
-        if data[pos] != 0xFF:
-            return None
-        marker = data[pos + 1]
-        if marker == 0xFF:
-            pos += 1
-            continue
-        if 0xD0 <= marker <= 0xD9 or marker == 0x01:
-            pos += 2
-            continue
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-            h, w = struct.unpack(">HH", data[pos + 5:pos + 9])
-            return h, w
-        (length,) = struct.unpack(">H", data[pos + 2:pos + 4])
-        pos += 2 + length
-    return None
-
-
-def image_size(path: str | os.PathLike[str]) -> tuple[int, int]:
-    """(height, width) of an image as :func:`load_image` returns it, from the header where possible.
-
-    Args:
-        path: image file
-
-    Returns:
-        (height, width), EXIF orientation applied (orientations 5–8 swap the axes).
-    """
-    with open(path, "rb") as f:
-        data = f.read(_HEAD_BYTES)
-        whole = len(data) < _HEAD_BYTES
-        size = None
-        if data.startswith(b"\x89PNG\r\n\x1a\n") and data[12:16] == b"IHDR":
-            w, h = struct.unpack(">II", data[16:24])
-            size = (h, w)
-            complete = whole or b"IDAT" in data  # every chunk that may hold EXIF is in the head
-        elif data.startswith(b"\xff\xd8\xff"):
-            size = _jpeg_size(data)  # found in the head: the segments before it (EXIF) are too
-            complete = True
-        if size is not None and not complete:
-            data += f.read()
-    if size is None:
-        return tuple(load_image(path).shape[:2])  # type: ignore[return-value]
-    return (size[1], size[0]) if exif_orientation(data) in (5, 6, 7, 8) else size
 
 
 def _num(fail, value: Any, where: str) -> float:
@@ -328,8 +274,8 @@ def read_scene(folder: str | os.PathLike[str], *, images: str | os.PathLike[str]
     keep = [i for i, p in enumerate(resolved) if p is not None]
     if not keep:
         raise FileNotFoundError(f"{root}: none of the {len(paths)} frames has an image")
-    keep.sort(key=lambda i: _natural_key(resolved[i].relative_to(root) if resolved[i].is_relative_to(root)
-                                         else resolved[i]))
+    keep.sort(key=lambda i: natural_key(str(resolved[i].relative_to(root) if resolved[i].is_relative_to(root)
+                                         else resolved[i])))
     cams = cams.subset(keep)
     frame_paths = [resolved[i] for i in keep]
     cam_sizes = [cam_sizes[i] for i in keep]

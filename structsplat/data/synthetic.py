@@ -379,7 +379,7 @@ class SyntheticScene:
         """Render the frames of a view sample as :class:`~structsplat.data.sampling.Views`, with depths.
 
         The frames are rendered at the scene's size; a portrait scene is transposed to landscape
-        with its cameras mirrored, exactly as :func:`structsplat.data.sampling.load_views` does for
+        with its cameras mirrored, exactly as :func:`structsplat.data.sampling.load_scene_views` does for
         real portrait sets. ``size`` must then equal the landscape size (no resampling).
 
         Args:
@@ -392,7 +392,7 @@ class SyntheticScene:
             (views, depth [S, H, W]) at the landscape size, with ``with_sky`` also the sky's bound [S, H, W].
         """
         from structsplat.data.sampling import Views, ViewSample, rebase_on_first, transpose_cameras
-        from structsplat.io.preprocess import Preprocessed
+        from structsplat.inputs.preprocess import Preprocessed
 
         sample = sample if isinstance(sample, ViewSample) else ViewSample(tuple(int(i) for i in sample))
         idx = sample.indices
@@ -473,7 +473,7 @@ def write_scene_folder(scene: SyntheticScene, folder: str | os.PathLike[str]) ->
     Returns:
         The folder.
     """
-    from structsplat.io.atomic import write_json_atomic
+    from structsplat.runtime.atomic import write_json_atomic
 
     folder = Path(folder)
     (folder / "images").mkdir(parents=True, exist_ok=True)

@@ -355,7 +355,7 @@ def save_checkpoint(model: StructSplat, folder: str | os.PathLike, *, preset: st
     """
     from safetensors.torch import save_file
 
-    from structsplat.io.atomic import atomic_path
+    from structsplat.runtime.atomic import atomic_path
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)

@@ -5,7 +5,7 @@ A reconstruction's world is its first registered view's camera, in the network's
 cameras took: ``[R | t] → [R | t]·T_ref⁻¹`` with the translation times the scene's units per SfM unit,
 where ``T_ref`` is the reference view's SfM camera. In the output orientation this holds for portrait
 inputs too: the transposition to the model's landscape grid and back cancel (``P·(E·T⁻¹)·P`` mirrored
-again by :func:`structsplat.postprocess.transpose_scene`).
+again by :func:`structsplat.models.postprocess.transpose_scene`).
 
 Each frame is decoded at the refinement size (the scene's view size times ``scale``, so the frames
 share the views' pixel grid up to that factor; the intrinsics are scaled per axis as the model's resize
@@ -23,7 +23,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
-from structsplat.io.frames import Frame, load_frames
+from structsplat.inputs.frames import Frame, load_frames
 from structsplat.types import homogeneous
 
 __all__ = ["RefineFrames", "Similarity", "frames_from_sfm", "frames_from_views", "split_frames"]

@@ -40,9 +40,9 @@ from dataclasses import dataclass, field
 import torch
 
 from structsplat.geometry.quaternions import quat_to_matrix
-from structsplat.metrics import psnr
-from structsplat.progress import Reporter
 from structsplat.render import rasterize, resolve_backend
+from structsplat.render.metrics import psnr
+from structsplat.runtime.progress import Reporter
 from structsplat.types import Gaussians
 
 from .frames import RefineFrames

@@ -1,6 +1,6 @@
 """The refinement loss: ``(1 − λ)·L1 + λ·(1 − SSIM)``, and the SSIM it uses.
 
-:func:`structsplat.metrics.ssim` computes its local sums as matrix products for the accuracy that
+:func:`structsplat.render.metrics.ssim` computes its local sums as matrix products for the accuracy that
 evaluation numbers need; at one step per frame that costs as much as the rasteriser's backward. The
 loss uses the same definition (Gaussian window 11×11, σ = 1.5, zero padding, Wang et al.'s constants)
 with separable depthwise convolutions instead, a fifth of the time forward and backward; the two agree

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from structsplat.errors import StructsplatError
-from structsplat.io.frames import Frame, load_image
+from structsplat.inputs.frames import Frame, load_image
 
 from .frames import RefineFrames, Similarity, frames_from_sfm
 
@@ -44,8 +44,8 @@ def load_reconstruction(folder: str | os.PathLike):
     Returns:
         The :class:`~structsplat.pipeline.Reconstruction` (no ``frame_source``).
     """
+    from structsplat.formats.scene import load_scene
     from structsplat.pipeline import Reconstruction
-    from structsplat.rerender import load_scene
 
     root = Path(folder)
     if not root.is_dir():

@@ -22,9 +22,9 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from structsplat.io.frames import Frame
-from structsplat.progress import Reporter
+from structsplat.inputs.frames import Frame
 from structsplat.render import rasterize
+from structsplat.runtime.progress import Reporter
 
 from .frames import RefineFrames, frames_from_sfm, frames_from_views, split_frames
 from .loop import RefineOptions, refine_gaussians

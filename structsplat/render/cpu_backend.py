@@ -34,7 +34,7 @@ def _work_dtype(t: torch.Tensor) -> np.dtype:
 _TORCH_DTYPE = {np.float32: torch.float32, np.float64: torch.float64}
 
 
-def _np(t: torch.Tensor, dtype) -> np.ndarray:
+def _host_array(t: torch.Tensor, dtype) -> np.ndarray:
     """A numpy view of a tensor, converted only when needed (zero-copy for contiguous CPU inputs)."""
     return np.ascontiguousarray(t.detach().to(device="cpu", dtype=_TORCH_DTYPE[np.dtype(dtype).type]).numpy())
 
@@ -161,7 +161,7 @@ class _CpuRasterize(torch.autograd.Function):
     ):
         _set_threads()
         wd = _work_dtype(means)
-        ins = [_np(t, wd) for t in (means, quats, scales, opacities, colors, viewmats, Ks)]
+        ins = [_host_array(t, wd) for t in (means, quats, scales, opacities, colors, viewmats, Ks)]
         st = _forward_arrays(*ins, width, height, near, far, use_depth, want_perm=opts.needs_grad,
                              want_keys=opts.tile_meta)
         opts.st = st
@@ -197,9 +197,9 @@ class _CpuRasterize(torch.autograd.Function):
         C, N = st.depths.shape
         D = colors.shape[1]
         DO = D + int(use_depth)
-        vf = _np(v_feat, wd) if v_feat is not None else np.zeros((C, height, width, DO), dtype=wd)
+        vf = _host_array(v_feat, wd) if v_feat is not None else np.zeros((C, height, width, DO), dtype=wd)
         va = (
-            np.ascontiguousarray(_np(v_alpha, wd)[..., 0])
+            np.ascontiguousarray(_host_array(v_alpha, wd)[..., 0])
             if v_alpha is not None
             else np.zeros((C, height, width), dtype=wd)
         )

@@ -26,9 +26,9 @@ from typing import Any
 import torch
 
 from structsplat.errors import CheckpointError
-from structsplat.io.atomic import atomic_path
 from structsplat.models.presets import save_checkpoint
 from structsplat.models.structsplat import StructSplat
+from structsplat.runtime.atomic import atomic_path
 
 __all__ = ["ResumeState", "find_latest", "load_correspondence_head", "load_training_state", "prune_checkpoints",
            "save_correspondence_head", "save_training_checkpoint", "step_folder"]

@@ -4,7 +4,7 @@ Per case (a scene with source and target frames): the views are resized to the m
 official evaluation loader does (``resample="official"``, the default: ``load_and_preprocess_images`` of
 the StructSplat code with ``crop: false``, its evaluation config, i.e. torch bilinear with
 ``align_corners=True, antialias=True`` straight to 294×518; ``"area"`` is our own preprocessing, that of
-``structsplat reconstruct``; :func:`structsplat.data.sampling.load_views`); the Gaussians come from the
+``structsplat reconstruct``; :func:`structsplat.data.sampling.load_scene_views`); the Gaussians come from the
 sources alone; the target cameras come from one of three alignments;
 the targets are rendered at the model size, and renders and ground truth are resized and
 centre-cropped to 256×256 (:func:`structsplat.data.eval_crop.target_metrics`) for PSNR, SSIM and
@@ -109,7 +109,7 @@ from structsplat.data.sampling import (
     ViewSample,
     evaluation_views,
     hold_out_split,
-    load_views,
+    load_scene_views,
     nearest_inputs,
     rebase_on_first,
     views_for_entry,
@@ -119,14 +119,14 @@ from structsplat.data.synthetic import SPEC_PREFIX, SyntheticConfig, SyntheticSc
 from structsplat.geometry.alignment import ate, umeyama_sim3
 from structsplat.geometry.pose_encoding import camera_centers, pose_encoding_to_cameras
 from structsplat.geometry.quaternions import matrix_to_quat, quat_angle
-from structsplat.io.atomic import write_json_atomic
-from structsplat.io.frames import Frame, load_frames, load_image
-from structsplat.io.preprocess import preprocess_images
-from structsplat.io.sampling import sample_views
-from structsplat.metrics import LPIPS
+from structsplat.inputs.frames import Frame, load_frames, load_image
+from structsplat.inputs.preprocess import preprocess_images
+from structsplat.inputs.selection import sample_views
 from structsplat.models.structsplat import StructSplat
 from structsplat.refine.loop import RefineOptions
 from structsplat.render import rasterize
+from structsplat.render.metrics import LPIPS
+from structsplat.runtime.atomic import write_json_atomic
 from structsplat.train.step import gaussians_in_camera, render_views
 from structsplat.types import Gaussians
 
@@ -748,8 +748,8 @@ def _hold_out_images(case: EvalCase, size: tuple[int, int], resample: str, rest:
         b = preprocess_images(load_frames([scene.frames[i] for i in rest]), size, transpose_portrait=a.transposed)
         images, others, gt, transposed, other_transposed = a.images, b.images, None, a.transposed, b.transposed
     else:
-        va = load_views(scene, views, size, rebase=False, resample=resample)
-        vb = load_views(scene, rest, size, rebase=False, resample=resample, transpose_portrait=va.transposed)
+        va = load_scene_views(scene, views, size, rebase=False, resample=resample)
+        vb = load_scene_views(scene, rest, size, rebase=False, resample=resample, transpose_portrait=va.transposed)
         gt = rebase_on_first(torch.cat([va.cameras.extrinsics, vb.cameras.extrinsics]).double()).float()
         images, others, transposed, other_transposed = va.images, vb.images, va.transposed, vb.transposed
     if other_transposed != transposed:
@@ -979,7 +979,7 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
             if synthetic:
                 views, gt_depth, sky_near = case.scene.views(case.views, model.image_size, with_sky=True)
             else:
-                views = load_views(case.scene, case.views, model.image_size, resample=resample)
+                views = load_scene_views(case.scene, case.views, model.image_size, resample=resample)
                 transposed = views.transposed
             images = views.images.to(device)
             gt = views.cameras.extrinsics.to(device)

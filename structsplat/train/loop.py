@@ -29,7 +29,7 @@ import torch
 import torch.distributed as dist
 
 import structsplat
-from structsplat.data.sampling import load_views, sample_training_views, step_rng
+from structsplat.data.sampling import load_scene_views, sample_training_views, step_rng
 from structsplat.data.scenes import Scene, read_scene
 from structsplat.data.synthetic import (
     SPEC_PREFIX,
@@ -79,7 +79,7 @@ log = logging.getLogger("structsplat.train")
 # targets between). ``index`` counts examples over the whole run — optimizer step, micro-step,
 # rank and batch position — so the data do not depend on how a run was split by resuming, and
 # each process of a distributed run draws different examples. Views are loaded at the model size
-# with :func:`~structsplat.data.sampling.load_views` (resize, never crop; portrait scenes
+# with :func:`~structsplat.data.sampling.load_scene_views` (resize, never crop; portrait scenes
 # transposed). Training uses no camera poses; scenes are read with ground truth only because the
 # scene reader needs a camera file to know the frames.
 
@@ -204,7 +204,7 @@ class TrainingData:
         sample = sample_training_views(len(scene), gap=self.config.gap, num_targets=self.config.num_targets,
                                        num_sources=self.config.num_sources, rng=rng)
         if not isinstance(scene, SyntheticScene):
-            views = load_views(scene, sample, self.size)
+            views = load_scene_views(scene, sample, self.size)
             return views.images, len(sample.sources), sample.frame_order, {}
         views, depth, sky_near = scene.views(sample, self.size, with_sky=True)
         n_src = len(sample.sources)
@@ -471,7 +471,7 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
     start = 0
     notes = [loss.note]
     if amp is not None and device.type == "cpu":
-        from structsplat.cpu import cpu_info
+        from structsplat.runtime.cpu import cpu_info
 
         if not cpu_info().bf16_native:
             notes.append(f"precision bf16 on this CPU ({cpu_info().capability}, no native bf16) is emulated and many "

@@ -10,8 +10,8 @@ writes a sum over views; a mean only rescales the learning rate and keeps the nu
 independent of the view count, as the official code's ``mean()`` does). The depth term acts on
 the decoder's per-Gaussian depths along the pixel rays (all G Gaussians of every source pixel):
 it only pushes Gaussians that sit further than ``depth_max`` back in. SSIM is
-:func:`structsplat.metrics.ssim` (valid windows, as torchmetrics in the official loss), LPIPS
-the AlexNet variant of :mod:`structsplat.metrics` (torchmetrics' default, which the official
+:func:`structsplat.render.metrics.ssim` (valid windows, as torchmetrics in the official loss), LPIPS
+the AlexNet variant of :mod:`structsplat.render.metrics` (torchmetrics' default, which the official
 training uses). Without the LPIPS files, w3 = 0 and that is said once; no LPIPS number is ever
 made up.
 """
@@ -25,7 +25,13 @@ from dataclasses import dataclass
 import torch
 
 from structsplat.data.synthetic import SKY_SPAN
-from structsplat.metrics import LPIPS_TRAIN_NET, load_lpips, lpips_available, lpips_missing_message, ssim
+from structsplat.render.metrics import (
+    LPIPS_TRAIN_NET,
+    load_lpips,
+    lpips_available,
+    lpips_missing_message,
+    ssim,
+)
 from structsplat.train.config import LossConfig, ScheduleConfig
 
 __all__ = ["GeometryLoss", "LossTerms", "StructSplatLoss", "camera_loss", "depth_penalty", "depth_loss",

@@ -89,7 +89,7 @@ def _read_cache(path: Path) -> dict[str, dict]:
 
 
 def _write_cache(path: Path, real: str, entry: dict) -> None:
-    from structsplat.io.atomic import write_json_atomic
+    from structsplat.runtime.atomic import write_json_atomic
 
     try:
         entries = _read_cache(path)  # read again just before writing: another process may have added entries

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from structsplat.errors import CheckpointError
+from structsplat.errors import CheckpointError, first_line
 
 __all__ = ["CheckpointError", "KeyReport", "compare_keys", "load_into", "load_state_dict"]
 
@@ -71,7 +71,7 @@ def _load_safetensors(path: Path) -> dict[str, torch.Tensor]:
     try:
         return load_file(str(path), device="cpu")
     except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
-        raise CheckpointError(f"{path}: not a readable safetensors file ({_first_line(exc)})") from None
+        raise CheckpointError(f"{path}: not a readable safetensors file ({first_line(exc, 200)})") from None
 
 
 def _load_torch(path: Path, *, mmap: bool) -> dict[str, torch.Tensor]:
@@ -88,7 +88,7 @@ def _load_torch(path: Path, *, mmap: bool) -> dict[str, torch.Tensor]:
         raise CheckpointError(f"{path}: not a readable torch checkpoint (the weights-only unpickler "
                               f"rejected it: {_reason(str(exc))})") from None
     except Exception as exc:  # torch's unpickler raises arbitrary errors (IndexError, KeyError, ...) on garbage
-        raise CheckpointError(f"{path}: not a readable torch checkpoint ({_first_line(exc)})") from None
+        raise CheckpointError(f"{path}: not a readable torch checkpoint ({first_line(exc, 200)})") from None
     return _flatten_state(obj, path)
 
 
@@ -148,11 +148,6 @@ def _reason(detail: str) -> str:
         if line.startswith(("Unsupported", "Trying to", "Can only", "Invalid", "Expected")):
             return line[:200]
     return detail.strip().splitlines()[-1][:200] if detail.strip() else "unknown reason"
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0][:200] if text else type(exc).__name__
 
 
 @dataclass

@@ -18,7 +18,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from structsplat.errors import CheckpointError
+from structsplat.errors import CheckpointError, first_line
 
 HF_SCHEME = "hf://"
 
@@ -166,9 +166,9 @@ def probe_hub(repo_id: str = "DazzlingSun/structsplat", filename: str = "pytorch
     except HfHubHTTPError as exc:
         response = getattr(exc, "response", None)
         status = getattr(response, "status_code", None)
-        return HubProbe(status is not None, status, _first_line(exc))
+        return HubProbe(status is not None, status, first_line(exc, 200))
     except Exception as exc:  # noqa: BLE001 - timeouts, refused connections, proxy and TLS errors: no answer
-        return HubProbe(False, None, f"{type(exc).__name__}: {_first_line(exc)}")
+        return HubProbe(False, None, f"{type(exc).__name__}: {first_line(exc, 200)}")
     return HubProbe(True, 200, "ok")
 
 
@@ -199,11 +199,6 @@ def _denied_status(exc: BaseException) -> int | None:
             return status
         seen = seen.__cause__ or seen.__context__
     return None
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0][:200] if text else type(exc).__name__
 
 
 def cached_file(ref: HubRef, filename: str, cache: Path | None = None) -> Path | None:
@@ -286,7 +281,7 @@ def _download(ref: HubRef, files: list[str], cache: Path | None, progress: bool)
             status = _denied_status(exc)
             if status is not None:
                 raise CheckpointError(access_denied_message(ref, name, status)) from None
-            raise CheckpointError(f"{ref.uri()}: download of {name} failed ({_first_line(exc)})") from None
+            raise CheckpointError(f"{ref.uri()}: download of {name} failed ({first_line(exc, 200)})") from None
     return paths[0] if ref.filename else paths[0].parent
 
 

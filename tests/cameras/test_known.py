@@ -12,9 +12,9 @@ import pytest
 import torch
 
 from structsplat.cameras.known import KnownCameras, KnownCamerasError, match_known_cameras, read_known_cameras
-from structsplat.io.cameras import ViewMeta, write_cameras_json
-from structsplat.io.colmap import write_colmap_text
-from structsplat.io.nerfstudio import write_transforms_json
+from structsplat.formats.cameras import ViewMeta, write_cameras_json
+from structsplat.formats.colmap import write_colmap_text
+from structsplat.formats.nerfstudio import write_transforms_json
 from structsplat.types import Cameras
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "io"))

@@ -143,7 +143,7 @@ def test_with_one_registered_view_the_others_are_placed_relative_to_it():
 def test_refinement_frames_take_the_cameras_the_views_were_placed_with():
     """Every registered SfM frame comes into the placed scene's world by the same map as the views, given
     as the reference view or as the similarity between the worlds (a saved scene)."""
-    from structsplat.io.frames import Frame
+    from structsplat.inputs.frames import Frame
     from structsplat.refine.frames import Similarity, frames_from_sfm
 
     pred, w2c, k, size = _scene(s=4)

@@ -13,7 +13,7 @@ import pytest
 
 from structsplat.cameras.register import MIN_INLIERS, extract_sift, register_image
 from structsplat.cameras.sfm import SfmOptions, run_sfm
-from structsplat.io.frames import load_image
+from structsplat.inputs.frames import load_image
 
 FOX = Path(__file__).resolve().parents[2] / "examples" / "fox"
 SFM_FRAMES = (0, 2, 4, 6, 8, 10)

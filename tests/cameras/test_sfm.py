@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from structsplat.cameras.sfm import SfmError, run_sfm
-from structsplat.io.frames import load_image
+from structsplat.inputs.frames import load_image
 
 FOX = Path(__file__).resolve().parents[2] / "examples" / "fox"
 
@@ -110,7 +110,7 @@ def _with_exif_focal(src: Path, dst: Path, f35: int | None) -> Path:
 
 def test_exif_focal_length_is_the_prior_of_two_photos(tmp_path, fox):
     from structsplat.cameras.prepare import exif_focal, prepare_views
-    from structsplat.io.frames import gather_frames
+    from structsplat.inputs.frames import gather_frames
 
     images, names, c2w, focal = fox
     # the fox's true focal length as a phone would write it: 35-mm equivalent, whole millimetres

@@ -14,7 +14,7 @@ from structsplat.data.eval_crop import (
     eval_resize_shape,
     target_metrics,
 )
-from structsplat.metrics import LPIPS, psnr, ssim
+from structsplat.render.metrics import LPIPS, psnr, ssim
 
 
 def _aa_weights(n_in: int, n_out: int) -> np.ndarray:

@@ -14,14 +14,14 @@ import torch.nn.functional as F
 
 from structsplat.data.sampling import (
     ViewSample,
-    load_views,
+    load_scene_views,
     sample_training_views,
     step_rng,
     target_offsets,
     views_for_entry,
 )
 from structsplat.data.scenes import EvalEntry, read_scene
-from structsplat.io.frames import load_image
+from structsplat.inputs.frames import load_image
 
 REPO = Path(__file__).resolve().parents[2]
 DTU = REPO / "tests" / "fixtures" / "scenes" / "dtu_scan24"
@@ -103,7 +103,7 @@ def test_view_sample_orders_and_rng():
 def test_load_views_portrait_fox_transposed_cameras():
     scene = read_scene(FOX)
     sample = ViewSample((0, 6), (2, 4))
-    views = load_views(scene, sample)
+    views = load_scene_views(scene, sample)
     assert views.images.shape == (4, 3, 294, 518) and views.transposed and views.rebased
     cams = views.cameras
     assert (cams.width, cams.height) == (518, 294) and cams.roles == sample.roles
@@ -129,7 +129,7 @@ def test_load_views_portrait_fox_transposed_cameras():
 
 def test_load_views_square_dtu_and_relative_poses():
     scene = read_scene(DTU)
-    views = load_views(scene, [3, 0, 6])
+    views = load_scene_views(scene, [3, 0, 6])
     assert not views.transposed and views.cameras.roles == ["source"] * 3
     k0 = scene.cameras.intrinsics[3].double()
     k = views.cameras.intrinsics[0].double()
@@ -138,14 +138,14 @@ def test_load_views_square_dtu_and_relative_poses():
     c2w = scene.cameras.c2w_4x4[[3, 0, 6]].double()
     rel = torch.linalg.inv(c2w[0]) @ c2w
     assert torch.allclose(views.cameras.c2w_4x4.double(), rel, atol=1e-5)
-    same = load_views(scene, [3, 0, 6], rebase=False)
+    same = load_scene_views(scene, [3, 0, 6], rebase=False)
     assert torch.allclose(same.cameras.extrinsics, scene.cameras.extrinsics[[3, 0, 6]])
     assert torch.equal(same.images, views.images)
     # the sphere centre still projects inside every model image
     uv = _project(same.cameras.intrinsics, same.cameras.extrinsics, torch.zeros(3))
     assert ((uv[:, 0] > 0) & (uv[:, 0] < 518) & (uv[:, 1] > 0) & (uv[:, 1] < 294)).all()
     with pytest.raises(IndexError, match="out of range"):
-        load_views(scene, [0, 12])
+        load_scene_views(scene, [0, 12])
 
 
 def test_views_for_entry():
@@ -182,8 +182,8 @@ def _centroid(img: torch.Tensor) -> tuple[float, float]:
 def test_resample_modes_scale_intrinsics_as_their_pixels_move(tmp_path):
     u0, v0 = 70.3, 20.7
     scene = _blob_scene(tmp_path, u0, v0)
-    area = load_views(scene, [0])
-    official = load_views(scene, [0], resample="official")
+    area = load_scene_views(scene, [0])
+    official = load_scene_views(scene, [0], resample="official")
     assert not area.transposed and official.images.shape == (1, 3, 294, 518)
     factors = {"area": (518 / 100, 294 / 60), "official": (517 / 99, 293 / 59)}
     for name, views in (("area", area), ("official", official)):
@@ -199,4 +199,4 @@ def test_resample_modes_scale_intrinsics_as_their_pixels_move(tmp_path):
     want = F.interpolate(raw, size=(294, 518), mode="bilinear", align_corners=True, antialias=True)
     assert torch.allclose(official.images, want)
     with pytest.raises(ValueError, match="resample"):
-        load_views(scene, [0], resample="nearest")
+        load_scene_views(scene, [0], resample="nearest")

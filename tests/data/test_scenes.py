@@ -16,16 +16,15 @@ import torch
 from structsplat.data.scenes import (
     EvalEntry,
     eval_entries_from_json,
-    image_size,
     read_eval_annotations,
     read_scene,
     read_train_annotations,
     write_eval_annotations,
 )
-from structsplat.io.cameras import CamerasFileError, ViewMeta, write_cameras_json
-from structsplat.io.colmap import write_colmap_text
-from structsplat.io.frames import load_image
-from structsplat.io.nerfstudio import write_transforms_json
+from structsplat.formats.cameras import CamerasFileError, ViewMeta, write_cameras_json
+from structsplat.formats.colmap import write_colmap_text
+from structsplat.formats.nerfstudio import write_transforms_json
+from structsplat.inputs.frames import image_size, load_image
 from structsplat.types import Cameras
 
 REPO = Path(__file__).resolve().parents[2]

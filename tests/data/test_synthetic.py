@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from structsplat.data.sampling import ViewSample, load_views
+from structsplat.data.sampling import ViewSample, load_scene_views
 from structsplat.data.scenes import read_scene
 from structsplat.data.synthetic import (
     SKY_RADIUS,
@@ -85,7 +85,7 @@ def test_written_folder_reads_back_as_a_scene(tmp_path):
     assert len(real) == len(scene)
     torch.testing.assert_close(real.cameras.extrinsics, scene.cameras.extrinsics, atol=1e-5, rtol=0)
     torch.testing.assert_close(real.cameras.intrinsics, scene.cameras.intrinsics, atol=1e-4, rtol=0)
-    views = load_views(real, ViewSample((0, 2)), (56, 98))
+    views = load_scene_views(real, ViewSample((0, 2)), (56, 98))
     rendered, _ = scene.views(ViewSample((0, 2)))
     # PNG stores 8 bits: the decoded frames equal the renders within half a level
     assert float((views.images - rendered.images).abs().max()) <= 0.5 / 255 + 1e-6

@@ -10,16 +10,17 @@ import cv2
 import numpy as np
 import pytest
 
-from structsplat.io.frames import (
+from structsplat.inputs.frames import (
     Frame,
     FramesError,
     exif_orientation,
     gather_frames,
     load_frames,
     load_image,
-    sample_views,
 )
-from structsplat.io.video import keyframe_indices, write_video
+from structsplat.inputs.selection import sample_views
+from structsplat.inputs.video import keyframe_indices
+from structsplat.outputs.video import write_video
 
 REPO = Path(__file__).resolve().parents[2]
 APPLE = REPO / "examples" / "apple_video" / "apple.mp4"

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from structsplat.io.atomic import (
+from structsplat.runtime.atomic import (
     atomic_path,
     atomic_write,
     is_temp_name,
@@ -128,7 +128,7 @@ def test_sigkill_half_way_leaves_no_final_file(tmp_path: Path) -> None:
     child = textwrap.dedent(
         """
         import sys
-        from structsplat.io.atomic import atomic_write
+        from structsplat.runtime.atomic import atomic_write
         target, ready = sys.argv[1], sys.argv[2]
         with atomic_write(target, "wb") as f:
             for i in range(64):
@@ -166,7 +166,7 @@ def test_ply_writer_killed_mid_write_leaves_no_ply(tmp_path: Path) -> None:
         import resource, signal, sys
         sys.path.insert(0, sys.argv[3])
         from io_helpers import random_gaussians
-        from structsplat.io.ply import write_ply
+        from structsplat.formats.ply import write_ply
         g = random_gaussians(100_000, seed=1)
         open(sys.argv[2], "w").close()
         resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
@@ -194,7 +194,7 @@ def test_json_helper_output_is_parseable(tmp_path: Path) -> None:
 
 
 def test_replace_folder_swaps_whole_folders_and_puts_the_old_one_back_on_failure(tmp_path, monkeypatch):
-    from structsplat.io import atomic
+    from structsplat.runtime import atomic
 
     out, new = tmp_path / "scene", tmp_path / ".scene.partial-1"
     out.mkdir()

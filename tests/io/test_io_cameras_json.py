@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from structsplat.io.cameras import (
+from structsplat.formats.cameras import (
     CONVENTIONS,
     CamerasFileError,
     ViewMeta,
@@ -19,8 +19,8 @@ from structsplat.io.cameras import (
     read_scene_cameras,
     write_cameras_json,
 )
-from structsplat.io.colmap import write_colmap_text
-from structsplat.io.nerfstudio import write_transforms_json
+from structsplat.formats.colmap import write_colmap_text
+from structsplat.formats.nerfstudio import write_transforms_json
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from io_helpers import random_cameras  # noqa: E402

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from structsplat.io.depth import (
+from structsplat.formats.depth import (
     PNG_MAX,
     DepthFileError,
     colorize_depth,

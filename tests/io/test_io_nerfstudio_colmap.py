@@ -12,9 +12,14 @@ import numpy as np
 import pytest
 import torch
 
-from structsplat.io.cameras import CamerasFileError
-from structsplat.io.colmap import read_colmap_points3d, read_colmap_text, select_points, write_colmap_text
-from structsplat.io.nerfstudio import read_transforms_json, write_transforms_json
+from structsplat.formats.cameras import CamerasFileError
+from structsplat.formats.colmap import (
+    read_colmap_points3d,
+    read_colmap_text,
+    select_points,
+    write_colmap_text,
+)
+from structsplat.formats.nerfstudio import read_transforms_json, write_transforms_json
 from structsplat.types import Cameras
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

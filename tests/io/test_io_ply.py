@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from plyfile import PlyData, PlyElement
 
-from structsplat.io.ply import (
+from structsplat.formats.ply import (
     C0,
     OPACITY_MAX,
     OPACITY_MIN,

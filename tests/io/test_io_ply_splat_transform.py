@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from structsplat.io.ply import read_ply_array, write_ply
+from structsplat.formats.ply import read_ply_array, write_ply
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from io_helpers import random_gaussians  # noqa: E402

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 import torch
 
-from structsplat.io.exports import parse_export, write_exports
-from structsplat.io.ply import C0, read_ply
-from structsplat.io.sog import SOG_FILES, read_sog, write_sog
+from structsplat.formats.ply import C0, read_ply
+from structsplat.formats.sog import SOG_FILES, read_sog, write_sog
+from structsplat.outputs.exports import parse_export, write_exports
 from structsplat.types import Gaussians
 
 REPO = Path(__file__).resolve().parents[2]

@@ -1,6 +1,6 @@
-"""SPZ (``structsplat.io.spz``): the bytes we write, our reader on our writer, and real clients.
+"""SPZ (``structsplat.formats.spz``): the bytes we write, our reader on our writer, and real clients.
 
-Quantisation bounds (what a reader gets back against what we wrote; ``structsplat/io/spz.py``
+Quantisation bounds (what a reader gets back against what we wrote; ``structsplat/formats/spz.py``
 derives them):
 
 - positions: ``2**-(fractionalBits + 1)`` per coordinate (rounding to the 2**-fractionalBits grid)
@@ -35,9 +35,8 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from structsplat.io.exports import parse_export, write_exports
-from structsplat.io.ply import C0, logit_to_opacity, read_ply, read_ply_array, write_ply
-from structsplat.io.spz import (
+from structsplat.formats.ply import C0, logit_to_opacity, read_ply, read_ply_array, write_ply
+from structsplat.formats.spz import (
     SpzFormatError,
     decode_spz,
     encode_spz,
@@ -47,6 +46,7 @@ from structsplat.io.spz import (
     read_spz_header,
     write_spz,
 )
+from structsplat.outputs.exports import parse_export, write_exports
 from structsplat.types import Gaussians
 from structsplat_cli.main import app
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from structsplat.io.frames import gather_frames, load_frames
-from structsplat.io.preprocess import MODEL_SIZE, preprocess_images, resize_image
+from structsplat.inputs.frames import gather_frames, load_frames
+from structsplat.inputs.preprocess import MODEL_SIZE, preprocess_images, resize_image
 
 FOX = Path(__file__).resolve().parents[2] / "examples" / "fox"
 

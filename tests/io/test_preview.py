@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from structsplat.io.preview import compose_preview, novel_view_indices, write_preview
+from structsplat.outputs.preview import compose_preview, novel_view_indices, write_preview
 
 
 def test_novel_views_spread_over_the_path():

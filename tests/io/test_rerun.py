@@ -1,4 +1,4 @@
-"""structsplat.io.rerun: write a small scene with ``save:``, or stream it with ``connect=`` to a real rerun
+"""structsplat.outputs.rerun: write a small scene with ``save:``, or stream it with ``connect=`` to a real rerun
 receiver, and read the .rrd back with rerun's reader."""
 
 from __future__ import annotations
@@ -21,9 +21,9 @@ import rerun as rr
 import rerun_cli
 import torch
 
-from structsplat.io import rerun as rrio
-from structsplat.io.atomic import atomic_path
-from structsplat.io.rerun import ELLIPSOID_SIGMAS, log_reconstruction, parse_target
+from structsplat.outputs import rerun as rrio
+from structsplat.outputs.rerun import ELLIPSOID_SIGMAS, log_reconstruction, parse_target
+from structsplat.runtime.atomic import atomic_path
 from structsplat.types import Cameras, Gaussians
 
 S, H, W = 3, 6, 8

@@ -9,17 +9,16 @@ import av
 import numpy as np
 import pytest
 
-from structsplat.io.video import (
+from structsplat.formats.depth import colorize_depth
+from structsplat.inputs.video import (
     VideoError,
-    VideoWriter,
-    colorize_depth,
     frame_timestamps,
     iter_frames,
     keyframe_indices,
     probe_video,
     read_frames,
-    write_video,
 )
+from structsplat.outputs.video import VideoWriter, write_video
 
 REPO = Path(__file__).resolve().parents[2]
 APPLE = REPO / "examples" / "apple_video" / "apple.mp4"

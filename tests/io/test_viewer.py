@@ -1,8 +1,8 @@
 """viewer.html: what the page holds, and what headless Chromium shows compared with our CPU rasteriser.
 
-The browser tests load the page from ``file://`` (and once from ``structsplat.serve``) in headless Chromium
+The browser tests load the page from ``file://`` (and once from ``structsplat.outputs.serve``) in headless Chromium
 with SwiftShader's WebGL2 (tests/io/headless_chromium.py), wait for ``window.structsplatReady``, take a
-screenshot of a known size and compare it with :func:`structsplat.flythrough.render_frames` (the ``cpu``
+screenshot of a known size and compare it with :func:`structsplat.outputs.flythrough.render_frames` (the ``cpu``
 backend) of the same camera and size, from the Gaussians decoded from the same SPZ bytes.
 
 Thresholds (docs/viewer.md has the measurements): PSNR >= 35 dB for the right image (measured 47.58 and
@@ -32,12 +32,12 @@ import torch
 from PIL import Image
 from typer.testing import CliRunner
 
-from structsplat.flythrough import render_frames
+from structsplat.formats.cameras import read_cameras_json
+from structsplat.formats.spz import SpzFormatError, read_spz, write_spz
 from structsplat.geometry.quaternions import quat_normalize, quat_to_matrix
-from structsplat.io.cameras import read_cameras_json
-from structsplat.io.spz import SpzFormatError, read_spz, write_spz
-from structsplat.io.viewer import ViewerScene, viewer_html, write_viewer
-from structsplat.serve import make_server
+from structsplat.outputs.flythrough import render_frames
+from structsplat.outputs.serve import make_server
+from structsplat.outputs.viewer import ViewerScene, viewer_html, write_viewer
 from structsplat.types import Cameras, Gaussians
 from structsplat_cli.main import app
 
@@ -106,7 +106,7 @@ def check_against(shot: np.ndarray, ref: np.ndarray, what: str) -> float:
 def scene(tmp_path_factory) -> tuple[Path, Gaussians, Cameras]:
     """The hand-made scene as ``scene.spz`` + ``cameras.json`` + ``viewer.html``; the Gaussians as the page gets
     them (decoded from the SPZ)."""
-    from structsplat.io.cameras import ViewMeta, write_cameras_json
+    from structsplat.formats.cameras import ViewMeta, write_cameras_json
 
     folder = tmp_path_factory.mktemp("handmade")
     gaussians, cameras = handmade_scene()
@@ -177,7 +177,7 @@ def test_render_viewer_writes_the_page_into_the_output_folder(scene, tmp_path) -
 
 
 def read_spz_bytes(data: bytes) -> Gaussians:
-    from structsplat.io.spz import decode_spz, gunzip_spz
+    from structsplat.formats.spz import decode_spz, gunzip_spz
 
     return decode_spz(gunzip_spz(data))[1]
 
@@ -248,7 +248,7 @@ def test_sub_pixel_gaussians_match_the_cpu_render(chromium, tmp_path) -> None:
     """Classic mode for splats smaller than a pixel. Measured at cameras 0 and 1: 44.48 and 45.91 dB; with
     Spark's default ``blurAmount`` (a second 0.3 px² blur with its opacity compensation, on top of the page's
     0.3 px² pre-blur: Mip-Splatting's antialiased mode) 22.81 and 24.50 dB."""
-    from structsplat.io.cameras import ViewMeta, write_cameras_json
+    from structsplat.formats.cameras import ViewMeta, write_cameras_json
 
     gaussians, cameras = sub_pixel_scene()
     write_spz(tmp_path / "scene.spz", gaussians)

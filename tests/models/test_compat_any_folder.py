@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-from structsplat.compat import (
+from structsplat.models.compat import (
     _INPUTS,
     check_fixture_with_bounds,
     main,

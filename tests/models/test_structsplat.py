@@ -8,8 +8,8 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from structsplat.compat import check_fixture_with_bounds, main
 from structsplat.errors import CheckpointError
+from structsplat.models.compat import check_fixture_with_bounds, main
 from structsplat.models.presets import (
     check_official_layout,
     create_model,

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from structsplat import allocator
+from structsplat.runtime import allocator
 
 LINUX_WHEEL = sys.platform.startswith("linux") and platform.machine() in ("x86_64", "aarch64")
 ROOT = Path(__file__).resolve().parents[2]
@@ -55,7 +55,7 @@ def _mapped_mimalloc(pid: str = "self") -> list[str]:
         return sorted({line.split()[-1] for line in f if "libmimalloc" in line})
 
 
-_CHILD_REPORT = ("import json, structsplat.allocator as a; "
+_CHILD_REPORT = ("import json, structsplat.runtime.allocator as a; "
                  "maps = sorted({l.split()[-1] for l in open('/proc/self/maps') if 'libmimalloc' in l}); "
                  "print(json.dumps([a.active(), maps]))")
 
@@ -81,7 +81,7 @@ def test_status_says_what_the_kernel_has_mapped():
 @pytest.mark.skipif(not LINUX_WHEEL, reason="the mimalloc wheel exists for Linux x86_64/aarch64 only")
 def test_torch_runs_under_the_preloaded_allocator():
     lib = allocator.bundled_mimalloc()
-    code = ("import torch, structsplat.allocator as a; x = torch.randn(64, 1024, 1024); y = (x @ x[0]).sum(); "
+    code = ("import torch, structsplat.runtime.allocator as a; x = torch.randn(64, 1024, 1024); y = (x @ x[0]).sum(); "
             "del x; z = torch.ones(300, 1024, 1024); print(a.status().active, float(z.sum()))")
     env = allocator.preload_environment(lib, os.environ)
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)

@@ -10,7 +10,7 @@ import torch
 from typer.testing import CliRunner
 
 import structsplat
-from structsplat.io.ply import read_ply
+from structsplat.formats.ply import read_ply
 from structsplat_cli.main import app
 
 

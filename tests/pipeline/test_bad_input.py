@@ -104,7 +104,7 @@ def test_checkpoint_missing_corrupt_or_of_another_model(tmp_path, fox, out, smal
 
 
 def _cpu(native: bool):
-    from structsplat.cpu import CpuInfo
+    from structsplat.runtime.cpu import CpuInfo
 
     return lambda: CpuInfo("test CPU", "AVX512" if native else "AVX2", native, ("amx_bf16",) if native else ())
 
@@ -134,12 +134,12 @@ def test_out_of_memory_names_the_option_that_fits(fox, out, small_checkpoint, mo
 
 
 def test_failure_while_writing_leaves_nothing(fox, out, small_checkpoint, monkeypatch):
-    import structsplat.io.ply as ply
+    import structsplat.formats.ply as ply
 
     def broken(*args, **kwargs):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(ply, "write_ply", broken)  # looked up at call time by structsplat.io.exports
+    monkeypatch.setattr(ply, "write_ply", broken)  # looked up at call time by structsplat.outputs.exports
     _expect([fox, "--out", out, "--model", small_checkpoint, "-q"], 1, "No space left", out=out)
 
 

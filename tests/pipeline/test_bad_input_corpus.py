@@ -102,7 +102,7 @@ def panning(n: int, h: int = 64, w: int = 96) -> list[np.ndarray]:
 
 def reference_views(refs: list[np.ndarray]) -> list[np.ndarray]:
     """The model inputs the CLI must write for these decoded images (RGB float in [0, 1]), as views/*.png."""
-    from structsplat.io.preprocess import preprocess_images
+    from structsplat.inputs.preprocess import preprocess_images
 
     pre = preprocess_images([np.asarray(r, np.float32) for r in refs], LITE_SIZE)
     out = pre.images.permute(0, 2, 3, 1).numpy()
@@ -734,7 +734,7 @@ def output_under_a_file(t):
 def _disk_full_at(t: Ctx, victim: str) -> None:
     """Every write into the output's temporary file for ``victim`` fails with ENOSPC (the atomic writers'
     file objects are wrapped: the first ``write`` to that file raises, as a full disk does)."""
-    import structsplat.io.atomic as atomic
+    import structsplat.runtime.atomic as atomic
 
     real_open = open
     folder, base = os.path.split(victim)

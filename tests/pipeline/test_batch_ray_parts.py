@@ -9,10 +9,10 @@ import sys
 import pytest
 from typer.testing import CliRunner
 
+from structsplat.batch.dispatch import Dispatcher, plan_workers
+from structsplat.batch.ray_worker import SceneTask, SceneWorker
+from structsplat.batch.transfer import pack_scene, publish_scene
 from structsplat.errors import StructsplatError
-from structsplat.ray_dispatch import Dispatcher, plan_workers
-from structsplat.ray_worker import SceneTask, SceneWorker
-from structsplat.scene_transfer import pack_scene, publish_scene
 from structsplat_cli.main import app
 
 runner = CliRunner()
@@ -183,7 +183,7 @@ def test_missing_ray_names_the_extra(tmp_path, fox, model_calls, monkeypatch):
     line = result.stderr.strip().splitlines()
     assert line == ['structsplat: error: --ray needs Ray, which is not installed; install the extra: '
                     'pip install "structsplat[ray]"'], line
-    from structsplat.batch_ray import RayMissingError, run_batch_ray
+    from structsplat.batch.ray_driver import RayMissingError, run_batch_ray
 
     with pytest.raises(RayMissingError, match=r'pip install "structsplat\[ray\]"'):
         run_batch_ray([str(fox)], tmp_path / "o2", model="structsplat-small")
@@ -192,7 +192,7 @@ def test_missing_ray_names_the_extra(tmp_path, fox, model_calls, monkeypatch):
 
 def test_ray_batch_with_everything_done_needs_no_cluster(tmp_path, monkeypatch):
     """All folders complete: no ray.init, the same report as the local batch's (every input skipped)."""
-    import structsplat.batch_ray as batch_ray
+    import structsplat.batch.ray_driver as batch_ray
 
     _scene(tmp_path / "out" / "garden")
 

@@ -184,12 +184,12 @@ def test_input_is_decoded_before_the_model_and_a_model_error_leaves_no_folder(fo
     (["--backend", "vulkan"], "--backend must be one of"),
 ])
 def test_render_checks_options_before_reading_the_scene(tmp_path, monkeypatch, options, needle):
-    import structsplat.rerender as rerender
+    import structsplat.formats.scene as scene_files
 
     scene = tmp_path / "scene"
     scene.mkdir()
     loads = []
-    monkeypatch.setattr(rerender, "load_scene", lambda *a, **k: loads.append(a))
+    monkeypatch.setattr(scene_files, "load_scene", lambda *a, **k: loads.append(a))
     _expect(["render", scene, "--flythrough", "-q", *options], needle, calls=loads)
     assert not (scene / "renders").exists()
 
@@ -226,9 +226,9 @@ def test_batch_with_nothing_usable_left_to_do_loads_no_model(tmp_path, model_cal
 
 
 def test_batch_decodes_before_the_model_and_a_model_error_leaves_no_root(tmp_path, fox, monkeypatch):
-    import structsplat.batch
+    import structsplat.batch.local
 
-    events = _order_spies(monkeypatch, structsplat.batch)
+    events = _order_spies(monkeypatch, structsplat.batch.local)
     root = tmp_path / "scenes"
     _expect(["batch", _images(tmp_path, fox, 2), "--out", root, "--model", "structsplat-small", "-q",
              "--workers", "0"], "weights not on this machine", calls=[])

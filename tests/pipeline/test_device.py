@@ -19,7 +19,7 @@ from typer.testing import CliRunner
 
 import structsplat
 import structsplat.pipeline as pipeline
-from structsplat.flythrough import FlythroughOptions
+from structsplat.outputs.flythrough import FlythroughOptions
 from structsplat.render import resolve_backend
 from structsplat.render.probe import BackendStatus
 from structsplat_cli.main import app
@@ -184,7 +184,7 @@ def test_save_writes_from_one_cpu_copy_and_renders_the_gaussians_where_they_are(
 
 def test_preview_without_a_video_renders_the_reconstructions_gaussians(tmp_path, fox, small_checkpoint,
                                                                         monkeypatch):
-    import structsplat.flythrough as flythrough
+    import structsplat.outputs.flythrough as flythrough
 
     rec = structsplat.reconstruct(fox, views=2, model=structsplat.create_model(small_checkpoint))
     monkeypatch.setattr(pipeline.Reconstruction, "cpu",
@@ -282,10 +282,10 @@ def test_eval_gsplat_on_the_cpu_is_refused(tmp_path, gsplat_usable, model_calls)
 
 
 def test_render_gsplat_on_the_cpu_is_refused_before_reading_the_scene(tmp_path, gsplat_usable, monkeypatch):
-    import structsplat.rerender as rerender
+    import structsplat.formats.scene as scene_files
 
     loads = []
-    monkeypatch.setattr(rerender, "load_scene", lambda *a, **k: loads.append(a))
+    monkeypatch.setattr(scene_files, "load_scene", lambda *a, **k: loads.append(a))
     scene = tmp_path / "scene"
     scene.mkdir()
     _refused(["render", scene, "-q", "--backend", "gsplat", "--device", "cpu"],
@@ -295,7 +295,7 @@ def test_render_gsplat_on_the_cpu_is_refused_before_reading_the_scene(tmp_path, 
 
 
 def test_render_moves_the_scene_to_the_device_and_auto_follows(tmp_path, fox, small_checkpoint, monkeypatch):
-    import structsplat.flythrough as flythrough
+    import structsplat.outputs.flythrough as flythrough
 
     rec = structsplat.reconstruct(fox, views=2, model=structsplat.create_model(small_checkpoint))
     rec.save(tmp_path / "scene", flythrough=None, preview=False)

@@ -10,7 +10,7 @@ import pytest
 import rerun as rr
 from typer.testing import CliRunner
 
-from structsplat.io import video
+from structsplat.outputs import video
 from structsplat_cli.errors import EXIT_PARTIAL
 from structsplat_cli.main import app
 

@@ -8,11 +8,11 @@ import torch
 from plyfile import PlyData
 from typer.testing import CliRunner
 
-from structsplat.io.cameras import read_cameras_json
-from structsplat.io.colmap import read_colmap_text
-from structsplat.io.depth import read_depth_npy, read_depth_png16
-from structsplat.io.nerfstudio import read_transforms_json
-from structsplat.io.ply import read_ply
+from structsplat.formats.cameras import read_cameras_json
+from structsplat.formats.colmap import read_colmap_text
+from structsplat.formats.depth import read_depth_npy, read_depth_png16
+from structsplat.formats.nerfstudio import read_transforms_json
+from structsplat.formats.ply import read_ply
 from structsplat_cli.main import app
 
 runner = CliRunner()

@@ -10,8 +10,8 @@ import torch
 from typer.testing import CliRunner
 
 import structsplat
-from structsplat.io.ply import read_ply
-from structsplat.progress import Reporter
+from structsplat.formats.ply import read_ply
+from structsplat.runtime.progress import Reporter
 from structsplat_cli.main import app
 
 runner = CliRunner()

@@ -11,7 +11,7 @@ import torch
 from plyfile import PlyData
 from typer.testing import CliRunner
 
-from structsplat.batch import expand_inputs, output_names
+from structsplat.batch.local import expand_inputs, output_names
 from structsplat.render import rasterize
 from structsplat_cli.main import app
 

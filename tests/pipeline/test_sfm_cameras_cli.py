@@ -13,10 +13,10 @@ import torch
 from typer.testing import CliRunner
 
 from structsplat.cameras.agreement import depth_disagreement
-from structsplat.io.cameras import read_cameras_json, write_cameras_json
-from structsplat.io.colmap import write_colmap_text
-from structsplat.io.depth import read_depth_npy
-from structsplat.io.nerfstudio import opengl_c2w_to_opencv
+from structsplat.formats.cameras import read_cameras_json, write_cameras_json
+from structsplat.formats.colmap import write_colmap_text
+from structsplat.formats.depth import read_depth_npy
+from structsplat.formats.nerfstudio import opengl_c2w_to_opencv
 from structsplat.types import Cameras
 from structsplat_cli.main import app
 

@@ -7,9 +7,9 @@ import pytest
 import torch
 from refine_scenes import frames_of, perturbed, truth
 
-from structsplat.progress import Reporter
 from structsplat.refine import RefineOptions, refine_gaussians, render_frame, split_frames
 from structsplat.refine.params import GaussianParams
+from structsplat.runtime.progress import Reporter
 from structsplat.types import Gaussians
 
 
@@ -21,7 +21,7 @@ def _setup(count=7):
 
 @torch.no_grad()
 def _val_psnr(g, frames):
-    from structsplat.metrics import psnr
+    from structsplat.render.metrics import psnr
 
     p = GaussianParams(g)
     w2c = frames.w2c_4x4()

@@ -9,7 +9,6 @@ import pytest
 import torch
 from refine_scenes import frames_of, truth
 
-from structsplat.metrics import ssim
 from structsplat.refine.loop import _delta_matrix
 from structsplat.refine.loss import fast_ssim
 from structsplat.refine.params import (
@@ -20,6 +19,7 @@ from structsplat.refine.params import (
     view_colors,
 )
 from structsplat.render import rasterize
+from structsplat.render.metrics import ssim
 
 
 def _render(g, w2c, k, size, backend, means=None, quats=None, colors=None):

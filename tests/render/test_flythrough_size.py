@@ -5,7 +5,7 @@ from __future__ import annotations
 import av
 import torch
 
-from structsplat.flythrough import FlythroughOptions, default_size, write_flythrough
+from structsplat.outputs.flythrough import FlythroughOptions, default_size, write_flythrough
 from structsplat.types import Cameras, Gaussians
 
 

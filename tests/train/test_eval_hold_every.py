@@ -23,7 +23,7 @@ from structsplat.cameras.place import place_views
 from structsplat.cameras.prepare import prepare_views
 from structsplat.data.sampling import hold_out_split, nearest_inputs
 from structsplat.data.scenes import read_scene
-from structsplat.io.preprocess import preprocess_images
+from structsplat.inputs.preprocess import preprocess_images
 from structsplat.models.presets import LITE_PRESET, create_model
 from structsplat.train import evaluate as evaluate_module
 from structsplat.train.evaluate import SFM_OPTIONS, cases_from_data, evaluate

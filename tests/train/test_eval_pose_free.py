@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from structsplat.data.posefree import PoseFreeScene
-from structsplat.io.frames import gather_frames, load_frames
-from structsplat.io.preprocess import preprocess_images
+from structsplat.inputs.frames import gather_frames, load_frames
+from structsplat.inputs.preprocess import preprocess_images
 from structsplat.models.presets import create_model
 from structsplat.train.evaluate import cases_from_data, evaluate
 

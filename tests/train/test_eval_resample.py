@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from typer.testing import CliRunner
 
 from structsplat.data.scenes import read_scene
-from structsplat.io.frames import load_image
+from structsplat.inputs.frames import load_image
 from structsplat.models.presets import create_model
 from structsplat.train import evaluate as evaluate_module
 from structsplat.train.evaluate import cases_from_data, evaluate
@@ -33,14 +33,14 @@ def test_evaluate_feeds_the_model_and_the_metrics_the_official_loaders_images(mo
     ``interpolate(bilinear, align_corners=True, antialias=True)`` of each decoded frame, portrait frames
     transposed first (``load_and_preprocess_images`` with ``crop: false``)."""
     seen = []
-    real = evaluate_module.load_views
+    real = evaluate_module.load_scene_views
 
     def spy(*args, **kwargs):
         views = real(*args, **kwargs)
         seen.append((kwargs.get("resample"), views.images.clone()))
         return views
 
-    monkeypatch.setattr(evaluate_module, "load_views", spy)
+    monkeypatch.setattr(evaluate_module, "load_scene_views", spy)
     cases = cases_from_data([FOX], gap=10, num_targets=2)
     report = evaluate(model, cases, render_backend="cpu")
     assert report.settings["resample"] == "official"

@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-from structsplat.metrics import ssim
+from structsplat.render.metrics import ssim
 from structsplat.train.config import (
     ConfigError,
     LossConfig,

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Rebuild structsplat/io/viewer_assets/viewer-lib.min.js: three.js and Spark (@sparkjsdev/spark) in one
+# Rebuild structsplat/outputs/viewer_assets/viewer-lib.min.js: three.js and Spark (@sparkjsdev/spark) in one
 # minified IIFE that sets window.StructsplatViewerLib (the exports of tools/viewer/src/lib.js), plus the
 # licences of what it contains and a README naming the versions. Versions are pinned in package.json and
 # package-lock.json (npm ci). Needs node >= 18 and the npm registry; nothing else.
@@ -8,7 +8,7 @@
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 repo="$(cd "$here/../.." && pwd)"
-out="$repo/structsplat/io/viewer_assets"
+out="$repo/structsplat/outputs/viewer_assets"
 cd "$here"
 npm ci --no-audit --no-fund --silent
 mods="$here/node_modules"
@@ -18,7 +18,7 @@ trap 'rm -rf "$tmp"' EXIT
 "$mods/.bin/esbuild" src/lib.js --bundle --minify --format=iife --global-name=StructsplatViewerLib \
   --target=es2020 --legal-comments=eof --log-level=warning --outfile="$tmp/viewer-lib.min.js"
 if grep -qi '</script' "$tmp/viewer-lib.min.js"; then
-  echo "build.sh: the bundle contains </script; structsplat/io/viewer.py escapes it, but check why" >&2
+  echo "build.sh: the bundle contains </script; structsplat/outputs/viewer.py escapes it, but check why" >&2
 fi
 mkdir -p "$out"
 mv "$tmp/viewer-lib.min.js" "$out/viewer-lib.min.js"
@@ -32,7 +32,7 @@ cat > "$out/README.md" <<README
 # Vendored viewer renderer
 
 \`viewer-lib.min.js\` ($bytes bytes, sha256 \`$sha\`) is a build of third-party code, inlined into every
-\`viewer.html\` by \`structsplat/io/viewer.py\`. Do not edit it: rebuild it with \`tools/viewer/build.sh\`
+\`viewer.html\` by \`structsplat/outputs/viewer.py\`. Do not edit it: rebuild it with \`tools/viewer/build.sh\`
 (pinned versions in \`tools/viewer/package.json\` and \`package-lock.json\`; esbuild $esb, IIFE, minified,
 exporting \`window.StructsplatViewerLib\` = the names in \`tools/viewer/src/lib.js\`).
 

@@ -28,9 +28,9 @@ sys.path.insert(0, str(REPO / "tests" / "io"))
 from headless_chromium import HeadlessPage  # noqa: E402
 from test_viewer import cpu_render, handmade_scene, psnr  # noqa: E402
 
-from structsplat.io.cameras import ViewMeta, read_cameras_json, write_cameras_json  # noqa: E402
-from structsplat.io.spz import read_spz, write_spz  # noqa: E402
-from structsplat.io.viewer import write_viewer  # noqa: E402
+from structsplat.formats.cameras import ViewMeta, read_cameras_json, write_cameras_json  # noqa: E402
+from structsplat.formats.spz import read_spz, write_spz  # noqa: E402
+from structsplat.outputs.viewer import write_viewer  # noqa: E402
 from structsplat.types import Cameras  # noqa: E402
 
 

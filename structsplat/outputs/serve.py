@@ -25,7 +25,7 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 from structsplat.errors import StructsplatError
-from structsplat.io.viewer import VIEWER_FILE, ViewerScene, scene_target, viewer_html
+from structsplat.outputs.viewer import VIEWER_FILE, ViewerScene, scene_target, viewer_html
 
 __all__ = ["SCENE_FILES", "NotASceneError", "ScenePage", "find_scene_file", "scene_page", "make_server"]
 
@@ -78,7 +78,7 @@ def scene_page(folder: str | os.PathLike[str]) -> ScenePage:
     own = folder / VIEWER_FILE
     if own.is_file():
         return ScenePage(own.read_bytes(), str(own), name)
-    from structsplat.io.cameras import read_scene_cameras
+    from structsplat.formats.cameras import read_scene_cameras
 
     try:
         cameras = read_scene_cameras(folder).cameras
@@ -91,8 +91,8 @@ def scene_page(folder: str | os.PathLike[str]) -> ScenePage:
 
 
 def _read(path: Path):
-    from structsplat.io.ply import read_ply
-    from structsplat.io.spz import read_spz
+    from structsplat.formats.ply import read_ply
+    from structsplat.formats.spz import read_spz
 
     try:
         return read_spz(path) if path.suffix == ".spz" else read_ply(path)

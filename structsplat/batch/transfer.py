@@ -15,7 +15,7 @@ import os
 import shutil
 from pathlib import Path, PurePosixPath
 
-from structsplat.io.atomic import replace_folder
+from structsplat.runtime.atomic import replace_folder
 
 __all__ = ["SceneFiles", "pack_scene", "publish_scene", "scene_bytes"]
 

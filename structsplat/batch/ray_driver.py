@@ -1,16 +1,16 @@
 """``batch --ray``: the inputs of a batch run as Ray tasks on worker actors across a cluster.
 
-The driver (this module) does what the local batch (:mod:`structsplat.batch`) does around the
+The driver (this module) does what the local batch (:mod:`structsplat.batch.local`) does around the
 model: expands the inputs, skips those whose folder is complete, records every input in
 ``root/batch_report.json`` and removes half-written folders of killed runs. The model runs in
-worker actors (:class:`structsplat.ray_worker.SceneWorker`), each loading it once: one actor per GPU
-where the cluster has GPUs, else one per ``cpus_per_worker`` cores (:mod:`structsplat.ray_dispatch`).
+worker actors (:class:`structsplat.batch.ray_worker.SceneWorker`), each loading it once: one actor per GPU
+where the cluster has GPUs, else one per ``cpus_per_worker`` cores (:mod:`structsplat.batch.dispatch`).
 Each worker takes one input at a time; the driver hands the next to whichever is idle.
 
 Outputs are those of the local batch, folder for folder: a worker writes ``root/NAME`` itself when
 ``root`` is on storage it shares with the driver (checked: a worker that cannot see a probe folder
 the driver made stops the batch with a hint), or with ``gather`` returns the files and the driver
-publishes them (:mod:`structsplat.scene_transfer`). Either way a folder appears only when complete.
+publishes them (:mod:`structsplat.batch.transfer`). Either way a folder appears only when complete.
 
 Faults: an input whose worker dies (killed, out of memory, its node lost) is run again, first in the
 queue, by a worker on another node while one is alive there, up to ``retries`` times; a dead worker
@@ -35,13 +35,13 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from structsplat.batch import BatchItem, plan_batch, remove_stale_partials
+from structsplat.batch.dispatch import Dispatcher, WorkerPlan, plan_workers
+from structsplat.batch.local import BatchItem, plan_batch, remove_stale_partials
+from structsplat.batch.ray_worker import SceneResult, SceneTask, SceneWorker, WorkerInfo
+from structsplat.batch.transfer import publish_scene
 from structsplat.errors import StructsplatError
-from structsplat.io.atomic import write_json_atomic
-from structsplat.progress import Reporter
-from structsplat.ray_dispatch import Dispatcher, WorkerPlan, plan_workers
-from structsplat.ray_worker import SceneResult, SceneTask, SceneWorker, WorkerInfo
-from structsplat.scene_transfer import publish_scene
+from structsplat.runtime.atomic import write_json_atomic
+from structsplat.runtime.progress import Reporter
 
 __all__ = ["RayBatchItem", "RayMissingError", "RayOptions", "import_ray", "run_batch_ray"]
 
@@ -78,7 +78,7 @@ class RayOptions:
 
 @dataclass
 class RayBatchItem(BatchItem):
-    """The outcome for one input of a Ray batch: :class:`~structsplat.batch.BatchItem` and where it ran.
+    """The outcome for one input of a Ray batch: :class:`~structsplat.batch.local.BatchItem` and where it ran.
 
     Args:
         worker: the worker that finished it ("w1", ...)
@@ -162,7 +162,7 @@ def run_batch_ray(inputs: list[str], root: str | os.PathLike, *, model: str, opt
     """Reconstruct every input into ``root/NAME`` on a Ray cluster.
 
     Args:
-        inputs: inputs as given on the command line (expanded with :func:`structsplat.batch.expand_inputs`),
+        inputs: inputs as given on the command line (expanded with :func:`structsplat.batch.local.expand_inputs`),
             paths the workers can read [inputs]
         root: output root folder (on the driver; shared with the workers unless ``options.gather``)
         model: preset name, checkpoint or hf:// id, as the workers see it (each worker loads it once)

@@ -1,15 +1,15 @@
 """The worker of ``batch --ray``: one per GPU (or per few cores), the model loaded once, one input a call.
 
-:class:`SceneWorker` is a plain class; :mod:`structsplat.batch_ray` makes it a Ray actor
+:class:`SceneWorker` is a plain class; :mod:`structsplat.batch.ray_driver` makes it a Ray actor
 (``ray.remote(SceneWorker)``), so this module imports no Ray and runs the same steps as the local
-batch (:func:`structsplat.batch.run_batch`): decode the input, create the model on first use, run
+batch (:func:`structsplat.batch.local.run_batch`): decode the input, create the model on first use, run
 ``reconstruct`` and ``Reconstruction.save``. A failure of the input is returned as its one-line
 error (the other inputs go on); an error creating the model, or an output folder the worker cannot
 see, is returned as ``fatal`` (the batch stops, as the local batch does).
 
 Where the output root is on storage the worker shares with the driver, the worker publishes the
 folder there itself (atomically, by ``save``). With ``gather`` it saves into a private temporary
-folder and returns the files (:func:`structsplat.scene_transfer.pack_scene`) for the driver to write.
+folder and returns the files (:func:`structsplat.batch.transfer.pack_scene`) for the driver to write.
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from structsplat.errors import PartialOutputError, StructsplatError
-from structsplat.scene_transfer import SceneFiles, pack_scene
+from structsplat.batch.transfer import SceneFiles, pack_scene
+from structsplat.errors import PartialOutputError, StructsplatError, first_line
 
 __all__ = ["SceneResult", "SceneTask", "SceneWorker", "WorkerInfo"]
 
@@ -97,18 +97,14 @@ class SceneResult:
     resumed: bool = False
 
 
-def _first_line(exc: BaseException) -> str:
-    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-
-
 def _portable(exc: BaseException) -> BaseException:
     """The exception itself when it survives pickling (its type picks the exit code), else a RuntimeError
     with its line."""
     try:
         back = pickle.loads(pickle.dumps(exc))
-        return back if type(back) is type(exc) else RuntimeError(_first_line(exc))
+        return back if type(back) is type(exc) else RuntimeError(first_line(exc))
     except Exception:
-        return RuntimeError(f"{type(exc).__name__}: {_first_line(exc)}")
+        return RuntimeError(f"{type(exc).__name__}: {first_line(exc)}")
 
 
 def _remove_stale_gather_folders() -> None:
@@ -185,7 +181,7 @@ class SceneWorker:
             prepared = load_views(task.input, **{k: ropts[k] for k in view_keys if k in ropts})
             seconds = time.perf_counter() - t
         except Exception as exc:  # the input's own failure
-            result.error = _first_line(exc)
+            result.error = first_line(exc)
             result.seconds = time.perf_counter() - t0
             return result
         try:
@@ -205,9 +201,9 @@ class SceneWorker:
                 rec.save(out, force=True, **task.save_options)
                 result.status, result.gaussians = "done", len(rec.gaussians)
             except PartialOutputError as exc:  # saved, without an optional output (done on a resume)
-                result.status, result.gaussians, result.error = "partial", len(rec.gaussians), _first_line(exc)
+                result.status, result.gaussians, result.error = "partial", len(rec.gaussians), first_line(exc)
             except Exception as exc:
-                result.error = _first_line(exc)
+                result.error = first_line(exc)
             if scratch is not None and result.status != "failed":
                 result.files = pack_scene(out)
         finally:

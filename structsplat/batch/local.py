@@ -21,11 +21,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from structsplat.errors import PartialOutputError
-from structsplat.io.atomic import write_json_atomic
-from structsplat.io.frames import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS
+from structsplat.inputs.frames import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS
 from structsplat.models.presets import LoadedModel
 from structsplat.pipeline import load_views, reconstruct
-from structsplat.progress import Reporter
+from structsplat.runtime.atomic import write_json_atomic
+from structsplat.runtime.progress import Reporter
 
 MANIFEST_SUFFIXES = (".txt", ".lst", ".list")
 

@@ -13,13 +13,13 @@ import numpy as np
 import torch
 
 import structsplat
-from structsplat.flythrough import FlythroughOptions
-from structsplat.io.atomic import final_name
+from structsplat.outputs.flythrough import FlythroughOptions
+from structsplat.runtime.atomic import final_name
 from structsplat.types import Cameras, Gaussians
 from structsplat.weights.hashes import file_sha256
 from structsplat.weights.sources import cache_blob_sha256
 
-__all__ = ["OutputWriteError", "first_line", "first_missing", "image_u8", "log_rerun", "remove_created", "versions",
+__all__ = ["OutputWriteError", "first_missing", "image_u8", "log_rerun", "remove_created", "versions",
            "weights_record", "write_failure", "write_reconstruction_preview", "write_reconstruction_viewer"]
 
 
@@ -47,10 +47,6 @@ def versions() -> dict[str, str]:
         except PackageNotFoundError:
             pass
     return out
-
-
-def first_line(exc: BaseException) -> str:
-    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
 
 
 class OutputWriteError(OSError):
@@ -106,16 +102,16 @@ def write_reconstruction_preview(path: Path, rec, fly_frames: list[np.ndarray],
                    flythrough: FlythroughOptions | None, gaussians: Gaussians) -> None:
     """``preview.png``: the views, their depths and four frames of the fly-through (rendered here from
     ``gaussians``, on their device, when no video was made, on the default path)."""
-    from structsplat.flythrough import render_frames, scene_center
     from structsplat.geometry.trajectory import make_trajectory
-    from structsplat.io.preview import novel_view_indices, write_preview
+    from structsplat.outputs.flythrough import gaussians_center, render_frames
+    from structsplat.outputs.preview import novel_view_indices, write_preview
 
     if fly_frames:
         novel = [fly_frames[i] for i in novel_view_indices(len(fly_frames))]
     else:
         opts = flythrough or FlythroughOptions()
         path_cams = make_trajectory(rec.cameras, opts.trajectory, opts.frames,
-                                    center=scene_center(gaussians).to(rec.cameras.extrinsics))
+                                    center=gaussians_center(gaussians).to(rec.cameras.extrinsics))
         idx = novel_view_indices(len(path_cams))
         picked = Cameras(path_cams.extrinsics[idx], path_cams.intrinsics[idx], path_cams.width, path_cams.height)
         novel = [rgb for rgb, _, _ in render_frames(gaussians, picked, backend=opts.backend)]
@@ -129,7 +125,7 @@ def write_reconstruction_preview(path: Path, rec, fly_frames: list[np.ndarray],
 def write_reconstruction_viewer(tmp: Path, title: str, rec, written: dict[str, str]) -> None:
     """``viewer.html`` in ``tmp``: the scene in one offline page, from ``scene.spz`` when it was exported
     (else the SPZ is encoded in memory), starting at the first source camera, orbiting the scene's centre."""
-    from structsplat.io.viewer import scene_target, spz_bytes, write_viewer
+    from structsplat.outputs.viewer import scene_target, spz_bytes, write_viewer
 
     spz = tmp / written["spz"] if "spz" in written else spz_bytes(rec.gaussians)
     write_viewer(tmp / "viewer.html", spz, rec.cameras, title=title, target=scene_target(rec.gaussians))
@@ -137,7 +133,7 @@ def write_reconstruction_viewer(tmp: Path, title: str, rec, written: dict[str, s
 
 def log_rerun(rec, tmp: Path, mode: str, fly_cams: Cameras | None,
                fly_frames: list[np.ndarray] | None) -> dict[str, str]:
-    from structsplat.io.rerun import log_reconstruction
+    from structsplat.outputs.rerun import log_reconstruction
 
     target = f"save:{tmp / 'scene.rrd'}" if mode == "save" else mode
     views = np.stack([image_u8(v) for v in rec.views])

@@ -1,4 +1,4 @@
-"""Re-rendering a saved scene without the model: its views, or a new fly-through.
+"""A saved scene read back: Gaussians and cameras from a ``reconstruct`` output folder or from files.
 
 A scene is a ``reconstruct`` output folder (``gaussians.ply``, or ``scene.spz`` where no PLY was
 exported, + ``cameras.json``), or a Gaussians file (PLY or SPZ) plus a cameras file
@@ -10,19 +10,15 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import cv2
-
 from structsplat.errors import StructsplatError
-from structsplat.flythrough import FlythroughOptions, render_frames, write_flythrough
-from structsplat.io.atomic import atomic_path
-from structsplat.io.cameras import read_cameras_json, read_scene_cameras
-from structsplat.io.colmap import read_colmap_text
-from structsplat.io.depth import colorize_depth, robust_near_far
-from structsplat.io.nerfstudio import read_transforms_json
-from structsplat.io.ply import read_ply
-from structsplat.io.spz import read_spz
-from structsplat.progress import Reporter
+from structsplat.formats.cameras import read_cameras_json, read_scene_cameras
+from structsplat.formats.colmap import read_colmap_text
+from structsplat.formats.nerfstudio import read_transforms_json
+from structsplat.formats.ply import read_ply
+from structsplat.formats.spz import read_spz
 from structsplat.types import Cameras, Gaussians
+
+__all__ = ["load_scene"]
 
 
 def load_scene(scene: str | os.PathLike | None = None, *, ply: str | os.PathLike | None = None,
@@ -70,40 +66,3 @@ def _is_nerfstudio(path: Path) -> bool:
     except OSError:
         return False
     return '"frames"' in head and '"transform_matrix"' in head
-
-
-def render_views(gaussians: Gaussians, cameras: Cameras, out: Path, *, backend: str = "auto",
-                 depth: bool = True, reporter: Reporter | None = None) -> list[Path]:
-    """Render every camera to ``out/NAME.png`` (and ``out/NAME_depth.png``, colourised), atomically each.
-
-    Args:
-        gaussians: the scene [N]
-        cameras: the views to render [S]
-        out: output folder
-        backend: render backend
-        depth: also write colourised expected depth
-        reporter: progress reporter
-    """
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
-    for name, (rgb, d, valid) in zip(cameras.names, render_frames(gaussians, cameras, backend=backend,
-                                                                  with_depth=depth, reporter=reporter),
-                                     strict=True):
-        with atomic_path(out / f"{name}.png") as tmp:
-            cv2.imwrite(str(tmp), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-        written.append(out / f"{name}.png")
-        if d is not None:
-            d = d.copy()
-            d[~valid] = 0
-            near, far = robust_near_far(d)
-            with atomic_path(out / f"{name}_depth.png") as tmp:
-                cv2.imwrite(str(tmp), cv2.cvtColor(colorize_depth(d, near, far), cv2.COLOR_RGB2BGR))
-            written.append(out / f"{name}_depth.png")
-    return written
-
-
-def render_flythrough(gaussians: Gaussians, cameras: Cameras, path: Path, options: FlythroughOptions,
-                      reporter: Reporter | None = None) -> Path:
-    """A new fly-through of a saved scene (see :func:`structsplat.flythrough.write_flythrough`)."""
-    sources = cameras.subset([i for i, r in enumerate(cameras.roles) if r == "source"] or list(range(len(cameras))))
-    return write_flythrough(path, gaussians, sources, options, reporter=reporter)[0]
