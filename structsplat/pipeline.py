@@ -239,26 +239,14 @@ def reconstruct(inputs: str | os.PathLike, *, views: int | str = 2, strategy: st
         The reconstruction; call ``.save(dir)`` to write the files.
     """
     reporter = reporter or Reporter()
-    cameras = undeprecated_cameras(cameras)
-    if cameras not in CAMERA_CHOICES and not Path(cameras).exists():
-        raise StructsplatError(f"cameras must be one of {', '.join(CAMERA_CHOICES)} or a camera file or folder, "
-                               f"got {cameras!r}")
+    cameras = _camera_choice(cameras)
     timings: dict[str, float] = {}
-    t1 = time.perf_counter()
-    task = reporter.task("loading model", total=1)
-    loaded = _as_loaded(model, weights, progress=True)
-    reporter.done(task)
-    if loaded.reason is not None and loaded.name != "structsplat-dl3dv":
-        reporter.note(f"model auto: {loaded.reason}")
-    timings["load_model"] = time.perf_counter() - t1
+    loaded = _load_model(model, weights, reporter, timings)
     t0 = time.perf_counter()
     if prepared is None:
-        stage = "structure from motion" if cameras in SFM_CAMERAS else "decoding views"
-        task = reporter.task(stage, total=1)
         limit = max_views if max_views is not None else auto_view_limit(loaded, device, dtype)
-        prepared = prepare_views(inputs, views=views, strategy=strategy, start=start, end=end, every=every,
-                                 skip_bad=skip_bad, cameras=cameras, max_views=limit)
-        reporter.done(task)
+        prepared = _decode_views(inputs, cameras, reporter, views=views, strategy=strategy, start=start, end=end,
+                                 every=every, skip_bad=skip_bad, max_views=limit)
     if not isinstance(prepared, PreparedViews):
         prepared = PreparedViews(*prepared)
     for line in prepared.notes:
@@ -272,17 +260,107 @@ def reconstruct(inputs: str | os.PathLike, *, views: int | str = 2, strategy: st
     dt, dtype_reason = dtype_choice(dtype, dev)
     if dev.type == "cpu" and dt == torch.bfloat16 and bf16_slow_note() is not None:
         reporter.note(bf16_slow_note())
-
-    t2 = time.perf_counter()
-    task = reporter.task(f"inference ({len(chosen)} views, {dev.type}, {str(dt).removeprefix('torch.')})", total=1)
     per_view = head_view_by_view(dev, dt, low_memory)
-    pred = run_model(net, pre.images, dev, dt, len(chosen), low_memory=per_view)
+    pred = _infer(net, pre.images, dev, dt, len(chosen), per_view, reporter, timings)
+
+    placed = _place(pred, prepared, pre, cameras, loaded, timings)
+    prune = prune or PruneOptions()
+    gaussians, cams, depths, views_t = _pruned_and_oriented(placed, pre, prune, net.config.head.gaussians_per_pixel)
+    names = [f.name for f in chosen]
+    settings = {"views": len(chosen), "views_asked": views, "strategy": strategy, "start": start, "end": end, "every": every,
+                "device": str(dev), "dtype": str(dt).removeprefix("torch."),
+                "dtype_reason": dtype_reason, "prune": prune.__dict__,
+                "preprocess": pre.as_dict(), "gaussians_predicted": int(pred.means.shape[1]),
+                "allocator": active_allocator(), "low_memory": low_memory,
+                "head_views_per_chunk": 1 if per_view else 8,
+                "cameras": placed.mode, "cameras_reason": placed.reason, "camera_solve": placed.solve,
+                "camera_sources": dict(zip(names, placed.sources, strict=True)),
+                "cpu": cpu_info().as_dict() if dev.type == "cpu" else None}
+    rec = Reconstruction(gaussians=gaussians, cameras=cams, depths=depths, views=views_t, frames=chosen,
+                         model=loaded.name, weights=dict(loaded.weights), transposed=pre.transposed,
+                         settings=settings, timings=timings, weights_sha256=dict(loaded.sha256),
+                         model_reason=loaded.reason, frame_source=placed.frame_source)
+    return _refined(rec, refine, refine_seconds, refine_options, reporter)
+
+
+def _camera_choice(cameras: str) -> str:
+    """``cameras`` with its deprecated name replaced; refused unless a choice or an existing file or folder."""
+    cameras = undeprecated_cameras(cameras)
+    if cameras not in CAMERA_CHOICES and not Path(cameras).exists():
+        raise StructsplatError(f"cameras must be one of {', '.join(CAMERA_CHOICES)} or a camera file or folder, "
+                               f"got {cameras!r}")
+    return cameras
+
+
+def _load_model(model: str | os.PathLike | LoadedModel | None, weights, reporter: Reporter,
+                timings: dict[str, float]) -> LoadedModel:
+    """Stage 1: the model, loaded (or taken as given), with why ``auto`` chose it; ``timings["load_model"]``."""
+    t1 = time.perf_counter()
+    task = reporter.task("loading model", total=1)
+    loaded = _as_loaded(model, weights, progress=True)
+    reporter.done(task)
+    if loaded.reason is not None and loaded.name != "structsplat-dl3dv":
+        reporter.note(f"model auto: {loaded.reason}")
+    timings["load_model"] = time.perf_counter() - t1
+    return loaded
+
+
+def _decode_views(inputs: str | os.PathLike, cameras: str, reporter: Reporter, **options) -> PreparedViews:
+    """Stage 2: the input's views chosen and decoded, with SfM where ``cameras`` asks for it
+    (:func:`structsplat.cameras.prepare.prepare_views`, which takes ``options``)."""
+    stage = "structure from motion" if cameras in SFM_CAMERAS else "decoding views"
+    task = reporter.task(stage, total=1)
+    prepared = prepare_views(inputs, cameras=cameras, **options)
+    reporter.done(task)
+    return prepared
+
+
+def _infer(net, images: torch.Tensor, dev: torch.device, dt: torch.dtype, views: int, per_view: bool,
+           reporter: Reporter, timings: dict[str, float]):
+    """Stage 3: the forward pass (:func:`run_model`) under a progress task; ``timings["inference"]``."""
+    t2 = time.perf_counter()
+    task = reporter.task(f"inference ({views} views, {dev.type}, {str(dt).removeprefix('torch.')})", total=1)
+    pred = run_model(net, images, dev, dt, views, low_memory=per_view)
     reporter.done(task)
     timings["inference"] = time.perf_counter() - t2
+    return pred
 
+
+@dataclass
+class _Placed:
+    """The prediction in the world of its cameras: the network's, or the SfM (or given) ones it was placed on.
+
+    Args:
+        gaussians: world Gaussians, before pruning [N]
+        cameras: one camera per view, in the model's orientation [S]
+        depths: per-view depth maps [S, H, W]
+        own_depth: each Gaussian's depth in its own view, for pruning [N]
+        mode: "network", "sfm" or "known" (:func:`structsplat.cameras.choice.choose_cameras`)
+        reason: why that mode
+        sources: per view, where its camera came from [S]
+        solve: the SfM summary and depth fits (None with the network's cameras)
+        frame_source: the SfM for refinement (None with the network's cameras)
+    """
+
+    gaussians: Gaussians
+    cameras: Cameras
+    depths: torch.Tensor
+    own_depth: torch.Tensor
+    mode: str
+    reason: str
+    sources: list[str]
+    solve: dict | None
+    frame_source: FrameSource | None
+
+
+def _place(pred, prepared: PreparedViews, pre, cameras: str, loaded: LoadedModel,
+           timings: dict[str, float]) -> _Placed:
+    """Stage 4: the cameras chosen (network, SfM or given) and the prediction placed on them; the cameras
+    checked (:func:`_check_cameras`); ``timings["sfm"]`` where SfM ran."""
+    chosen = prepared.frames
     s = len(chosen)
     h, w = pre.size
-    g_per_pixel = net.config.head.gaussians_per_pixel
+    g_per_pixel = loaded.model.config.head.gaussians_per_pixel
     gaussians = pred.gaussians(0).to(torch.float32)
     own_depth = _own_view_depths(pred, s, g_per_pixel, h, w)
     names = [f.name for f in chosen]
@@ -303,32 +381,31 @@ def reconstruct(inputs: str | os.PathLike, *, views: int | str = 2, strategy: st
                  "seconds": round(prepared.seconds, 3),
                  "distortion": _distortion_note(sfm, prepared.positions)}
         timings["sfm"] = prepared.seconds
-    cameras = Cameras(extrinsics.float(), intrinsics.float(), w, h, names, ["source"] * s)
-    _check_cameras(cameras, loaded.name)
-    prune = prune or PruneOptions()
+    cams = Cameras(extrinsics.float(), intrinsics.float(), w, h, names, ["source"] * s)
+    _check_cameras(cams, loaded.name)
+    return _Placed(gaussians, cams, depths, own_depth, camera_mode, camera_reason, camera_sources, solve, source)
+
+
+def _pruned_and_oriented(placed: _Placed, pre, prune: PruneOptions,
+                         g_per_pixel: int) -> tuple[Gaussians, Cameras, torch.Tensor, torch.Tensor]:
+    """Stage 5: the Gaussians pruned (:func:`structsplat.models.postprocess.prune_mask`), and a portrait set
+    turned back to portrait (:func:`structsplat.models.postprocess.transpose_scene`).
+
+    Returns:
+        (gaussians, cameras, depths [S, H, W], views [S, 3, H, W]) in the output orientation.
+    """
+    gaussians, cameras = placed.gaussians, placed.cameras
+    s, (h, w) = len(cameras), pre.size
     if not prune.is_noop():
-        keep = prune_mask(gaussians.opacities, own_depth, (s, g_per_pixel, h, w), prune)
+        keep = prune_mask(gaussians.opacities, placed.own_depth, (s, g_per_pixel, h, w), prune)
         gaussians = gaussians.subset(keep)
-    depths = depths.float()
+    depths = placed.depths.float()
     views_t = pre.images
     if pre.transposed:
         gaussians, cameras = transpose_scene(gaussians, cameras)
         depths = depths.transpose(1, 2).contiguous()
         views_t = views_t.transpose(2, 3).contiguous()
-    settings = {"views": len(chosen), "views_asked": views, "strategy": strategy, "start": start, "end": end, "every": every,
-                "device": str(dev), "dtype": str(dt).removeprefix("torch."),
-                "dtype_reason": dtype_reason, "prune": prune.__dict__,
-                "preprocess": pre.as_dict(), "gaussians_predicted": int(pred.means.shape[1]),
-                "allocator": active_allocator(), "low_memory": low_memory,
-                "head_views_per_chunk": 1 if per_view else 8,
-                "cameras": camera_mode, "cameras_reason": camera_reason, "camera_solve": solve,
-                "camera_sources": dict(zip(names, camera_sources, strict=True)),
-                "cpu": cpu_info().as_dict() if dev.type == "cpu" else None}
-    rec = Reconstruction(gaussians=gaussians, cameras=cameras, depths=depths, views=views_t, frames=chosen,
-                         model=loaded.name, weights=dict(loaded.weights), transposed=pre.transposed,
-                         settings=settings, timings=timings, weights_sha256=dict(loaded.sha256),
-                         model_reason=loaded.reason, frame_source=source)
-    return _refined(rec, refine, refine_seconds, refine_options, reporter)
+    return gaussians, cameras, depths, views_t
 
 
 def _refined(rec: Reconstruction, refine: str | int, seconds: float | None, options: RefineOptions | None,
@@ -529,91 +606,11 @@ def save_reconstruction(rec: Reconstruction, out: Path, *, force: bool, colmap: 
         task = reporter.task("writing outputs", total=6)
         on_device = rec.gaussians  # rendered where they are
         rec = rec.cpu()  # the writers' copy, made once (it shares the caller's timings dict)
-        names = rec.cameras.names
-        views_dir = tmp / "views"
-        views_dir.mkdir()
-        import cv2
-
-        for name, view in zip(names, rec.views, strict=True):
-            ok, png = cv2.imencode(".png", cv2.cvtColor(image_u8(view), cv2.COLOR_RGB2BGR))
-            if not ok:
-                raise RuntimeError(f"views/{name}.png: PNG encoding failed")
-            write_bytes_atomic(views_dir / f"{name}.png", png.tobytes())  # a full disk raises OSError here
-        written["views"] = "views/"
-        reporter.advance(task)
-        written.update(write_exports(tmp, rec.gaussians, export))  # gaussians.ply, scene.spz
-        reporter.advance(task)
-        scales: dict[str, float] = {}
-        if depth:
-            scales = write_depth_maps(tmp / "depth", names, rec.depths.numpy(), preview=True)
-            written["depth"] = "depth/"
-        reporter.advance(task)
-        metas = [ViewMeta(name=f.name, source_file=str(f.source), frame_index=f.index if f.video else None,
-                          depth_png_scale=scales.get(f.name)) for f in rec.frames]
-        write_cameras_json(tmp / "cameras.json", rec.cameras, metas, model_id=rec.model,
-                           weights_id=";".join(f"{k}={v}" for k, v in rec.weights.items()) or None)
-        write_transforms_json(tmp / "transforms.json", rec.cameras, [f"views/{n}.png" for n in names],
-                              ply_file_path="gaussians.ply" if "gaussians" in written else None)
-        written["cameras"] = "cameras.json"
-        written["transforms"] = "transforms.json"
-        reporter.advance(task)
-        if colmap:
-            write_colmap_text(tmp / "colmap", rec.cameras, rec.gaussians, image_names=[f"{n}.png" for n in names])
-            written["colmap"] = "colmap/"
-        reporter.advance(task)
-        reporter.done(task)
+        _write_scene_files(tmp, rec, written, reporter, task, colmap=colmap, depth=depth, export=export)
         rec.timings["write"] = time.perf_counter() - t0
-        # optional sinks: a failed fly-through encoder or an unreachable Rerun viewer keeps the scene
-        failures: dict[str, str] = {}
-        fly_frames: list[np.ndarray] | None = [] if (rerun or preview) else None
-        fly_cams = None
-        if flythrough is not None:
-            t1 = time.perf_counter()
-            near_far = robust_near_far(rec.depths.reshape(-1, rec.depths.shape[-1]).numpy())
-            try:
-                _, fly_cams = write_flythrough(tmp / "flythrough.mp4", on_device, rec.cameras, flythrough,
-                                               reporter=reporter, depth_range=near_far, keep_frames=fly_frames)
-            except VideoError as exc:  # the writer removed its temporary file; no video, the rest goes on
-                failures["flythrough"] = first_line(exc).replace(str(tmp), str(out))  # the name it would have had
-                fly_cams = None
-                if fly_frames is not None:
-                    fly_frames.clear()  # the preview renders its own novel views, rerun logs no fly-through
-            else:
-                written["flythrough"] = "flythrough.mp4"
-            rec.timings["flythrough"] = time.perf_counter() - t1
-        if rerun:
-            t2 = time.perf_counter()
-            try:
-                written.update(log_rerun(rec, tmp, rerun, fly_cams, fly_frames or None))
-            except ConnectionError as exc:
-                if rerun == "save":
-                    raise
-                failures["rerun"] = first_line(exc)  # spawn / connect: no viewer could be reached
-            rec.timings["rerun"] = time.perf_counter() - t2
-        if preview:
-            t3 = time.perf_counter()
-            write_reconstruction_preview(tmp / "preview.png", rec, fly_frames or [], flythrough, on_device)
-            written["preview"] = "preview.png"
-            rec.timings["preview"] = time.perf_counter() - t3
-        if viewer:
-            t4 = time.perf_counter()
-            write_reconstruction_viewer(tmp, out.name, rec, written)
-            written["viewer"] = "viewer.html"
-            rec.timings["viewer"] = time.perf_counter() - t4
-        report = {
-            "format": "structsplat-report", "version": 1,
-            "inputs": sorted({str(f.source) for f in rec.frames}),
-            "frames": [{"name": f.name, "source": str(f.source), "index": f.index, "timestamp": f.timestamp,
-                        "reason": f.reason, "score": f.score} for f in rec.frames],
-            "settings": rec.settings, "model": rec.model,
-            "model_choice": rec.model_reason or "named by the caller",
-            "weights": weights_record(rec.weights, rec.weights_sha256),
-            "counts": {"views": len(rec.frames), "gaussians": len(rec.gaussians)},
-            "outputs": written, "failed": failures, "transposed": rec.transposed,
-            "units": "model units (scale-free); world frame = first view's camera; OpenCV axes",
-            "versions": versions(), "timings": rec.timings,
-        }
-        write_json_atomic(tmp / "report.json", report)
+        failures = _write_optional_sinks(tmp, out, rec, on_device, written, reporter, flythrough=flythrough,
+                                         rerun=rerun, preview=preview, viewer=viewer)
+        write_json_atomic(tmp / "report.json", _report(rec, written, failures))
         replace_folder(tmp, out)
     except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -625,6 +622,110 @@ def save_reconstruction(rec: Reconstruction, out: Path, *, force: bool, colmap: 
     if failures:
         raise PartialOutputError(str(out), failures, paths)
     return paths
+
+
+def _write_scene_files(tmp: Path, rec: Reconstruction, written: dict[str, str], reporter: Reporter, task, *,
+                       colmap: bool, depth: bool, export: Sequence[str]) -> None:
+    """The scene itself, the six steps of the "writing outputs" task: ``views/``, the exports (PLY, SPZ),
+    ``depth/``, ``cameras.json`` and ``transforms.json``, ``colmap/``; each one's entry added to ``written``."""
+    import cv2
+
+    names = rec.cameras.names
+    views_dir = tmp / "views"
+    views_dir.mkdir()
+    for name, view in zip(names, rec.views, strict=True):
+        ok, png = cv2.imencode(".png", cv2.cvtColor(image_u8(view), cv2.COLOR_RGB2BGR))
+        if not ok:
+            raise RuntimeError(f"views/{name}.png: PNG encoding failed")
+        write_bytes_atomic(views_dir / f"{name}.png", png.tobytes())  # a full disk raises OSError here
+    written["views"] = "views/"
+    reporter.advance(task)
+    written.update(write_exports(tmp, rec.gaussians, export))  # gaussians.ply, scene.spz
+    reporter.advance(task)
+    scales: dict[str, float] = {}
+    if depth:
+        scales = write_depth_maps(tmp / "depth", names, rec.depths.numpy(), preview=True)
+        written["depth"] = "depth/"
+    reporter.advance(task)
+    metas = [ViewMeta(name=f.name, source_file=str(f.source), frame_index=f.index if f.video else None,
+                      depth_png_scale=scales.get(f.name)) for f in rec.frames]
+    write_cameras_json(tmp / "cameras.json", rec.cameras, metas, model_id=rec.model,
+                       weights_id=";".join(f"{k}={v}" for k, v in rec.weights.items()) or None)
+    write_transforms_json(tmp / "transforms.json", rec.cameras, [f"views/{n}.png" for n in names],
+                          ply_file_path="gaussians.ply" if "gaussians" in written else None)
+    written["cameras"] = "cameras.json"
+    written["transforms"] = "transforms.json"
+    reporter.advance(task)
+    if colmap:
+        write_colmap_text(tmp / "colmap", rec.cameras, rec.gaussians, image_names=[f"{n}.png" for n in names])
+        written["colmap"] = "colmap/"
+    reporter.advance(task)
+    reporter.done(task)
+
+
+def _write_optional_sinks(tmp: Path, out: Path, rec: Reconstruction, on_device: Gaussians, written: dict[str, str],
+                          reporter: Reporter, *, flythrough: FlythroughOptions | None, rerun: str | None,
+                          preview: bool, viewer: bool) -> dict[str, str]:
+    """The fly-through, the Rerun recording, the preview and the viewer page, each timed in ``rec.timings``.
+
+    A failed fly-through encoder or an unreachable Rerun viewer keeps the scene: the failure is returned
+    (output kind -> one-line reason) instead of raised.
+    """
+    failures: dict[str, str] = {}
+    fly_frames: list[np.ndarray] | None = [] if (rerun or preview) else None
+    fly_cams = None
+    if flythrough is not None:
+        t1 = time.perf_counter()
+        near_far = robust_near_far(rec.depths.reshape(-1, rec.depths.shape[-1]).numpy())
+        try:
+            _, fly_cams = write_flythrough(tmp / "flythrough.mp4", on_device, rec.cameras, flythrough,
+                                           reporter=reporter, depth_range=near_far, keep_frames=fly_frames)
+        except VideoError as exc:  # the writer removed its temporary file; no video, the rest goes on
+            failures["flythrough"] = first_line(exc).replace(str(tmp), str(out))  # the name it would have had
+            fly_cams = None
+            if fly_frames is not None:
+                fly_frames.clear()  # the preview renders its own novel views, rerun logs no fly-through
+        else:
+            written["flythrough"] = "flythrough.mp4"
+        rec.timings["flythrough"] = time.perf_counter() - t1
+    if rerun:
+        t2 = time.perf_counter()
+        try:
+            written.update(log_rerun(rec, tmp, rerun, fly_cams, fly_frames or None))
+        except ConnectionError as exc:
+            if rerun == "save":
+                raise
+            failures["rerun"] = first_line(exc)  # spawn / connect: no viewer could be reached
+        rec.timings["rerun"] = time.perf_counter() - t2
+    if preview:
+        t3 = time.perf_counter()
+        write_reconstruction_preview(tmp / "preview.png", rec, fly_frames or [], flythrough, on_device)
+        written["preview"] = "preview.png"
+        rec.timings["preview"] = time.perf_counter() - t3
+    if viewer:
+        t4 = time.perf_counter()
+        write_reconstruction_viewer(tmp, out.name, rec, written)
+        written["viewer"] = "viewer.html"
+        rec.timings["viewer"] = time.perf_counter() - t4
+    return failures
+
+
+def _report(rec: Reconstruction, written: dict[str, str], failures: dict[str, str]) -> dict:
+    """The content of ``report.json``: inputs, sampled frames, settings, model, weights, outputs, versions,
+    timings."""
+    return {
+        "format": "structsplat-report", "version": 1,
+        "inputs": sorted({str(f.source) for f in rec.frames}),
+        "frames": [{"name": f.name, "source": str(f.source), "index": f.index, "timestamp": f.timestamp,
+                    "reason": f.reason, "score": f.score} for f in rec.frames],
+        "settings": rec.settings, "model": rec.model,
+        "model_choice": rec.model_reason or "named by the caller",
+        "weights": weights_record(rec.weights, rec.weights_sha256),
+        "counts": {"views": len(rec.frames), "gaussians": len(rec.gaussians)},
+        "outputs": written, "failed": failures, "transposed": rec.transposed,
+        "units": "model units (scale-free); world frame = first view's camera; OpenCV axes",
+        "versions": versions(), "timings": rec.timings,
+    }
 
 
 def summary(rec: Reconstruction, paths: dict[str, str]) -> dict:

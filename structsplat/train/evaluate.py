@@ -929,6 +929,40 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
     Returns:
         The :class:`EvalReport`.
     """
+    cameras, held = _checked_options(cases, align, resample, cameras)
+    device = torch.device(device)
+    model = model.eval().to(device)
+    summary = EvalSummary()
+    results: list[CaseResult] = []
+    for ci, case in enumerate(cases):
+        if not case.views.targets:
+            raise ValueError(f"case {case.name!r} has no target views")
+        if case.holdout is not None:
+            res = _evaluate_hold_out(model, case, case.holdout, summary, lpips=lpips, render_backend=render_backend, device=device,
+                                     resample=resample, refine=refine, scene_refine=scene_refine)
+        else:
+            res = _evaluate_case(model, case, summary, align=align, cameras=cameras, refine=refine, lpips=lpips,
+                                 render_backend=render_backend, device=device, resample=resample)
+        results.append(res)
+        if progress is not None:
+            progress(ci, res)
+    totals = _totals(summary, results, cameras)
+    settings = {"align": align, "refine": None if refine is None else asdict(refine),
+                "scene_refine": None if scene_refine is None else {"scale": scene_refine.scale, "val": scene_refine.val,
+                                                                   "options": asdict(scene_refine.options)},
+                "model_size": list(model.image_size), "eval_size": [256, 256], "resample": resample,
+                "lpips": "vgg" if lpips is not None else "unavailable (no LPIPS weight files given)",
+                "render_backend": render_backend, "cameras": "sfm" if held and len(held) == len(cases) else cameras}
+    if held:  # one value, or the sorted values where the cases differ
+        for key, values in (("hold_every", {c.holdout.every for c in held}), ("views", {len(c.views.sources) for c in held})):
+            settings[key] = min(values) if len(values) == 1 else sorted(values)
+    return EvalReport(results, totals, settings)
+
+
+def _checked_options(cases: Sequence[EvalCase], align: str, resample: str,
+                     cameras: str) -> tuple[str, list[EvalCase]]:
+    """The options of :func:`evaluate` refused where they do not fit together or the cases; returns the camera
+    source (its deprecated name replaced) and the hold-out cases."""
     if align not in ALIGNMENTS:
         raise ValueError(f"align must be one of {', '.join(ALIGNMENTS)}, got {align!r}")
     if resample not in RESAMPLE_MODES:
@@ -945,114 +979,112 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
         raise ValueError(f"hold-out cases register their targets with SfM: use cameras 'sfm', not {cameras!r}")
     if held and align != "ours":
         raise ValueError("hold-out cases register their targets with SfM: use align 'ours'")
-    device = torch.device(device)
-    model = model.eval().to(device)
-    summary = EvalSummary()
-    results: list[CaseResult] = []
-    for ci, case in enumerate(cases):
-        n_src = len(case.views.sources)
-        if not case.views.targets:
-            raise ValueError(f"case {case.name!r} has no target views")
-        if case.holdout is not None:
-            res = _evaluate_hold_out(model, case, case.holdout, summary, lpips=lpips, render_backend=render_backend, device=device,
-                                     resample=resample, refine=refine, scene_refine=scene_refine)
-            results.append(res)
-            if progress is not None:
-                progress(ci, res)
-            continue
-        synthetic = isinstance(case.scene, SyntheticScene)
-        if cameras == "sfm" and synthetic:
-            raise ValueError(f"case {case.name!r}: a procedural scene has no photos for SfM; use cameras 'network'")
-        use_sfm = cameras == "sfm" or (cameras == "auto" and align == "ours" and not synthetic)
-        photos = _photos(case) if use_sfm else None
-        gt_depth = gt = sky_near = None
-        transposed = False
-        if isinstance(case.scene, PoseFreeScene):
-            if align != "ours":
-                raise ValueError(f"case {case.name!r} has no ground-truth cameras: only align 'ours' can run")
-            if photos is None:
-                images = case.scene.images(case.views.indices, model.image_size).to(device)
-            else:  # what PoseFreeScene.images gives, from the photos already decoded
-                pre = preprocess_images(photos, model.image_size)
-                images, transposed = pre.images.to(device), pre.transposed
+    return cameras, held
+
+
+def _case_images(model: StructSplat, case: EvalCase, photos, align: str, resample: str, device: torch.device):
+    """The model-size images of a case's views [S, 3, H, W] on ``device``, with what the scene knows of them.
+
+    Returns:
+        (images, ground-truth extrinsics [S, 3, 4] or None, ground-truth depths or None, the sky's near
+        mask or None (procedural scenes), whether the views were transposed)
+    """
+    gt_depth = gt = sky_near = None
+    transposed = False
+    if isinstance(case.scene, PoseFreeScene):
+        if align != "ours":
+            raise ValueError(f"case {case.name!r} has no ground-truth cameras: only align 'ours' can run")
+        if photos is None:
+            images = case.scene.images(case.views.indices, model.image_size).to(device)
+        else:  # what PoseFreeScene.images gives, from the photos already decoded
+            pre = preprocess_images(photos, model.image_size)
+            images, transposed = pre.images.to(device), pre.transposed
+    else:
+        if isinstance(case.scene, SyntheticScene):
+            views, gt_depth, sky_near = case.scene.views(case.views, model.image_size, with_sky=True)
         else:
-            if synthetic:
-                views, gt_depth, sky_near = case.scene.views(case.views, model.image_size, with_sky=True)
-            else:
-                views = load_scene_views(case.scene, case.views, model.image_size, resample=resample)
-                transposed = views.transposed
-            images = views.images.to(device)
-            gt = views.cameras.extrinsics.to(device)
-        src, tar = images[None, :n_src], images[None, n_src:]
-        with torch.no_grad():
-            pred = model(src)
-        ext, k = _target_cameras(model, src, tar, pred, case.views.frame_order, align, gt)
-        g = (pred.means[0], pred.quats[0], pred.scales[0], pred.opacities[0], pred.colors[0])
-        src_ext, src_depth = pred.extrinsics[0], pred.depth[0]
-        on_sfm = None
-        if photos is not None:
-            on_sfm = _sfm_cameras(case, pred, photos, model.image_size, transposed, strict=cameras == "sfm")
-        if on_sfm is not None:
-            placed = on_sfm.placed
-            g = (placed.means.to(device), placed.quats.to(device), placed.scales.to(device), pred.opacities[0],
-                 pred.colors[0])
-            src_ext, src_depth = placed.extrinsics.to(device), placed.depth.to(device)
-            ext, k = _with_fallback(on_sfm, pred, ext, k)
-        refine_loss = None
-        if refine is not None:
-            r = refine_target_poses(*g, ext, k, tar[0], config=refine, lpips=lpips, backend=render_backend)
-            ext, refine_loss = r.extrinsics, [r.losses[0], r.losses[-1]] if r.losses else None
-        h, w = model.image_size
-        with torch.no_grad():
-            rgb, _ = render_views(*g, ext, k, h, w, render_backend)
-            m = target_metrics(rgb, tar[0], lpips)
-        means = summary.add(case.name, m)
-        rot_err = pos_err = None
-        used = torch.cat([src_ext, ext]).double()
-        if on_sfm is not None and on_sfm.reference != 0:  # the camera errors' world: the first source's camera, as gt's
-            used = rebase_on_first(used.cpu()).to(used.device)
-        if gt is not None and len(case.views.targets) >= MIN_ATE_TARGETS:
-            # fitted on all cameras (centres and orientations), reported on the targets
-            errors = ate(used, gt.double(), report=slice(n_src, None), fit_orientations=True)
-            rot_err, pos_err = float(errors.rotation_deg), float(errors.position)
-        names = case.scene.names
-        nearest = [min(range(n_src), key=lambda j, f=f: abs(case.views.sources[j] - f)) for f in case.views.targets]
-        base = target_metrics(src[0, nearest], tar[0], None).means()
-        absrel = absrel_all = None
-        if gt_depth is not None:
-            absrel_all = depth_absrel(src_depth.float().cpu(), gt_depth[:n_src])
-            absrel = depth_absrel(src_depth.float().cpu(), gt_depth[:n_src], sky_near[:n_src] == 0)
-        size = None if gt_depth is None else float(gt_depth[:n_src].median())
-        geo = (None, None) if gt is None else camera_errors(used, gt, n_src, size)
-        used_cameras = "sfm" if on_sfm is not None else "network"
-        res = CaseResult(case.name, [names[i] for i in case.views.sources], [names[i] for i in case.views.targets],
-                         means["psnr"], means["ssim"], means["lpips"], rot_err, pos_err, refine_loss,
-                         geo[0], geo[1], absrel, base["psnr"], base["ssim"],
-                         None if gt is None else identity_rotation_error(gt, n_src), absrel_all, used_cameras,
-                         None if on_sfm is None else sum(on_sfm.registered))
-        results.append(res)
-        if progress is not None:
-            progress(ci, res)
+            views = load_scene_views(case.scene, case.views, model.image_size, resample=resample)
+            transposed = views.transposed
+        images = views.images.to(device)
+        gt = views.cameras.extrinsics.to(device)
+    return images, gt, gt_depth, sky_near, transposed
+
+
+def _evaluate_case(model: StructSplat, case: EvalCase, summary: EvalSummary, *, align: str, cameras: str,
+                   refine: RefineConfig | None, lpips: LPIPS | None, render_backend: str, device: torch.device,
+                   resample: str) -> CaseResult:
+    """One case that is not a hold-out: the sources through the model, the targets' cameras by ``align`` (or
+    registered with SfM), optionally refined, the targets rendered and measured (added to ``summary``)."""
+    n_src = len(case.views.sources)
+    synthetic = isinstance(case.scene, SyntheticScene)
+    if cameras == "sfm" and synthetic:
+        raise ValueError(f"case {case.name!r}: a procedural scene has no photos for SfM; use cameras 'network'")
+    use_sfm = cameras == "sfm" or (cameras == "auto" and align == "ours" and not synthetic)
+    photos = _photos(case) if use_sfm else None
+    images, gt, gt_depth, sky_near, transposed = _case_images(model, case, photos, align, resample, device)
+    src, tar = images[None, :n_src], images[None, n_src:]
+    with torch.no_grad():
+        pred = model(src)
+    ext, k = _target_cameras(model, src, tar, pred, case.views.frame_order, align, gt)
+    g = (pred.means[0], pred.quats[0], pred.scales[0], pred.opacities[0], pred.colors[0])
+    src_ext, src_depth = pred.extrinsics[0], pred.depth[0]
+    on_sfm = None
+    if photos is not None:
+        on_sfm = _sfm_cameras(case, pred, photos, model.image_size, transposed, strict=cameras == "sfm")
+    if on_sfm is not None:
+        placed = on_sfm.placed
+        g = (placed.means.to(device), placed.quats.to(device), placed.scales.to(device), pred.opacities[0],
+             pred.colors[0])
+        src_ext, src_depth = placed.extrinsics.to(device), placed.depth.to(device)
+        ext, k = _with_fallback(on_sfm, pred, ext, k)
+    refine_loss = None
+    if refine is not None:
+        r = refine_target_poses(*g, ext, k, tar[0], config=refine, lpips=lpips, backend=render_backend)
+        ext, refine_loss = r.extrinsics, [r.losses[0], r.losses[-1]] if r.losses else None
+    h, w = model.image_size
+    with torch.no_grad():
+        rgb, _ = render_views(*g, ext, k, h, w, render_backend)
+        m = target_metrics(rgb, tar[0], lpips)
+    means = summary.add(case.name, m)
+    rot_err = pos_err = None
+    used = torch.cat([src_ext, ext]).double()
+    if on_sfm is not None and on_sfm.reference != 0:  # the camera errors' world: the first source's camera, as gt's
+        used = rebase_on_first(used.cpu()).to(used.device)
+    if gt is not None and len(case.views.targets) >= MIN_ATE_TARGETS:
+        # fitted on all cameras (centres and orientations), reported on the targets
+        errors = ate(used, gt.double(), report=slice(n_src, None), fit_orientations=True)
+        rot_err, pos_err = float(errors.rotation_deg), float(errors.position)
+    names = case.scene.names
+    nearest = [min(range(n_src), key=lambda j, f=f: abs(case.views.sources[j] - f)) for f in case.views.targets]
+    base = target_metrics(src[0, nearest], tar[0], None).means()
+    absrel = absrel_all = None
+    if gt_depth is not None:
+        absrel_all = depth_absrel(src_depth.float().cpu(), gt_depth[:n_src])
+        absrel = depth_absrel(src_depth.float().cpu(), gt_depth[:n_src], sky_near[:n_src] == 0)
+    size = None if gt_depth is None else float(gt_depth[:n_src].median())
+    geo = (None, None) if gt is None else camera_errors(used, gt, n_src, size)
+    used_cameras = "sfm" if on_sfm is not None else "network"
+    return CaseResult(case.name, [names[i] for i in case.views.sources], [names[i] for i in case.views.targets],
+                      means["psnr"], means["ssim"], means["lpips"], rot_err, pos_err, refine_loss,
+                      geo[0], geo[1], absrel, base["psnr"], base["ssim"],
+                      None if gt is None else identity_rotation_error(gt, n_src), absrel_all, used_cameras,
+                      None if on_sfm is None else sum(on_sfm.registered))
+
+
+def _totals(summary: EvalSummary, results: list[CaseResult], cameras: str) -> dict:
+    """The report's totals: the metric means, the means of the per-case figures (None where a case has none)
+    and, with SfM cameras, how many cases and targets SfM placed."""
     totals = summary.summary()
     for key in ("ate_rot_deg", "ate_pos", "rot_err_deg", "trans_err_rel", "depth_absrel", "depth_absrel_all",
                 "nearest_psnr", "nearest_ssim", "rot_identity_deg"):
         values = [getattr(r, key) for r in results]
         totals[key] = None if any(v is None for v in values) else sum(values) / len(values)
-    settings = {"align": align, "refine": None if refine is None else asdict(refine),
-                "scene_refine": None if scene_refine is None else {"scale": scene_refine.scale, "val": scene_refine.val,
-                                                                   "options": asdict(scene_refine.options)},
-                "model_size": list(model.image_size), "eval_size": [256, 256], "resample": resample,
-                "lpips": "vgg" if lpips is not None else "unavailable (no LPIPS weight files given)",
-                "render_backend": render_backend, "cameras": "sfm" if held and len(held) == len(cases) else cameras}
-    if held:  # one value, or the sorted values where the cases differ
-        for key, values in (("hold_every", {c.holdout.every for c in held}), ("views", {len(c.views.sources) for c in held})):
-            settings[key] = min(values) if len(values) == 1 else sorted(values)
     if cameras in ("sfm", "auto"):  # hold-out cases included
         on = [r for r in results if r.cameras == "sfm"]
         totals["cases_sfm"] = len(on)
         totals["targets_registered"] = sum(r.targets_registered or 0 for r in on)
         totals["targets_sfm"] = sum(len(r.targets) for r in on)
-    return EvalReport(results, totals, settings)
+    return totals
 
 
 _CSV_FIELDS = ("name", "sources", "targets", "psnr", "ssim", "lpips", "ate_rot_deg", "ate_pos", "rot_err_deg",

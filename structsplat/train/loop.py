@@ -437,16 +437,74 @@ def _mean_over_ranks(values: dict[str, float], info: DistInfo, device: torch.dev
 
 
 def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> TrainResult:
+    """One training run on this process: build, restore, record the run, then the steps."""
     require_strategy(config)
     run_dir = Path(config.output_dir)
     device = pick_device(config.device, info.local_rank)
     torch.manual_seed(config.seed)
-    state = None
-    if resume:
-        source = run_dir if resume is True else Path(resume)
-        if resume is True and find_latest(run_dir) is None:
-            raise ConfigError(f"--resume: {run_dir} has no checkpoint to resume from")
-        state = load_training_state(source, info.rank)
+    state = _resume_state(run_dir, resume, info)
+    net = _build(config, state, device)
+    engine = make_engine(net.module, net.params, config, info, device)
+    notes = [net.loss.note, *_precision_notes(net.amp, device)]
+    start = _restore(engine, state, config, info, device, notes) if state is not None else 0
+    wants_corr = net.head is not None or config.loss.attention_match > 0
+    model = net.model
+    data = TrainingData.from_config(config.data, model.image_size, model.aggregator.patch_size if wants_corr else None)
+    logs = MetricsLog(run_dir, resume_step=start if state else None, tensorboard=config.tensorboard,
+                      enabled=info.main)
+    notes += logs.notes
+    if info.main:
+        _write_run_files(run_dir, config, info, device, net, data, state, notes)
+    bar = _Progress(not quiet and info.main, config.steps, start)
+    emit = say or (bar.print if bar.bar is not None else log.info)
+    if info.main and not quiet:
+        for n in notes:
+            emit(n)
+    eval_cases = []
+    if config.eval_every and info.main:
+        eval_cases = held_out_cases(config.eval_data, config.eval_gap, config.data.synthetic_frames,
+                                    tuple(model.image_size), config.data.synthetic_mipmap)
+    end = config.steps if config.stop_after is None else min(config.steps, config.stop_after)
+    checkpoint, last = _steps(config, info, device, net, engine, data, logs, bar, eval_cases, run_dir, start, end,
+                              state.folder if state else None)
+    return TrainResult(run_dir, max(end, start), checkpoint, last, notes, model)
+
+
+def _resume_state(run_dir: Path, resume, info: DistInfo):
+    """The training state ``resume`` names (True: the run folder's latest checkpoint), or None."""
+    if not resume:
+        return None
+    source = run_dir if resume is True else Path(resume)
+    if resume is True and find_latest(run_dir) is None:
+        raise ConfigError(f"--resume: {run_dir} has no checkpoint to resume from")
+    return load_training_state(source, info.rank)
+
+
+@dataclass
+class _Net:
+    """What a run trains: the model, its training step (loss, autocast, geometry terms) and its parameters.
+
+    Args:
+        model: the network, on the device
+        frozen: the frozen parts (``freeze``)
+        loss: the rendering loss
+        amp: the autocast dtype (None: fp32)
+        module: the training step around the model
+        params: the trainable parameters (the model's and the correspondence head's)
+        head: the correspondence head (None without the correspondence loss)
+    """
+
+    model: StructSplat
+    frozen: Any
+    loss: StructSplatLoss
+    amp: torch.dtype | None
+    module: TrainStep
+    params: list[torch.nn.Parameter]
+    head: torch.nn.Module | None
+
+
+def _build(config: TrainConfig, state, device: torch.device) -> _Net:
+    """The model (from the checkpoint of ``state`` where resuming), frozen as configured, and its training step."""
     model = _load_model(config, state.folder if state else None).to(device)
     frozen = freeze(model, config.model.unfreeze)
     loss = StructSplatLoss(config.loss, announce=False)
@@ -467,55 +525,59 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
         params += list(head.parameters())
         if state is not None:
             load_correspondence_head(head, state.folder)
-    engine = make_engine(module, params, config, info, device)
-    start = 0
-    notes = [loss.note]
-    if amp is not None and device.type == "cpu":
-        from structsplat.runtime.cpu import cpu_info
+    return _Net(model, frozen, loss, amp, module, params, head)
 
-        if not cpu_info().bf16_native:
-            notes.append(f"precision bf16 on this CPU ({cpu_info().capability}, no native bf16) is emulated and many "
-                         "times slower than fp32: resume with --precision=fp32")
-    if state is not None:
-        engine.load_state_dict(state.optimizer)
-        engine.load_extra(state.folder)
-        start = int(state.schedule.get("step", state.step))
-        restore_rng(state.rng, device)
-        changed = _changed_keys(state.config, config.to_dict())
-        if changed:
-            notes.append(f"resuming with changed config keys: {', '.join(changed)}")
-        if state.world_size != info.world_size:
-            notes.append(f"resumed a {state.world_size}-process run on {info.world_size} processes: "
-                         "later examples differ from an uninterrupted run")
-    wants_corr = head is not None or config.loss.attention_match > 0
-    data = TrainingData.from_config(config.data, model.image_size, model.aggregator.patch_size if wants_corr else None)
-    logs = MetricsLog(run_dir, resume_step=start if state else None, tensorboard=config.tensorboard,
-                      enabled=info.main)
-    notes += logs.notes
-    if info.main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.yaml").write_text(dump_config(config))
-        (run_dir / "run.json").write_text(json.dumps({
-            "structsplat": structsplat.__version__, "torch": torch.__version__, "python": platform.python_version(),
-            "device": str(device), "world_size": info.world_size, "autocast": str(amp) if amp else "fp32",
-            "frozen": frozen, "trainable_parameters": sum(p.numel() for p in params),
-            "scenes": data.names(), "resumed_from": str(state.folder) if state else None,
-            "notes": notes}, indent=2))
-    bar = _Progress(not quiet and info.main, config.steps, start)
-    emit = say or (bar.print if bar.bar is not None else log.info)
-    if info.main and not quiet:
-        for n in notes:
-            emit(n)
-    cfg = config
-    eval_cases = []
-    if cfg.eval_every and info.main:
-        eval_cases = held_out_cases(cfg.eval_data, cfg.eval_gap, cfg.data.synthetic_frames, tuple(model.image_size),
-                                    cfg.data.synthetic_mipmap)
+
+def _precision_notes(amp: torch.dtype | None, device: torch.device) -> list[str]:
+    """A note where bf16 autocast on this CPU is emulated (many times slower than fp32)."""
+    if amp is None or device.type != "cpu":
+        return []
+    from structsplat.runtime.cpu import cpu_info
+
+    if cpu_info().bf16_native:
+        return []
+    return [f"precision bf16 on this CPU ({cpu_info().capability}, no native bf16) is emulated and many "
+            "times slower than fp32: resume with --precision=fp32"]
+
+
+def _restore(engine, state, config: TrainConfig, info: DistInfo, device: torch.device, notes: list[str]) -> int:
+    """The optimiser, the engine's extras and the RNG restored from ``state``; what differs from the saved run
+    noted. Returns the step to start from."""
+    engine.load_state_dict(state.optimizer)
+    engine.load_extra(state.folder)
+    start = int(state.schedule.get("step", state.step))
+    restore_rng(state.rng, device)
+    changed = _changed_keys(state.config, config.to_dict())
+    if changed:
+        notes.append(f"resuming with changed config keys: {', '.join(changed)}")
+    if state.world_size != info.world_size:
+        notes.append(f"resumed a {state.world_size}-process run on {info.world_size} processes: "
+                     "later examples differ from an uninterrupted run")
+    return start
+
+
+def _write_run_files(run_dir: Path, config: TrainConfig, info: DistInfo, device: torch.device, net: _Net,
+                     data: TrainingData, state, notes: list[str]) -> None:
+    """``config.yaml`` and ``run.json`` (versions, device, what is frozen and trained, scenes, notes)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.yaml").write_text(dump_config(config))
+    (run_dir / "run.json").write_text(json.dumps({
+        "structsplat": structsplat.__version__, "torch": torch.__version__, "python": platform.python_version(),
+        "device": str(device), "world_size": info.world_size, "autocast": str(net.amp) if net.amp else "fp32",
+        "frozen": net.frozen, "trainable_parameters": sum(p.numel() for p in net.params),
+        "scenes": data.names(), "resumed_from": str(state.folder) if state else None,
+        "notes": notes}, indent=2))
+
+
+def _steps(cfg: TrainConfig, info: DistInfo, device: torch.device, net: _Net, engine, data: TrainingData, logs,
+           bar: _Progress, eval_cases, run_dir: Path, start: int, end: int,
+           checkpoint: Path | None) -> tuple[Path | None, dict[str, Any]]:
+    """The optimisation steps ``start`` to ``end``: gradient accumulation, logging, held-out evaluation and
+    checkpoints. Returns the last checkpoint and the last logged record."""
+    model, module, head = net.model, net.module, net.head
     views_per_step = cfg.batch_size * cfg.grad_accum * info.world_size * (cfg.data.num_sources + cfg.data.num_targets)
     last: dict[str, Any] = {}
-    checkpoint = state.folder if state else None
     t_log, steps_since = time.perf_counter(), 0
-    end = cfg.steps if cfg.stop_after is None else min(cfg.steps, cfg.stop_after)
 
     def index(step: int, micro: int) -> int:
         return example_index(step, micro, info.rank, 0, grad_accum=cfg.grad_accum, world_size=info.world_size,
@@ -565,7 +627,7 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
             if done % cfg.ckpt_every == 0 or done == end:
                 checkpoint = save_training_checkpoint(
                     run_dir, done, model, engine.state_dict(), {"kind": "wsd", "step": done, "base_lr": cfg.optim.lr},
-                    config.to_dict(), rank=info.rank, world_size=info.world_size, device=device,
+                    cfg.to_dict(), rank=info.rank, world_size=info.world_size, device=device,
                     preset=cfg.model.preset if cfg.model.preset in PRESETS else None,
                     barrier=info.barrier if info.distributed else None, save_extra=partial(
                         _save_extra, engine, head if info.main else None))
@@ -575,4 +637,4 @@ def _train(config: TrainConfig, info: DistInfo, resume, quiet: bool, say) -> Tra
         batches.close()
         bar.close()
         logs.close()
-    return TrainResult(run_dir, max(end, start), checkpoint, last, notes, model)
+    return checkpoint, last
