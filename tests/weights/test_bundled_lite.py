@@ -84,7 +84,9 @@ def test_reconstruct_with_the_default_model_records_it(tmp_path, monkeypatch):
     refined = rec.settings["refine"]
     assert rec.settings["refine_plan"].startswith("auto") and refined["frames"] == 12 and refined["validation"] == 2
     assert refined["psnr_val_after"] >= refined["psnr_val_before"] and refined["steps"] > 0
-    assert len(rec.gaussians) == refined["gaussians_after"] <= 2 * 3 * 112 * 196
+    # the predicted Gaussians and a seed at each SfM point the two views do not see, pruned
+    assert refined["seeded"] > 0
+    assert len(rec.gaussians) == refined["gaussians_after"] <= 2 * 3 * 112 * 196 + refined["seeded"]
     assert torch.isfinite(rec.gaussians.means).all() and torch.isfinite(rec.depths).all()
     paths = rec.save(tmp_path / "out", flythrough=None)
     assert Path(paths["gaussians"]).is_file() and Path(paths["preview"]).is_file()
