@@ -60,7 +60,7 @@ class SfmOptions:
         upsample_up_to: the most frames for which ``first_octave=None`` doubles the images
         upsample_retry_below: with ``first_octave=None`` and more frames than ``upsample_up_to``, SfM runs
             again on doubled images where it registered fewer than this fraction of the frames, and the
-            result that registers more is kept: sparse photo sets need the features (10 of 17 frames of
+            result that registers more is kept: sparse photo sets need the features (11 of 17 frames of
             a wide-baseline capture registered instead of 5), a video's overlapping frames do not, so only
             a poor first run pays for the slower extraction
         exhaustive_up_to: match every pair up to this many frames, sequentially beyond (videos only;

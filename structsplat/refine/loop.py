@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 
@@ -285,7 +285,9 @@ def refine_gaussians(gaussians: Gaussians, frames: RefineFrames, options: Refine
     seeded = 0
     if opts.seed_points and frames.seeds is not None and len(frames.seeds[0]):
         seeds = seed_gaussians(*frames.seeds).to(dev)
-        start, seeded = _concat(start, seeds), len(seeds)
+        if start.sh_rest is not None:  # the seeds' higher bands start at zero
+            seeds = replace(seeds, sh_rest=start.sh_rest.new_zeros((len(seeds), *start.sh_rest.shape[1:])))
+        start, seeded = Gaussians.cat([start, seeds]), len(seeds)
     params = GaussianParams(start, opts.sh_degree)
     w2c = frames.w2c_4x4().to(dev)
     ks = frames.intrinsics.to(dev)
@@ -422,17 +424,6 @@ def refine_gaussians(gaussians: Gaussians, frames: RefineFrames, options: Refine
     return RefineResult(gaussians=g, extrinsics=ext.cpu(), record=record)
 
 
-def _concat(a: Gaussians, b: Gaussians) -> Gaussians:
-    rest = None
-    if a.sh_rest is not None or b.sh_rest is not None:
-        k = (a.sh_rest if a.sh_rest is not None else b.sh_rest).shape[1]
-        pad = [x.sh_rest if x.sh_rest is not None else torch.zeros(len(x), k, 3, dtype=x.means.dtype,
-                                                                      device=x.means.device) for x in (a, b)]
-        rest = torch.cat(pad)
-    return Gaussians(torch.cat([a.means, b.means]), torch.cat([a.quats, b.quats]), torch.cat([a.scales, b.scales]),
-                     torch.cat([a.opacities, b.opacities]), torch.cat([a.colors, b.colors]), rest)
-
-
 def _subset_state(state: dict[str, torch.Tensor], keep: torch.Tensor) -> dict[str, torch.Tensor]:
     return {k: v[keep] for k, v in state.items()}
 
@@ -446,6 +437,4 @@ def _params_from_state(state: dict[str, torch.Tensor], sh_degree: int) -> Gaussi
 
 
 def _with_extrinsics(frames: RefineFrames, ext: torch.Tensor) -> RefineFrames:
-    from dataclasses import replace
-
     return replace(frames, extrinsics=ext.to(frames.extrinsics))

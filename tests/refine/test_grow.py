@@ -170,3 +170,7 @@ def test_seed_points_join_the_start_and_are_recorded():
     plain = refine_gaussians(half, frames, replace(opts, seed_points=False))
     assert "seeded" not in plain.record
     assert res.record["psnr_val_after"] > plain.record["psnr_val_after"] + 1.0, (res.record, plain.record)
+    # given Gaussians with higher SH bands: the seeds join with theirs at zero
+    banded = replace(half, sh_rest=torch.full((len(half), 3, 3), 0.01))
+    sh = refine_gaussians(banded, frames, replace(opts, steps=2, sh_degree=1))
+    assert sh.record["seeded"] == len(right) and sh.gaussians.sh_rest.shape[1:] == (3, 3)
