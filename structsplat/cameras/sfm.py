@@ -17,7 +17,8 @@ tracks by default). :func:`two_view_sfm` then takes the verified matches from th
 pycolmap's ``estimate_two_view_geometry`` with ``compute_relative_pose`` on two pinhole cameras whose
 focal length is a prior (the network's, or 1.2× the longer side as COLMAP assumes without EXIF), and
 triangulates the inliers with OpenCV's ``triangulatePoints`` (kept only in front of both cameras,
-within 4 px and at 1° of parallax or more). The verified pairs are tried by their number of inlier
+within 4 px and at 1° of parallax or more; at least
+:data:`MIN_TWO_VIEW_POINTS` of them). The verified pairs are tried by their number of inlier
 matches, up to :data:`TWO_VIEW_TRIES`, until one triangulates: where the mapper keeps no model of more
 frames either, the best pair is often two near-identical frames. The mapper's initial-pair calls were
 the other way; they refine the focal length freely on two views, which drifts (590 for a true 400 in
@@ -40,7 +41,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-__all__ = ["SfmError", "SfmOptions", "SfmResult", "extract_and_match", "run_sfm", "two_view_sfm", "verified_pairs"]
+__all__ = ["MIN_TWO_VIEW_POINTS", "SfmError", "SfmOptions", "SfmResult", "extract_and_match", "run_sfm", "two_view_sfm", "verified_pairs"]
 
 
 class SfmError(RuntimeError):
@@ -425,6 +426,15 @@ TWO_VIEW_TRIES = 5
 most matches is often two near-identical frames (a video's neighbours) that triangulate nothing."""
 
 
+MIN_TWO_VIEW_POINTS = 30
+"""Fewest points a two-view result keeps, as many as an image needs to register against SfM points
+(:data:`structsplat.cameras.register.MIN_INLIERS`). A relative pose that only a handful of matches
+agree with is a guess, and most of those matches then fall outside the 4 px and 1° of
+:func:`_good_points`: pairs 30° and 80° apart of two facades, 56 and 38 verified matches, kept 15 and
+19 points under rotations 14° and 15° from the truth. Fewer points: the pair is not solved, and the
+views keep the network's cameras (``reconstruct``, ``eval --cameras auto``) rather than a wrong pose."""
+
+
 def _two_view_from_database(db_path: Path, files: list[str], names: list[str], sizes: list[tuple[int, int]],
                             prior_focal: float | None) -> SfmResult:
     import pycolmap
@@ -503,9 +513,9 @@ def two_view_sfm(x1: np.ndarray, x2: np.ndarray, sizes: list[tuple[int, int]], i
     hom = cv2.triangulatePoints(p1, p2, a.T, b.T)  # both in COLMAP's pixel frame, as K
     pts = (hom[:3] / hom[3]).T
     keep = _good_points(pts, a, b, ks, pose)
-    if keep.sum() < 10:
+    if keep.sum() < MIN_TWO_VIEW_POINTS:
         raise SfmError(f"structure from motion: frames {names[i]!r} and {names[j]!r} triangulate {int(keep.sum())} "
-                       "points (too little parallax)")
+                       f"points ({MIN_TWO_VIEW_POINTS} needed: too little parallax, or too few matches for their pose)")
     kept = inl[:, 0][keep]  # which of the given matches became points
     pts, a, b = pts[keep], a[keep], b[keep]
     f = len(names)

@@ -161,3 +161,32 @@ def test_exif_focal_length_is_the_prior_of_two_photos(tmp_path, fox):
     assert exif_focal(gather_frames(tmp_path), (640, 360)) is None
     _with_exif_focal(FOX / "images" / "0012.jpg", tmp_path / "0012.jpg", f35 + 5)
     assert exif_focal(gather_frames(tmp_path), (640, 360)) is None
+
+
+def _two_view_matches(n: int, seed: int = 0):
+    """``n`` exact matches of points 4–8 units in front of two 640×480 cameras 0.5 units and 10° apart."""
+    rng = np.random.default_rng(seed)
+    pts = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), rng.uniform(4, 8, n)])
+    k = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    a = np.radians(10)
+    rot = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    x1 = (pts @ k.T)[:, :2] / pts[:, 2:3]
+    c2 = pts @ rot.T + np.array([-0.5, 0, 0])
+    x2 = (c2 @ k.T)[:, :2] / c2[:, 2:3]
+    return x1, x2
+
+
+def test_a_two_view_pose_with_fewer_points_than_a_registration_needs_is_not_kept():
+    from structsplat.cameras.register import MIN_INLIERS
+    from structsplat.cameras.sfm import MIN_TWO_VIEW_POINTS, two_view_sfm
+
+    assert MIN_TWO_VIEW_POINTS >= MIN_INLIERS  # an image could register against what the pair keeps
+    sizes = [(640, 480), (640, 480)]
+    x1, x2 = _two_view_matches(MIN_TWO_VIEW_POINTS + 20)
+    sfm = two_view_sfm(x1, x2, sizes, 0, 1, ["a", "b"], 500.0)
+    assert sfm.registered == [True, True] and len(sfm.points) >= MIN_TWO_VIEW_POINTS
+    rot = sfm.extrinsics[1, :3, :3]
+    assert abs(np.degrees(np.arccos(np.clip((np.trace(rot) - 1) / 2, -1, 1))) - 10) < 0.1
+    x1, x2 = _two_view_matches(MIN_TWO_VIEW_POINTS - 5)
+    with pytest.raises(SfmError, match=f"triangulate {MIN_TWO_VIEW_POINTS - 5} points .{MIN_TWO_VIEW_POINTS} needed"):
+        two_view_sfm(x1, x2, sizes, 0, 1, ["a", "b"], 500.0)
