@@ -19,10 +19,12 @@ Prints one table (a CUDA column, a CPU column and their ratio) and, with ``--jso
   ``aten::nonzero``, and on CUDA the ``cuda*Synchronize`` runtime calls).
 - ``reconstruct.*``: ``structsplat.reconstruct`` on ``examples/fox`` with the default ``auto`` model (the
   bundled structsplat-lite where the official weights are not cached) and ``Reconstruction.save`` with a
-  ``--frames`` fly-through, after one warm-up run: the time split and the fly-through per frame with the
-  backend ``auto`` took (gsplat on CUDA).
+  ``--frames`` fly-through, after one warm-up run (``--no-reconstruct-warmup``: none): the time split and the
+  fly-through per frame with the backend ``auto`` took (gsplat on CUDA). ``--reconstruct-refine`` is
+  reconstruct's ``refine`` (default ``auto``: the lite model's 60 steps).
 - ``refine.<layout>.*``: ``bench/refine.py``'s refinement step (render, loss, backward, Adam) on the
-  lite and official layouts: gsplat on CUDA, the cpu backend on the CPU (lite only with ``--quick``).
+  lite and official layouts: gsplat on CUDA, the cpu backend on the CPU (lite only with ``--quick``); the
+  median of ``--refine-steps`` steps after ``--refine-warmup``.
 - ``gsplat.first_call_s``: the first gsplat render of the process (its CUDA extension built on first use
   and cached, or loaded from that cache); ``tests.gpu``: ``pytest -m gpu`` on this machine.
 
@@ -34,6 +36,10 @@ Usage::
 ``--quick`` takes small sizes and repeats and the ``structsplat-small`` preset (56×98) instead of the
 1.5 B one. ``--budget-s`` (default 450) skips what would start after that many seconds, so a run stays
 within 8 minutes. Exit status 1 when a parity cell is over tolerance or a cell failed, else 0.
+
+The test suite's CPU run (tests/pipeline/test_gpu_check.py) fills every row with the least work:
+``--quick --cpu-views 2 --cpu-repeat 1 --raster-repeat 1 --frames 2 --no-reconstruct-warmup
+--reconstruct-refine 2 --refine-steps 1 --refine-warmup 0``; its numbers are not measurements.
 """
 
 from __future__ import annotations
@@ -405,7 +411,8 @@ def reconstruct_rows(table: Table, frames: int) -> None:
     table.row("reconstruct.gaussians", "Gaussians written")
 
 
-def reconstruct_section(table: Table, column: str, frames: int, model: str) -> None:
+def reconstruct_section(table: Table, column: str, frames: int, model: str, warmup: bool = True,
+                        refine: str | int = "auto") -> None:
     import structsplat
     from structsplat.outputs.flythrough import FlythroughOptions
     from structsplat.render import resolve_backend
@@ -413,10 +420,11 @@ def reconstruct_section(table: Table, column: str, frames: int, model: str) -> N
     device = "cuda" if column == "cuda" else "cpu"
     try:
         with tempfile.TemporaryDirectory() as tmp:
-            warm = structsplat.reconstruct(FOX, views=2, model=model, device=device)  # CUDA init, numba, gsplat
-            warm.save(Path(tmp) / "warm", flythrough=FlythroughOptions(frames=2))
+            if warmup:  # CUDA init, numba, gsplat
+                warm = structsplat.reconstruct(FOX, views=2, model=model, device=device, refine=refine)
+                warm.save(Path(tmp) / "warm", flythrough=FlythroughOptions(frames=2))
             t0 = time.perf_counter()
-            rec = structsplat.reconstruct(FOX, views=2, model=model, device=device)
+            rec = structsplat.reconstruct(FOX, views=2, model=model, device=device, refine=refine)
             rec.save(Path(tmp) / "out", flythrough=FlythroughOptions(frames=frames))
             total = time.perf_counter() - t0
         for k in RECONSTRUCT_STEPS:
@@ -442,14 +450,15 @@ def refine_rows(table: Table) -> None:
         table.row(f"refine.{layout}.peak_gb", f"refinement, {layout} layout: peak resident memory", "GB")
 
 
-def refine_section(table: Table, column: str, quick: bool) -> None:
-    """bench/refine.py's measurement per layout, in a subprocess (gsplat on CUDA, the cpu backend on the CPU)."""
+def refine_section(table: Table, column: str, quick: bool, steps: int, warmup: int) -> None:
+    """bench/refine.py's measurement per layout, in a subprocess (gsplat on CUDA, the cpu backend on the CPU):
+    the median of ``steps`` steps after ``warmup``."""
     import json
 
     backend, device = ("gsplat", "cuda") if column == "cuda" else ("cpu", "cpu")
     for layout in REFINE_LAYOUTS[:1] if quick else REFINE_LAYOUTS:
         cmd = [sys.executable, str(ROOT / "bench" / "refine.py"), "--json", "--layouts", layout, "--backend", backend,
-               "--device", device, "--steps", "3" if quick else "10", "--warmup", "1" if quick else "3"]
+               "--device", device, "--steps", str(steps), "--warmup", str(warmup)]
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT, check=True)
             r = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -507,6 +516,14 @@ def main(argv: list[str] | None = None) -> int:
                     "quick 1)")
     ap.add_argument("--frames", type=int, default=None, help="fly-through frames (default 60; quick 4)")
     ap.add_argument("--model", default="auto", help="the reconstruct model (default auto)")
+    ap.add_argument("--reconstruct-warmup", action=argparse.BooleanOptionalAction, default=True,
+                    help="an untimed reconstruct before the timed one (default on)")
+    ap.add_argument("--reconstruct-refine", default="auto", help="reconstruct's refine: auto (default), off or a "
+                    "step count")
+    ap.add_argument("--refine-steps", type=int, default=None, help="timed bench/refine.py steps (default 10; "
+                    "quick 3)")
+    ap.add_argument("--refine-warmup", type=int, default=None, help="untimed bench/refine.py steps first "
+                    "(default 3; quick 1)")
     ap.add_argument("--budget-s", type=float, default=450.0, help="start nothing after this many seconds")
     ap.add_argument("--no-tests", action="store_true", help="do not run pytest -m gpu")
     args = ap.parse_args(argv)
@@ -517,6 +534,14 @@ def main(argv: list[str] | None = None) -> int:
     args.cpu_views = args.cpu_views or ("2,8,32" if q else "2")
     args.raster_repeat = args.raster_repeat or (1 if q else 5)
     args.frames = args.frames or (4 if q else 60)
+    args.refine_steps = args.refine_steps or (3 if q else 10)
+    args.refine_warmup = args.refine_warmup if args.refine_warmup is not None else (1 if q else 3)
+    refine = args.reconstruct_refine
+    if refine not in ("auto", "off"):
+        try:
+            refine = int(refine)
+        except ValueError:
+            ap.error(f"--reconstruct-refine {refine}: auto, off or a step count")
     preset = QUICK_PRESET if q else FULL_PRESET
     if args.device == "cuda" and not torch.cuda.is_available():
         print("gpu_check: --device cuda: torch sees no CUDA device here; use --device cpu", file=sys.stderr)
@@ -565,7 +590,7 @@ def main(argv: list[str] | None = None) -> int:
     reconstruct_rows(table, args.frames)
     for column in (["cuda"] if use_cuda else []) + ["cpu"]:
         if clock.left():
-            reconstruct_section(table, column, args.frames, args.model)
+            reconstruct_section(table, column, args.frames, args.model, args.reconstruct_warmup, refine)
         else:
             for rid in [r for r in table.rows if r.startswith("reconstruct.")]:
                 table.set(rid, column, SKIPPED)
@@ -575,7 +600,7 @@ def main(argv: list[str] | None = None) -> int:
     refine_rows(table)
     for column in (["cuda"] if use_cuda else []) + ["cpu"]:
         if clock.left():
-            refine_section(table, column, q)
+            refine_section(table, column, q, args.refine_steps, args.refine_warmup)
         print(f"refine {column} done ({clock.elapsed():.0f} s)", file=sys.stderr, flush=True)
     table.save()
 

@@ -45,7 +45,8 @@ def test_gpu_check_runs_on_the_cpu_and_writes_every_row(tmp_path):
     out = tmp_path / "check.json"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
     cmd = [sys.executable, str(SCRIPT), "--device", "cpu", "--quick", "--json", str(out), "--cpu-views", "2",
-           "--cpu-repeat", "1", "--raster-repeat", "1", "--frames", "2"]
+           "--cpu-repeat", "1", "--raster-repeat", "1", "--frames", "2", "--no-reconstruct-warmup",
+           "--reconstruct-refine", "2", "--refine-steps", "1", "--refine-warmup", "0"]  # the least work, every row
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(out.read_text())
@@ -71,6 +72,7 @@ def test_gpu_check_runs_on_the_cpu_and_writes_every_row(tmp_path):
     steps = [rows[f"reconstruct.{k}_s"]["cpu"] for k in ("load_model", "inference", "write", "flythrough")]
     assert all(isinstance(s, float) and s > 0 for s in steps), steps
     assert rows["reconstruct.total_s"]["cpu"] >= sum(steps[1:])
+    assert isinstance(rows["reconstruct.refine_s"]["cpu"], float) and rows["reconstruct.refine_s"]["cpu"] > 0
     assert rows["reconstruct.flythrough_backend"]["cpu"] == "cpu"
     assert rows["reconstruct.gaussians"]["cpu"] > 0
     assert rows["raster.tiny.fwd_ms"]["cpu_over_cuda"] is None  # no CUDA number, no ratio
