@@ -40,3 +40,22 @@ def model_calls(monkeypatch):
     monkeypatch.setattr(presets, "create_model", spy)
     monkeypatch.setattr(pipeline, "create_model", spy)
     return calls
+
+
+@pytest.fixture(scope="session")
+def apple_clip(tmp_path_factory, apple_video) -> Path:
+    """``apple.mp4`` cut to every 7th frame (frames 0, 7, …, 49: 8 frames, 0.8 s at 10 fps, H.264, full size): a
+    real video whose structure from motion costs a fraction of the 50-frame clip's, for the tests where a video
+    input goes through the product but the clip's length is not what they check."""
+    import av
+
+    out = tmp_path_factory.mktemp("apple_clip") / "apple.mp4"
+    with av.open(str(apple_video)) as src, av.open(str(out), "w") as dst:
+        stream_in = src.streams.video[0]
+        stream = dst.add_stream("libx264", rate=10)
+        stream.width, stream.height, stream.pix_fmt = stream_in.width, stream_in.height, "yuv420p"
+        for i, frame in enumerate(src.decode(stream_in)):
+            if i % 7 == 0:
+                dst.mux(stream.encode(av.VideoFrame.from_ndarray(frame.to_ndarray(format="rgb24"), format="rgb24")))
+        dst.mux(stream.encode())
+    return out

@@ -1,9 +1,9 @@
 """``batch --ray`` on a real Ray cluster of this machine: a head and a second node joined to it, one CPU
 each, on the loopback (tools/ray_local_cluster.py), the drivers as separate processes like a user's.
 
-Six inputs (four photo folders, a video, an empty video) with the small fixture model: every good
-scene written once and bit for bit as the local batch writes it, the bad one reported, the local
-batch's exit code; a worker killed with SIGKILL mid-task has its input run again on the other node;
+Six inputs (four photo folders, a video: the apple clip cut to 8 frames, an empty video) with the small
+fixture model: every good scene written once and bit for bit as the local batch writes it, the bad one
+reported, the local batch's exit code; a worker killed with SIGKILL mid-task has its input run again on the other node;
 the same command again recomputes nothing; ``--gather``; Ctrl-C with a cluster the batch started.
 The clusters are torn down by their fixtures, and no process of them may survive.
 """
@@ -48,7 +48,7 @@ def cluster():
 
 
 @pytest.fixture(scope="module")
-def inputs(tmp_path_factory, fox, apple_video) -> list[Path]:
+def inputs(tmp_path_factory, fox, apple_clip) -> list[Path]:
     root = tmp_path_factory.mktemp("in")
     shots = sorted(fox.iterdir())
     out = []
@@ -58,7 +58,7 @@ def inputs(tmp_path_factory, fox, apple_video) -> list[Path]:
         for p in shots[2 * k: 2 * k + 2]:
             shutil.copy(p, folder / p.name)
         out.append(folder)
-    shutil.copy(apple_video, root / "apple.mp4")
+    shutil.copy(apple_clip, root / "apple.mp4")
     (root / "broken.mp4").write_bytes(b"")
     return [*out, root / "apple.mp4", root / "broken.mp4"]
 

@@ -70,9 +70,9 @@ def test_folder_to_every_output(tmp_path, fox, small_checkpoint):
     assert set(report["timings"]) >= {"decode", "inference", "write", "flythrough"}
 
 
-def test_video_input_with_sharp_sampling_and_pruning(tmp_path, apple_video, small_checkpoint):
+def test_video_input_with_sharp_sampling_and_pruning(tmp_path, apple_clip, small_checkpoint):
     out = tmp_path / "apple"
-    result = _run(apple_video, "--out", out, "--model", small_checkpoint, "--views", 3, "--strategy", "sharp",
+    result = _run(apple_clip, "--out", out, "--model", small_checkpoint, "--views", 3, "--strategy", "sharp",
                   "--no-flythrough", "--no-colmap", "--max-gaussians", 5000, "--border", 2, "--quiet")
     assert result.exit_code == 0, result.output
     assert not (out / "flythrough.mp4").exists() and not (out / "colmap").exists()
