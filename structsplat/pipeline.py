@@ -5,6 +5,7 @@ both call :func:`reconstruct` and :meth:`Reconstruction.save`. Steps: gather can
 sample views, decode, resize to the model size (portrait sets transposed), one forward pass,
 post-process (prune, transpose back), then write every output into a temporary folder that is
 renamed into place at the end, so a killed run leaves no half-written output folder.
+:func:`load_reconstruction` reads such a folder back (for ``structsplat refine``).
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ from structsplat.formats.cameras import ViewMeta, write_cameras_json
 from structsplat.formats.colmap import write_colmap_text
 from structsplat.formats.depth import robust_near_far, write_depth_maps
 from structsplat.formats.nerfstudio import write_transforms_json
-from structsplat.inputs.frames import Frame
+from structsplat.formats.scene import load_scene, read_report
+from structsplat.inputs.frames import Frame, load_image
 from structsplat.inputs.preprocess import preprocess_images
 from structsplat.inputs.video import VideoError
 from structsplat.models.postprocess import PruneOptions, prune_mask, transpose_scene
@@ -726,6 +728,42 @@ def _report(rec: Reconstruction, written: dict[str, str], failures: dict[str, st
         "units": "model units (scale-free); world frame = first view's camera; OpenCV axes",
         "versions": versions(), "timings": rec.timings,
     }
+
+
+def load_reconstruction(folder: str | os.PathLike) -> Reconstruction:
+    """A scene folder written by :meth:`Reconstruction.save` read back: ``gaussians.ply`` (or ``scene.spz``),
+    ``cameras.json``, ``views/``, ``depth/*.npy`` (zeros where absent) and ``report.json`` (frames, model,
+    settings).
+
+    Args:
+        folder: the scene folder
+
+    Returns:
+        The reconstruction, on the CPU, without ``frame_source``, weights or timings.
+
+    Raises:
+        StructsplatError: not a scene folder, or a view or ``report.json`` is missing or unreadable.
+    """
+    root = Path(folder)
+    if not root.is_dir():
+        raise StructsplatError(f"{root}: not a scene folder")
+    report = read_report(root)
+    gaussians, cameras = load_scene(root, cameras=root / "cameras.json" if (root / "cameras.json").is_file() else None)
+    views, depths = [], []
+    for name in cameras.names:
+        png = root / "views" / f"{name}.png"
+        if not png.is_file():
+            raise StructsplatError(f"{png}: the view is missing (refine needs the scene's views/)")
+        views.append(torch.from_numpy(load_image(png)).permute(2, 0, 1))
+        npy = root / "depth" / f"{name}.npy"
+        depths.append(torch.from_numpy(np.load(npy)).float() if npy.is_file()
+                      else torch.zeros(cameras.height, cameras.width))
+    frames = [Frame(source=Path(f["source"]), index=int(f["index"]), timestamp=f.get("timestamp"), name=f["name"],
+                    video=bool(f.get("video", False)), reason=f.get("reason", ""), score=f.get("score"))
+              for f in report.get("frames", [])]
+    return Reconstruction(gaussians=gaussians, cameras=cameras, depths=torch.stack(depths), views=torch.stack(views),
+                          frames=frames, model=str(report.get("model", "unknown")), transposed=bool(report.get("transposed")),
+                          settings=dict(report.get("settings", {})), timings={})
 
 
 def summary(rec: Reconstruction, paths: dict[str, str]) -> dict:

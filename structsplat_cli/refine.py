@@ -45,9 +45,9 @@ def refine(
     def job(reporter):
         from dataclasses import replace
 
-        from structsplat.pipeline import dumps, resolve_device, summary
+        from structsplat.pipeline import dumps, load_reconstruction, resolve_device, summary
         from structsplat.refine.loop import RefineOptions
-        from structsplat.refine.saved import default_frames_input, frames_for_scene, load_reconstruction
+        from structsplat.refine.saved import default_frames_input, frames_for_scene
         from structsplat.refine.scene import refine_reconstruction
 
         rec = load_reconstruction(scene)

@@ -42,11 +42,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
 
 #: Upward imports the layout still has, each with its reason. An entry goes when its import goes (a test
 #: fails on an entry whose import is gone, so the list cannot outlive it).
-KNOWN_UPWARD = {
-    ("structsplat.refine.saved", "structsplat.pipeline"):
-        "load_reconstruction builds the pipeline's Reconstruction from a saved folder (a function-level "
-        "import); it belongs above refine and moves when refine/ is next reworked",
-}
+KNOWN_UPWARD: dict[tuple[str, str], str] = {}
 
 #: What the package root may hold besides the packages: the public API and the composition.
 ROOT_MODULES = {"__init__.py", "types.py", "errors.py", "pipeline.py"}
@@ -171,17 +167,34 @@ def test_no_import_circle():
     assert cycle is None, "import circle: " + " -> ".join(cycle)
 
 
+def _upward(graph: dict[str, set[str]], known) -> list[str]:
+    """The imports of ``graph`` that reach a higher layer and are not in ``known``, one line each."""
+    return [f"{name} ({LAYERS[_layer(name)][0]}) imports {target} ({LAYERS[_layer(target)][0]})"
+            for name, targets in sorted(graph.items()) if not _is_alias(name)
+            for target in sorted(targets) if not _is_alias(target) and _layer(target) > _layer(name)
+            and (name, target) not in known]
+
+
+def _gone(graph: dict[str, set[str]], known) -> list[str]:
+    """The entries of ``known`` whose import ``graph`` no longer has."""
+    return [f"{a} -> {b}" for a, b in known if b not in graph.get(a, ())]
+
+
+def test_the_upward_check_reports_an_unlisted_upward_import():
+    graph = {"structsplat.refine.saved": {"structsplat.pipeline", "structsplat.formats.scene"}}
+    assert _upward(graph, {}) == ["structsplat.refine.saved (refine) imports structsplat.pipeline (pipeline)"]
+    listed = {("structsplat.refine.saved", "structsplat.pipeline"): "why"}
+    assert _upward(graph, listed) == [] and _gone(graph, listed) == []
+    assert _gone({"structsplat.refine.saved": set()}, listed) == ["structsplat.refine.saved -> structsplat.pipeline"]
+
+
 def test_no_module_imports_a_higher_layer():
-    upward = [f"{name} ({LAYERS[_layer(name)][0]}) imports {target} ({LAYERS[_layer(target)][0]})"
-              for name, targets in sorted(_graph().items()) if not _is_alias(name)
-              for target in sorted(targets) if not _is_alias(target) and _layer(target) > _layer(name)
-              and (name, target) not in KNOWN_UPWARD]
+    upward = _upward(_graph(), KNOWN_UPWARD)
     assert not upward, "\n".join(upward)
 
 
 def test_known_upward_imports_still_exist():
-    graph = _graph()
-    gone = [f"{a} -> {b}" for a, b in KNOWN_UPWARD if b not in graph.get(a, ())]
+    gone = _gone(_graph(), KNOWN_UPWARD)
     assert not gone, f"remove from KNOWN_UPWARD: {gone}"
 
 

@@ -2,11 +2,14 @@
 
 A scene is a ``reconstruct`` output folder (``gaussians.ply``, or ``scene.spz`` where no PLY was
 exported, + ``cameras.json``), or a Gaussians file (PLY or SPZ) plus a cameras file
-(``cameras.json``, nerfstudio ``transforms.json`` or a COLMAP text folder).
+(``cameras.json``, nerfstudio ``transforms.json`` or a COLMAP text folder). :func:`read_report` reads
+the folder's ``report.json`` (what ``structsplat refine`` and :func:`structsplat.pipeline.load_reconstruction`
+take from it: the inputs, the frames, the model and the settings).
 """
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -18,7 +21,7 @@ from structsplat.formats.ply import read_ply
 from structsplat.formats.spz import read_spz
 from structsplat.types import Cameras, Gaussians
 
-__all__ = ["load_scene"]
+__all__ = ["load_scene", "read_report"]
 
 
 def load_scene(scene: str | os.PathLike | None = None, *, ply: str | os.PathLike | None = None,
@@ -66,3 +69,18 @@ def _is_nerfstudio(path: Path) -> bool:
     except OSError:
         return False
     return '"frames"' in head and '"transform_matrix"' in head
+
+
+def read_report(folder: str | os.PathLike) -> dict:
+    """The ``report.json`` of a scene folder written by ``reconstruct``, as a dict.
+
+    Raises:
+        StructsplatError: the file is missing or is not JSON (the message names it).
+    """
+    path = Path(folder) / "report.json"
+    if not path.is_file():
+        raise StructsplatError(f"{path}: not found (refine takes a folder written by structsplat reconstruct)")
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise StructsplatError(f"{path}: not readable JSON ({str(exc).splitlines()[0]})") from None

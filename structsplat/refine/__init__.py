@@ -3,7 +3,7 @@
 :func:`refine_gaussians` (:mod:`.loop`) is the optimisation; :mod:`.frames` builds the frames it fits
 (SfM frames in the scene's world, or a reconstruction's own views); :mod:`.params` is the trainable
 form (log-scales, logits, SH, pose deltas); :mod:`.scene` refines a whole reconstruction and decides
-what ``--refine auto`` does; :mod:`.saved` reads a scene folder back for ``structsplat refine``.
+what ``--refine auto`` does; :mod:`.saved` finds the frames of a saved scene for ``structsplat refine``.
 
 The package is callable: ``structsplat.refine(rec, ...)`` is :func:`refine` (the public API promised
 by the project; the module's class is swapped for a callable one at the end of this file, because a
@@ -29,7 +29,7 @@ def refine(rec, frames=None, *, steps: int = 300, seconds: float | None = None, 
 
     Args:
         rec: the reconstruction (from :func:`structsplat.reconstruct`, or read back with
-            :func:`structsplat.refine.saved.load_reconstruction`)
+            :func:`structsplat.pipeline.load_reconstruction`)
         frames: None (the SfM frames ``reconstruct`` placed it with, else its own views), an input (a photo
             folder, glob, list or video: SfM over it, brought onto the scene by its views) or
             :class:`RefineFrames`

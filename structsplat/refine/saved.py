@@ -1,16 +1,15 @@
-"""``structsplat refine SCENE --out NEW``: a saved scene folder refined into a new one.
+"""``structsplat refine SCENE --out NEW``: the frames a saved scene folder is refined on.
 
-The scene is read back as a :class:`~structsplat.pipeline.Reconstruction` (:func:`load_reconstruction`:
-``gaussians.ply``, ``cameras.json``, ``views/``, ``depth/*.npy`` and ``report.json``). Its frames come from
-SfM over an input (:func:`frames_for_scene`): ``--frames INPUT``, else the folder of the photos (or the
-video) its ``report.json`` names. SfM's world is brought onto the scene's by the similarity that takes
-the scene's views, found among the SfM frames by name, onto their saved cameras (centres and
-orientations, :func:`structsplat.geometry.alignment.sim3_from_poses`); at least two views must register.
+The scene is read back by :func:`structsplat.pipeline.load_reconstruction` (the pipeline owns the folder
+it writes). Its frames come from SfM over an input (:func:`frames_for_scene`): ``--frames INPUT``, else
+the folder of the photos (or the video) its ``report.json`` names (:func:`default_frames_input`). SfM's
+world is brought onto the scene's by the similarity that takes the scene's views, found among the SfM
+frames by name, onto their saved cameras (centres and orientations,
+:func:`structsplat.geometry.alignment.sim3_from_poses`); at least two views must register.
 """
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
@@ -18,66 +17,22 @@ import numpy as np
 import torch
 
 from structsplat.errors import StructsplatError
-from structsplat.inputs.frames import Frame, load_image
+from structsplat.formats.scene import read_report
+from structsplat.inputs.frames import IMAGE_EXTENSIONS
 
 from .frames import RefineFrames, Similarity, frames_from_sfm
 
-__all__ = ["default_frames_input", "frames_for_scene", "load_reconstruction"]
-
-
-def _report(folder: Path) -> dict:
-    path = folder / "report.json"
-    if not path.is_file():
-        raise StructsplatError(f"{path}: not found (refine takes a folder written by structsplat reconstruct)")
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise StructsplatError(f"{path}: not readable JSON ({str(exc).splitlines()[0]})") from None
-
-
-def load_reconstruction(folder: str | os.PathLike):
-    """A scene folder written by ``reconstruct`` read back (module doc).
-
-    Args:
-        folder: the scene folder
-
-    Returns:
-        The :class:`~structsplat.pipeline.Reconstruction` (no ``frame_source``).
-    """
-    from structsplat.formats.scene import load_scene
-    from structsplat.pipeline import Reconstruction
-
-    root = Path(folder)
-    if not root.is_dir():
-        raise StructsplatError(f"{root}: not a scene folder")
-    report = _report(root)
-    gaussians, cameras = load_scene(root, cameras=root / "cameras.json" if (root / "cameras.json").is_file() else None)
-    views, depths = [], []
-    for name in cameras.names:
-        png = root / "views" / f"{name}.png"
-        if not png.is_file():
-            raise StructsplatError(f"{png}: the view is missing (refine needs the scene's views/)")
-        views.append(torch.from_numpy(load_image(png)).permute(2, 0, 1))
-        npy = root / "depth" / f"{name}.npy"
-        depths.append(torch.from_numpy(np.load(npy)).float() if npy.is_file()
-                      else torch.zeros(cameras.height, cameras.width))
-    frames = [Frame(source=Path(f["source"]), index=int(f["index"]), timestamp=f.get("timestamp"), name=f["name"],
-                    video=bool(f.get("video", False)), reason=f.get("reason", ""), score=f.get("score"))
-              for f in report.get("frames", [])]
-    return Reconstruction(gaussians=gaussians, cameras=cameras, depths=torch.stack(depths), views=torch.stack(views),
-                          frames=frames, model=str(report.get("model", "unknown")), transposed=bool(report.get("transposed")),
-                          settings=dict(report.get("settings", {})), timings={})
+__all__ = ["default_frames_input", "frames_for_scene"]
 
 
 def default_frames_input(folder: str | os.PathLike) -> str:
     """The input a scene's ``report.json`` names: its video, or the folder holding its photos."""
-    report = _report(Path(folder))
+    report = read_report(folder)
     inputs = [Path(p) for p in report.get("inputs", [])]
     if not inputs:
         raise StructsplatError(f"{Path(folder) / 'report.json'}: names no inputs; give --frames INPUT")
     parents = {p.parent for p in inputs}
-    if len(set(inputs)) == 1 and inputs[0].suffix.lower() not in (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif",
-                                                                     ".tiff"):
+    if len(set(inputs)) == 1 and inputs[0].suffix.lower() not in IMAGE_EXTENSIONS:
         return str(inputs[0])  # one video
     if len(parents) != 1:
         raise StructsplatError(f"{Path(folder) / 'report.json'}: its inputs lie in several folders; give --frames INPUT")
