@@ -84,13 +84,13 @@ class Frame:
 
 # --- image decoding -----------------------------------------------------------------------------
 
-_SIGNATURES = {
-    ".jpg": (b"\xff\xd8\xff",), ".jpeg": (b"\xff\xd8\xff",), ".png": (b"\x89PNG\r\n\x1a\n",),
-    ".bmp": (b"BM",), ".tif": (b"II*\x00", b"MM\x00*"), ".tiff": (b"II*\x00", b"MM\x00*"),
-}
+#: The kind of image each file ending promises (:func:`_kind_of` says what the bytes are).
+_EXTENSION_KINDS = {".jpg": "jpeg", ".jpeg": "jpeg", ".png": "png", ".webp": "webp", ".tif": "tiff",
+                    ".tiff": "tiff", ".bmp": "bmp"}
 
 
 def _kind_of(data: bytes) -> str | None:
+    """The image kind of a file from its signature (its first 12 bytes suffice), or None."""
     if data.startswith(b"\xff\xd8\xff"):
         return "jpeg"
     if data.startswith(b"\x89PNG\r\n\x1a\n"):
@@ -104,12 +104,13 @@ def _kind_of(data: bytes) -> str | None:
     return None
 
 
-def _jpeg_has_end(data: bytes) -> bool:
-    """Whether the main image of a JPEG ends with its EOI marker, wherever that is in the file.
+def _jpeg_segments(data: bytes):
+    """The marker segments of a JPEG's header in file order, as (marker, offset of its FF byte).
 
-    Segments are skipped by their lengths up to the first start-of-scan (so an EXIF thumbnail's
-    own EOI is not mistaken for the image's); after it, entropy-coded data never holds FF D9, so
-    the first FF D9 is the image's end. Data after it (e.g. a phone's motion-photo video) is fine.
+    The one walk over a JPEG's header (size, EXIF orientation, end marker). Segments are skipped by their
+    lengths; fill bytes (FF FF) and the markers that have no length (TEM, RST0-7, SOI) are stepped over.
+    The walk ends after the first start of scan (SOS, FF DA) or end of image (EOI, FF D9), both yielded,
+    at a byte that is no marker, or where the data runs out (a truncated file, or the head of one).
     """
     pos = 2
     while pos + 4 <= len(data) and data[pos] == 0xFF:
@@ -117,10 +118,26 @@ def _jpeg_has_end(data: bytes) -> bool:
         if marker == 0xFF:  # fill byte
             pos += 1
             continue
-        if marker == 0xDA:
-            return data.find(b"\xff\xd9", pos) != -1
+        if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # no length follows
+            pos += 2
+            continue
+        yield marker, pos
+        if marker in (0xD9, 0xDA):
+            return
         (length,) = struct.unpack(">H", data[pos + 2:pos + 4])
         pos += 2 + length
+
+
+def _jpeg_has_end(data: bytes) -> bool:
+    """Whether the main image of a JPEG ends with its EOI marker, wherever that is in the file.
+
+    Segments are skipped by their lengths up to the first start-of-scan (so an EXIF thumbnail's
+    own EOI is not mistaken for the image's); after it, entropy-coded data never holds FF D9, so
+    the first FF D9 is the image's end. Data after it (e.g. a phone's motion-photo video) is fine.
+    """
+    for marker, pos in _jpeg_segments(data):
+        if marker == 0xDA:
+            return data.find(b"\xff\xd9", pos) != -1
     return False
 
 
@@ -135,8 +152,7 @@ def _check_image_bytes(path: Path, head: bytes, tail: bytes, size: int, read_all
     kind = _kind_of(head)
     if kind is None:
         return f"it is not an image despite its {path.suffix} name (unknown file signature)"
-    expected = {".jpg": "jpeg", ".jpeg": "jpeg", ".png": "png", ".webp": "webp", ".tif": "tiff",
-                ".tiff": "tiff", ".bmp": "bmp"}.get(path.suffix.lower())
+    expected = _EXTENSION_KINDS.get(path.suffix.lower())
     if expected is not None and expected != kind:
         return f"its content is {kind.upper()} but its name says {path.suffix}"
     if kind == "jpeg" and b"\xff\xd9" not in tail.rstrip(b"\x00\r\n ") and (
@@ -180,17 +196,11 @@ def exif_orientation(data: bytes) -> int:
     kind = _kind_of(data[:16])
     if kind == "tiff":
         return _tiff_orientation(data)
-    if kind == "jpeg":
-        pos = 2
-        while pos + 4 <= len(data) and data[pos] == 0xFF:
-            marker = data[pos + 1]
-            if marker in (0xD9, 0xDA):  # end of image / start of scan: no EXIF after this
-                break
-            (length,) = struct.unpack(">H", data[pos + 2:pos + 4])
-            segment = data[pos + 4:pos + 2 + length]
-            if marker == 0xE1 and segment.startswith(b"Exif\x00\x00"):
-                return _tiff_orientation(segment[6:])
-            pos += 2 + length
+    if kind == "jpeg":  # EXIF sits in an APP1 segment before the first scan
+        for marker, pos in _jpeg_segments(data):
+            if marker == 0xE1 and data[pos + 4:pos + 10] == b"Exif\x00\x00":
+                (length,) = struct.unpack(">H", data[pos + 2:pos + 4])
+                return _tiff_orientation(data[pos + 10:pos + 2 + length])
         return 1
     if kind == "png":
         pos = 8
@@ -228,25 +238,23 @@ def _apply_orientation(image: np.ndarray, orientation: int) -> np.ndarray:
 
 
 def _encoded_size(data: bytes) -> tuple[int, int] | None:
-    """(height, width) as stored (before EXIF orientation), from a JPEG's SOF or a PNG's IHDR."""
+    """(height, width) as stored (before EXIF orientation), from a JPEG's SOF or a PNG's IHDR.
+
+    None for other kinds, and where ``data`` (a whole file or its head) holds no such header: a JPEG's
+    start of frame comes before its first scan (baseline SOF0, progressive SOF2, ...; DHT, JPG and DAC
+    share the marker range and are not frames).
+    """
     kind = _kind_of(data[:16])
-    if kind == "png" and data[12:16] == b"IHDR":
+    if kind == "png" and data[12:16] == b"IHDR" and len(data) >= 24:
         w, h = struct.unpack(">II", data[16:24])
         return h, w
     if kind == "jpeg":
-        pos = 2
-        while pos + 9 <= len(data) and data[pos] == 0xFF:
-            marker = data[pos + 1]
-            if marker == 0xFF:
-                pos += 1
-                continue
+        for marker, pos in _jpeg_segments(data):
             if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+                if pos + 9 > len(data):
+                    return None
                 h, w = struct.unpack(">HH", data[pos + 5:pos + 9])
                 return h, w
-            if marker == 0xDA:
-                break
-            (length,) = struct.unpack(">H", data[pos + 2:pos + 4])
-            pos += 2 + length
     return None
 
 
@@ -509,26 +517,6 @@ def with_reason(frame: Frame, reason: str, score: float | None = None) -> Frame:
 _HEAD_BYTES = 1 << 18  # image_size reads this much first; headers and EXIF sit there
 
 
-def _jpeg_size(data: bytes) -> tuple[int, int] | None:
-    pos = 2
-    while pos + 9 <= len(data):
-        if data[pos] != 0xFF:
-            return None
-        marker = data[pos + 1]
-        if marker == 0xFF:
-            pos += 1
-            continue
-        if 0xD0 <= marker <= 0xD9 or marker == 0x01:
-            pos += 2
-            continue
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-            h, w = struct.unpack(">HH", data[pos + 5:pos + 9])
-            return h, w
-        (length,) = struct.unpack(">H", data[pos + 2:pos + 4])
-        pos += 2 + length
-    return None
-
-
 def image_size(path: str | os.PathLike[str]) -> tuple[int, int]:
     """(height, width) of an image as :func:`load_image` returns it, from the header where possible.
 
@@ -540,15 +528,10 @@ def image_size(path: str | os.PathLike[str]) -> tuple[int, int]:
     """
     with open(path, "rb") as f:
         data = f.read(_HEAD_BYTES)
-        whole = len(data) < _HEAD_BYTES
-        size = None
-        if data.startswith(b"\x89PNG\r\n\x1a\n") and data[12:16] == b"IHDR":
-            w, h = struct.unpack(">II", data[16:24])
-            size = (h, w)
-            complete = whole or b"IDAT" in data  # every chunk that may hold EXIF is in the head
-        elif data.startswith(b"\xff\xd8\xff"):
-            size = _jpeg_size(data)  # found in the head: the segments before it (EXIF) are too
-            complete = True
+        size = _encoded_size(data)
+        # complete: every part that may hold EXIF is in the head. A JPEG's SOF found there follows its
+        # EXIF segment; a PNG's eXIf chunk comes before its first IDAT.
+        complete = len(data) < _HEAD_BYTES or _kind_of(data[:16]) == "jpeg" or b"IDAT" in data
         if size is not None and not complete:
             data += f.read()
     if size is None:

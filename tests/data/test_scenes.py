@@ -24,7 +24,7 @@ from structsplat.data.scenes import (
 from structsplat.formats.cameras import CamerasFileError, ViewMeta, write_cameras_json
 from structsplat.formats.colmap import write_colmap_text
 from structsplat.formats.nerfstudio import write_transforms_json
-from structsplat.inputs.frames import image_size, load_image
+from structsplat.inputs.frames import FramesError, _encoded_size, image_size, load_image
 from structsplat.types import Cameras
 
 REPO = Path(__file__).resolve().parents[2]
@@ -192,6 +192,35 @@ def test_image_size_from_headers_with_exif(tmp_path):
     for name in ("rot.jpg", "plain.jpg", "a.png", "b.bmp", "big.png"):
         assert image_size(tmp_path / name) == load_image(tmp_path / name).shape[:2], name
     assert image_size(tmp_path / "rot.jpg") == (40, 24)
+
+
+def _with_exif(jpeg: bytes, orientation: int) -> bytes:
+    """The JPEG with an APP1 EXIF segment holding ``orientation`` right after its SOI (before its SOF)."""
+    entry = struct.pack(">HHIHH", 0x0112, 3, 1, orientation, 0)
+    payload = b"Exif\x00\x00MM\x00\x2a" + struct.pack(">IH", 8, 1) + entry + struct.pack(">I", 0)
+    return jpeg[:2] + b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload + jpeg[2:]
+
+
+def test_jpeg_size_progressive_fill_bytes_and_truncated(tmp_path):
+    img = np.zeros((24, 40, 3), np.uint8)
+    img[:5, :7] = 200
+    progressive = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1].tobytes()
+    sof2 = progressive.find(b"\xff\xc2")
+    assert sof2 > 0 and b"\xff\xc0" not in progressive[:sof2]  # SOF2, no baseline frame header
+    (tmp_path / "prog.jpg").write_bytes(_with_exif(progressive, 6))
+    assert image_size(tmp_path / "prog.jpg") == (40, 24) == load_image(tmp_path / "prog.jpg").shape[:2]
+    # fill bytes and a marker without a length (TEM) between segments are stepped over
+    assert _encoded_size(progressive[:2] + b"\xff\xff\xff\x01" + progressive[2:]) == (24, 40)
+    exif = _with_exif(progressive, 6)
+    at = exif.find(b"\xff\xc2")
+    assert _encoded_size(exif[:at + 9]) == (24, 40)  # the head up to the SOF's size fields is enough
+    for cut in (at + 8, at + 3, 20):  # inside the SOF, at its marker, inside the EXIF segment
+        assert _encoded_size(exif[:cut]) is None, cut
+    (tmp_path / "cut.jpg").write_bytes(exif[:at + 3])
+    with pytest.raises(FramesError, match="cut.jpg: the JPEG is truncated"):
+        image_size(tmp_path / "cut.jpg")  # no size in the header: decoded, and refused as load_image does
+    png = cv2.imencode(".png", img)[1].tobytes()
+    assert _encoded_size(png[:24]) == (24, 40) and _encoded_size(png[:20]) is None
 
 
 def test_eval_annotations_official_form(tmp_path):
