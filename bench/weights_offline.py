@@ -37,7 +37,7 @@ def main() -> None:
 
     from structsplat.errors import CheckpointError
     from structsplat.weights.sources import hub_reachable, resolve
-    from structsplat_cli.main import app
+    from structsplat_cli.app import app
 
     cache = Path(tempfile.mkdtemp(prefix="structsplat_bench_cache_"))
     offline = {**os.environ, "HF_HUB_OFFLINE": "1"}

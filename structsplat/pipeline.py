@@ -265,9 +265,11 @@ def reconstruct(inputs: str | os.PathLike, *, views: int | str = 2, strategy: st
     per_view = head_view_by_view(dev, dt, low_memory)
     pred = _infer(net, pre.images, dev, dt, len(chosen), per_view, reporter, timings)
 
+    t3 = time.perf_counter()
     placed = _place(pred, prepared, pre, cameras, loaded, timings)
     prune = prune or PruneOptions()
     gaussians, cams, depths, views_t = _pruned_and_oriented(placed, pre, prune, net.config.head.gaussians_per_pixel)
+    timings["place"] = time.perf_counter() - t3
     names = [f.name for f in chosen]
     settings = {"views": len(chosen), "views_asked": views, "strategy": strategy, "start": start, "end": end, "every": every,
                 "device": str(dev), "dtype": str(dt).removeprefix("torch."),

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import platform
-from importlib.metadata import PackageNotFoundError, version
 
 import typer
 from rich.console import Console
@@ -22,6 +21,8 @@ KEY_PACKAGES = [
 
 
 def _version(dist: str) -> str | None:
+    from importlib.metadata import PackageNotFoundError, version  # not at import: 0.1 s of every command
+
     try:
         return version(dist)
     except PackageNotFoundError:

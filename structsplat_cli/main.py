@@ -1,63 +1,38 @@
-"""The ``structsplat`` typer application: one small module per command."""
+"""The ``structsplat`` entry point: the allocator's re-run first, then the typer application.
+
+The heavy commands run once more under a preloaded allocator (:mod:`structsplat.runtime.allocator`).
+Whether to do so needs the argument list only, so it is decided before typer and the commands' modules
+(:mod:`structsplat_cli.app`) are imported: the process that re-runs itself imports neither. The re-run
+process imports them, and a heavy command the pipeline (torch) too, with the garbage collector paused,
+and freezes what is alive when the command ends (:mod:`structsplat_cli.startup`). The pipeline is
+imported up front because every heavy command needs it and its first import would otherwise fall in an
+option check, outside the pause.
+``python -m structsplat_cli.main`` (as under ``torchrun``) runs :func:`main` too.
+"""
 
 from __future__ import annotations
 
-import typer
-
-import structsplat
-from structsplat_cli.batch import batch
-from structsplat_cli.eval import eval_command
-from structsplat_cli.info import info
-from structsplat_cli.reconstruct import reconstruct
-from structsplat_cli.refine import refine
-from structsplat_cli.render import render
-from structsplat_cli.train import TRAIN_CONTEXT, train
-from structsplat_cli.view import view
-from structsplat_cli.weights import app as weights_app
-
-app = typer.Typer(
-    name="structsplat",
-    help="Feed-forward 3D Gaussian Splatting from uncalibrated photos or video.",
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
-)
-
-
-def _version_callback(value: bool) -> None:
-    if value:
-        print(f"structsplat {structsplat.__version__}")
-        raise typer.Exit()
-
-
-@app.callback()
-def _root(
-    version: bool = typer.Option(False, "--version", callback=_version_callback, is_eager=True,
-                                 help="Print the version and exit."),
-) -> None:
-    """Feed-forward 3D Gaussian Splatting from uncalibrated photos or video."""
-
-
-app.command("info")(info)
-app.command("reconstruct")(reconstruct)
-app.command("refine")(refine)
-app.command("render")(render)
-app.command("batch")(batch)
-app.command("train", context_settings=TRAIN_CONTEXT)(train)
-app.command("eval")(eval_command)
-app.command("view")(view)
-app.add_typer(weights_app, name="weights")
+import sys
 
 
 def main() -> None:
-    import sys
-
+    """Run ``structsplat`` with ``sys.argv``: a heavy command re-runs under the allocator first."""
     from structsplat.runtime.allocator import HEAVY_COMMANDS, rerun_under_preload
 
     args = sys.argv[1:]
-    if args and args[0] in HEAVY_COMMANDS:
+    heavy = bool(args) and args[0] in HEAVY_COMMANDS
+    if heavy:
         rerun_under_preload(args)
-    app()
+    from structsplat_cli.startup import freeze_for_exit, imports_frozen
+
+    with imports_frozen():
+        if heavy:
+            import structsplat.pipeline  # noqa: F401  (torch, the models, the stages)
+        from structsplat_cli.app import app
+    try:
+        app()
+    finally:
+        freeze_for_exit()
 
 
 if __name__ == "__main__":

@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 import structsplat
 from structsplat.runtime import allocator
-from structsplat_cli.main import app
+from structsplat_cli.app import app
 
 runner = CliRunner()
 LINUX_WHEEL = sys.platform.startswith("linux") and platform.machine() in ("x86_64", "aarch64")

@@ -12,7 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from structsplat.errors import CheckpointError, PartialOutputError, StructsplatError
-from structsplat_cli.main import app
+from structsplat_cli.app import app
 
 runner = CliRunner()
 FOX = Path(__file__).parents[1] / "examples" / "fox" / "images"

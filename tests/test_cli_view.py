@@ -23,7 +23,7 @@ from typer.testing import CliRunner
 from structsplat.formats.cameras import ViewMeta, write_cameras_json
 from structsplat.formats.spz import write_spz
 from structsplat.outputs.viewer import write_viewer
-from structsplat_cli.main import app
+from structsplat_cli.app import app
 
 sys.path.insert(0, str(Path(__file__).resolve().parent / "io"))
 from io_helpers import random_cameras, random_gaussians  # noqa: E402

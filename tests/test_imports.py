@@ -53,6 +53,55 @@ def test_cli_help_imports_no_torch(tmp_path):
     assert not _absent(mods, NEVER + WHERE_USED)
 
 
+def test_a_heavy_command_re_runs_before_typer_is_imported(tmp_path):
+    """The process that re-runs itself under the allocator imports neither typer nor the commands (the re-run
+    imports them): ``os.execve`` is replaced by a print of ``sys.modules`` at the moment of the re-run."""
+    from structsplat.runtime.allocator import preload_library
+
+    if preload_library({})[0] is None:
+        pytest.skip("no allocator to preload here (not Linux, or cmeel-mimalloc missing)")
+    code = ("import json, os, sys\n"
+            "def execve(path, argv, env):\n"
+            "    print('MODULES=' + json.dumps(sorted(sys.modules)), flush=True)\n"
+            "    os._exit(0)\n"
+            "os.execve = execve\n"
+            "sys.argv = ['structsplat', 'reconstruct', 'photos', '--out', 'out']\n"
+            "from structsplat_cli.main import main\nmain()\n")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("STRUCTSPLAT_ALLOCATOR")}
+    done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True,
+                          timeout=600)
+    line = next((x for x in done.stdout.splitlines() if x.startswith("MODULES=")), None)
+    assert line is not None, f"no re-run: {done.stderr[-2000:]}"
+    mods = set(json.loads(line.removeprefix("MODULES=")))
+    assert "structsplat.runtime.allocator" in mods
+    assert not _absent(mods, ("typer", "click", "rich", "structsplat_cli.app", "structsplat_cli.reconstruct",
+                              "torch", "numpy"))
+
+
+def test_the_start_up_imports_run_with_the_collector_paused(tmp_path):
+    """A heavy command imports torch (the pipeline) and typer (the app) with the cyclic garbage collector
+    off, turns it on again after them, and freezes what is alive when the command ends, before the
+    interpreter's exit: a frozen object is in no generation ``gc.get_objects`` walks
+    (structsplat_cli/main.py, structsplat_cli/startup.py)."""
+    code = ("import gc, sys\nseen = {}\n"
+            "class Spy:\n"
+            "    def find_spec(self, name, path=None, target=None):\n"
+            "        if name in ('typer', 'torch'):\n            seen.setdefault(name, gc.isenabled())\n"
+            "sys.meta_path.insert(0, Spy())\n"
+            "import structsplat_cli.startup as st\nreal, late = st.freeze_for_exit, []\n"
+            "def spy():\n    late.append({'made by the command': []})\n    real()\n"
+            "st.freeze_for_exit = spy\n"
+            "sys.argv = ['structsplat', 'reconstruct', '--help']\nfrom structsplat_cli.main import main\n"
+            "try:\n    main()\nexcept SystemExit:\n    pass\n"
+            "walked = len(late) != 1 or any(o is late[0] for o in gc.get_objects())\n"
+            "print('SEEN=' + repr((seen, gc.isenabled(), walked)))\n")
+    done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "STRUCTSPLAT_ALLOCATOR": "system"})
+    assert done.returncode == 0, done.stderr[-3000:]
+    line = next(x for x in done.stdout.splitlines() if x.startswith("SEEN="))
+    assert line == "SEEN=({'torch': False, 'typer': False}, True, False)"  # the pipeline first, then the app
+
+
 def test_pipeline_imports_no_heavy_module(tmp_path):
     mods = _modules("import structsplat\nstructsplat.reconstruct\nimport structsplat.pipeline", tmp_path)
     assert "torch" in mods and "structsplat.models.semantic" in mods

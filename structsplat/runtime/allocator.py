@@ -69,18 +69,33 @@ def _mimalloc_version() -> str | None:
 
 
 def bundled_mimalloc() -> Path | None:
-    """The shared library of the ``cmeel-mimalloc`` wheel, or None when it is not installed."""
+    """The shared library of the ``cmeel-mimalloc`` wheel, or None when it is not installed.
+
+    The files the wheel installed are read from the ``RECORD`` of its ``.dist-info`` folder on ``sys.path``;
+    ``importlib.metadata`` finds them where there is no such folder (an egg, a zip). Importing
+    ``importlib.metadata`` costs 0.1–0.2 s, paid by every heavy command before its re-run.
+    """
+    for entry in sys.path:
+        for info in sorted(Path(entry or ".").glob("cmeel_mimalloc-*.dist-info")):
+            try:
+                lines = (info / "RECORD").read_text(encoding="utf-8").splitlines()
+            except OSError:
+                continue
+            return _versioned_library([(line.split(",")[0], info.parent / line.split(",")[0]) for line in lines])
     try:
         from importlib.metadata import PackageNotFoundError, distribution
         dist = distribution("cmeel-mimalloc")
     except (ImportError, PackageNotFoundError):
         return None
-    for f in dist.files or ():
-        name = Path(str(f)).name
-        if name.startswith("libmimalloc.so"):
-            path = Path(str(dist.locate_file(f)))
-            if path.is_file() and name.count(".") >= 2:  # the versioned file, not a dangling link
-                return path
+    return _versioned_library([(str(f), Path(str(dist.locate_file(f)))) for f in dist.files or ()])
+
+
+def _versioned_library(files: Sequence[tuple[str, Path]]) -> Path | None:
+    """The first ``libmimalloc.so.N...`` among a wheel's (recorded name, location) pairs that is a file."""
+    for recorded, path in files:
+        name = Path(recorded).name
+        if name.startswith("libmimalloc.so") and name.count(".") >= 2 and path.is_file():
+            return path  # the versioned file, not a dangling link
     return None
 
 

@@ -48,7 +48,7 @@ from structsplat.formats.spz import (
 )
 from structsplat.outputs.exports import parse_export, write_exports
 from structsplat.types import Gaussians
-from structsplat_cli.main import app
+from structsplat_cli.app import app
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from io_helpers import random_gaussians  # noqa: E402

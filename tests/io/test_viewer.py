@@ -39,7 +39,7 @@ from structsplat.outputs.flythrough import render_frames
 from structsplat.outputs.serve import make_server
 from structsplat.outputs.viewer import ViewerScene, viewer_html, write_viewer
 from structsplat.types import Cameras, Gaussians
-from structsplat_cli.main import app
+from structsplat_cli.app import app
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from headless_chromium import HeadlessPage, install_chromium  # noqa: E402

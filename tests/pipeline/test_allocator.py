@@ -25,6 +25,33 @@ def test_bundled_mimalloc_is_found_where_the_dependency_installs():
         assert allocator.preload_library({})[0] is None
 
 
+def test_the_wheels_record_and_importlib_metadata_name_the_same_library(tmp_path, monkeypatch):
+    """The RECORD read directly (no ``importlib.metadata`` import before the re-run) and the fallback agree;
+    a dangling versioned link and the unversioned name are passed over."""
+    from importlib.metadata import PackageNotFoundError, distribution
+
+    try:
+        dist = distribution("cmeel-mimalloc")
+    except PackageNotFoundError:
+        pytest.skip("cmeel-mimalloc is not installed")
+    fast = allocator.bundled_mimalloc()
+    import importlib.metadata
+
+    monkeypatch.setattr(sys, "path", [str(tmp_path)])  # no dist-info on the path: importlib.metadata's answer
+    monkeypatch.setattr(importlib.metadata, "distribution", lambda name: dist)
+    assert allocator.bundled_mimalloc() == fast is not None
+    site = tmp_path / "site"
+    (site / "cmeel_mimalloc-9.dist-info").mkdir(parents=True)
+    (site / "lib").mkdir()
+    (site / "lib" / "libmimalloc.so").write_bytes(b"")
+    (site / "lib" / "libmimalloc.so.9").symlink_to(site / "lib" / "gone")
+    (site / "lib" / "libmimalloc.so.9.1").write_bytes(b"")
+    (site / "cmeel_mimalloc-9.dist-info" / "RECORD").write_text(
+        "lib/libmimalloc.so,,\nlib/libmimalloc.so.9,,\nlib/libmimalloc.so.9.1,sha256=x,1\n")
+    monkeypatch.setattr(sys, "path", [str(site)])
+    assert allocator.bundled_mimalloc() == site / "lib" / "libmimalloc.so.9.1"
+
+
 def test_choice_system_and_bad_path_mean_no_preload(tmp_path):
     lib, reason = allocator.preload_library({allocator.ENV_CHOICE: "system"})
     assert lib is None and "system" in reason

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 import structsplat
 from structsplat.formats.ply import read_ply
-from structsplat_cli.main import app
+from structsplat_cli.app import app
 
 
 def test_reconstruct_api_matches_cli(tmp_path, fox, small_checkpoint):

@@ -40,7 +40,7 @@ import pytest
 from PIL import Image, ImageOps
 from typer.testing import CliRunner
 
-from structsplat_cli.main import app
+from structsplat_cli.app import app
 
 runner = CliRunner()
 LITE = ["--model", "structsplat-lite", "--no-flythrough", "--no-preview", "-q"]

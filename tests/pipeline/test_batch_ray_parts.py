@@ -13,7 +13,7 @@ from structsplat.batch.dispatch import Dispatcher, plan_workers
 from structsplat.batch.ray_worker import SceneTask, SceneWorker
 from structsplat.batch.transfer import pack_scene, publish_scene
 from structsplat.errors import StructsplatError
-from structsplat_cli.main import app
+from structsplat_cli.app import app
 
 runner = CliRunner()
 

@@ -42,7 +42,7 @@ def test_the_cli_notice_is_the_librarys():
 def test_cameras_matched_is_a_deprecated_alias_of_auto_on_the_command_line(tmp_path, fox, small_checkpoint):
     from typer.testing import CliRunner
 
-    from structsplat_cli.main import app
+    from structsplat_cli.app import app
 
     outs = {}
     for cameras in ("matched", "auto"):
@@ -73,7 +73,7 @@ def test_reconstruct_takes_cameras_matched_as_auto_with_a_deprecation_warning(fo
 def test_a_bad_cameras_option_is_one_line_before_anything_runs(tmp_path):
     from typer.testing import CliRunner
 
-    from structsplat_cli.main import app
+    from structsplat_cli.app import app
 
     for command in (["reconstruct", str(FOX), "--out", str(tmp_path / "a")], ["batch", str(FOX), "--out", str(tmp_path / "b")]):
         result = CliRunner().invoke(app, [*command, "--cameras", "colmap"])
@@ -85,7 +85,7 @@ def test_a_bad_cameras_option_is_one_line_before_anything_runs(tmp_path):
 def test_eval_refuses_an_unknown_camera_source():
     from typer.testing import CliRunner
 
-    from structsplat_cli.main import app
+    from structsplat_cli.app import app
 
     result = CliRunner().invoke(app, ["eval", LITE_PRESET, str(FOX), "--cameras", "colmap"])
     assert result.exit_code == 2 and "--cameras must be one of network, sfm, auto" in result.stderr, result.output
@@ -108,7 +108,7 @@ def test_evaluate_takes_cameras_matched_as_auto_with_a_deprecation_warning():
 def test_batch_passes_the_cameras_choice_to_each_scene(tmp_path):
     from typer.testing import CliRunner
 
-    from structsplat_cli.main import app
+    from structsplat_cli.app import app
 
     out = tmp_path / "scenes"
     result = CliRunner().invoke(app, ["batch", str(FOX), "--out", str(out), "--model", LITE_PRESET, "--cameras",
@@ -123,7 +123,7 @@ def test_batch_passes_the_cameras_choice_to_each_scene(tmp_path):
 def test_eval_takes_cameras_matched_as_auto_with_one_notice(tmp_path):
     from typer.testing import CliRunner
 
-    from structsplat_cli.main import app
+    from structsplat_cli.app import app
 
     result = CliRunner().invoke(app, ["eval", LITE_PRESET, str(FOX), "--cameras", "matched", "--targets", "2",
                                       "--out", str(tmp_path / "eval"), "--quiet"])

@@ -9,7 +9,7 @@ import shutil
 import pytest
 from typer.testing import CliRunner
 
-from structsplat_cli.main import app
+from structsplat_cli.app import app
 
 runner = CliRunner()
 

@@ -22,7 +22,7 @@ import structsplat.pipeline as pipeline
 from structsplat.outputs.flythrough import FlythroughOptions
 from structsplat.render import resolve_backend
 from structsplat.render.probe import BackendStatus
-from structsplat_cli.main import app
+from structsplat_cli.app import app
 
 runner = CliRunner()
 HAS_CUDA = torch.cuda.is_available()
@@ -315,7 +315,7 @@ def test_render_moves_the_scene_to_the_device_and_auto_follows(tmp_path, fox, sm
 
 def test_train_gsplat_on_the_cpu_is_refused_before_training(tmp_path, gsplat_usable, monkeypatch):
     import structsplat.train.loop as loop
-    from structsplat_cli.main import app as cli
+    from structsplat_cli.app import app as cli
 
     started = []
     monkeypatch.setattr(loop, "train", lambda *a, **k: started.append(a))

@@ -13,7 +13,7 @@ from structsplat.formats.colmap import read_colmap_text
 from structsplat.formats.depth import read_depth_npy, read_depth_png16
 from structsplat.formats.nerfstudio import read_transforms_json
 from structsplat.formats.ply import read_ply
-from structsplat_cli.main import app
+from structsplat_cli.app import app
 
 runner = CliRunner()
 

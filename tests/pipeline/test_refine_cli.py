@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 import structsplat
 from structsplat.formats.ply import read_ply
 from structsplat.runtime.progress import Reporter
-from structsplat_cli.main import app
+from structsplat_cli.app import app
 
 runner = CliRunner()
 

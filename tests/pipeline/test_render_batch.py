@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from structsplat.batch.local import expand_inputs, output_names
 from structsplat.render import rasterize
-from structsplat_cli.main import app
+from structsplat_cli.app import app
 
 runner = CliRunner()
 

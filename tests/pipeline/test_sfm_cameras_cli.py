@@ -18,7 +18,7 @@ from structsplat.formats.colmap import write_colmap_text
 from structsplat.formats.depth import read_depth_npy
 from structsplat.formats.nerfstudio import opengl_c2w_to_opencv
 from structsplat.types import Cameras
-from structsplat_cli.main import app
+from structsplat_cli.app import app
 
 runner = CliRunner()
 

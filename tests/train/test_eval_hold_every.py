@@ -27,7 +27,7 @@ from structsplat.inputs.preprocess import preprocess_images
 from structsplat.models.presets import LITE_PRESET, create_model
 from structsplat.train import evaluate as evaluate_module
 from structsplat.train.evaluate import SFM_OPTIONS, cases_from_data, evaluate
-from structsplat_cli.main import app
+from structsplat_cli.app import app
 
 FOX = Path(__file__).resolve().parents[2] / "examples" / "fox"
 APPLE_FRAMES = Path(__file__).resolve().parents[2] / "examples" / "apple_video" / "frames"

@@ -52,7 +52,7 @@ def test_cli_pose_free_flag(tmp_path):
 
     from typer.testing import CliRunner
 
-    from structsplat_cli.main import app
+    from structsplat_cli.app import app
 
     runner = CliRunner()
     weights = ROOT / "tests/fixtures/structsplat_small/weights.safetensors"

@@ -16,7 +16,7 @@ from structsplat.inputs.frames import load_image
 from structsplat.models.presets import create_model
 from structsplat.train import evaluate as evaluate_module
 from structsplat.train.evaluate import cases_from_data, evaluate
-from structsplat_cli.main import app
+from structsplat_cli.app import app
 
 ROOT = Path(__file__).resolve().parents[2]
 WEIGHTS = ROOT / "tests/fixtures/structsplat_small/weights.safetensors"

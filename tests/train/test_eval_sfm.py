@@ -23,7 +23,7 @@ from structsplat.data.scenes import read_scene
 from structsplat.models.presets import LITE_PRESET, create_model
 from structsplat.train import evaluate as evaluate_module
 from structsplat.train.evaluate import EvalCase, cases_from_data, evaluate
-from structsplat_cli.main import app
+from structsplat_cli.app import app
 
 FOX = Path(__file__).resolve().parents[2] / "examples" / "fox"
 PHOTOS = ("0004", "0009", "0012", "0014", "0018")  # scene frames 0-4; frame 5 is the grey one

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from structsplat.data.sampling import ViewSample, evaluation_views, spread_targets, target_offsets
 from structsplat.data.synthetic import SyntheticConfig
 from structsplat.train.evaluate import cases_from_data
-from structsplat_cli.main import app
+from structsplat_cli.app import app
 
 ROOT = Path(__file__).resolve().parents[2]
 FOX = ROOT / "examples/fox"

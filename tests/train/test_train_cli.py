@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 from structsplat.models.presets import create_model
 from structsplat.train.evaluate import cases_from_data, evaluate
 from structsplat.train.runtime import read_metrics
-from structsplat_cli.main import app
+from structsplat_cli.app import app
 
 ROOT = Path(__file__).resolve().parents[2]
 WEIGHTS = ROOT / "tests/fixtures/structsplat_small/weights.safetensors"

@@ -4,7 +4,7 @@ import torch
 from safetensors.torch import save_file
 from typer.testing import CliRunner
 
-from structsplat_cli.main import app
+from structsplat_cli.app import app
 
 runner = CliRunner()
 

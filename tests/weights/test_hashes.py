@@ -15,7 +15,7 @@ from structsplat.weights import hashes
 from structsplat.weights.hashes import NOT_PINNED, file_sha256
 from structsplat.weights.sources import OFFICIAL
 from structsplat.weights.verify import verify_file
-from structsplat_cli.main import app
+from structsplat_cli.app import app
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[2]
