@@ -55,6 +55,7 @@ from structsplat.refine.scene import FrameSource, refine_plan, refine_reconstruc
 from structsplat.runtime.allocator import active as active_allocator
 from structsplat.runtime.atomic import replace_folder, write_bytes_atomic, write_json_atomic
 from structsplat.runtime.cpu import bf16_slow_note, cpu_info
+from structsplat.runtime.device import dtype_choice, resolve_device
 from structsplat.runtime.progress import Reporter
 from structsplat.types import Cameras, Gaussians
 
@@ -148,42 +149,6 @@ class Reconstruction:
         return save_reconstruction(self, Path(out), force=force, colmap=colmap, depth=depth,
                                    flythrough=flythrough, rerun=rerun, reporter=reporter or Reporter(),
                                    preview=preview, export=export, viewer=viewer)
-
-
-def resolve_device(device: str) -> torch.device:
-    """"auto" is CUDA when available, else the CPU."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise StructsplatError(f"--device {device}: CUDA is not available on this machine; use --device cpu")
-    return torch.device(device)
-
-
-def dtype_choice(dtype: str, device: torch.device) -> tuple[torch.dtype, str]:
-    """The compute dtype for ``--dtype`` on ``device``, and why (recorded in ``report.json``).
-
-    "auto" is bf16 on CUDA (as the official demo) and on a CPU whose bf16 is native (AMX-BF16 or
-    AVX512-BF16: the official preset's forward 16.6 s against 94.7 s in fp32 on this project's
-    Xeon, docs/benchmarks.md), else float32 (emulated bf16 is many times slower, issue 13).
-    """
-    table = {"fp32": torch.float32, "float32": torch.float32, "bf16": torch.bfloat16, "bfloat16": torch.bfloat16}
-    if dtype == "auto":
-        if device.type == "cuda":
-            return torch.bfloat16, "auto: bf16 on CUDA"
-        if device.type == "cpu":
-            info = cpu_info()
-            if info.bf16_native:
-                return torch.bfloat16, f"auto: bf16, native on this CPU ({', '.join(info.bf16_flags)})"
-            return torch.float32, f"auto: fp32, bf16 would be emulated on this CPU ({info.capability})"
-        return torch.float32, f"auto: fp32 on {device.type}"
-    if dtype not in table:
-        raise StructsplatError(f"--dtype {dtype}: choose auto, fp32 or bf16")
-    return table[dtype], "asked for"
-
-
-def resolve_dtype(dtype: str, device: torch.device) -> torch.dtype:
-    """The compute dtype of :func:`dtype_choice` (without the reason)."""
-    return dtype_choice(dtype, device)[0]
 
 
 def _as_loaded(model: str | os.PathLike | LoadedModel | None, weights, progress: bool) -> LoadedModel:

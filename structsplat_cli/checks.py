@@ -167,7 +167,7 @@ def prune(min_opacity: float, border: int, far_percentile: float | None, max_gau
 def device_and_dtype(device: str, dtype: str = "auto") -> None:
     """``--device`` and ``--dtype`` (CUDA must be present when asked for)."""
     from structsplat.errors import StructsplatError
-    from structsplat.pipeline import resolve_device, resolve_dtype
+    from structsplat.runtime.device import resolve_device, resolve_dtype
 
     try:
         resolve_dtype(dtype, resolve_device(device))

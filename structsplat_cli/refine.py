@@ -45,10 +45,11 @@ def refine(
     def job(reporter):
         from dataclasses import replace
 
-        from structsplat.pipeline import dumps, load_reconstruction, resolve_device, summary
+        from structsplat.pipeline import dumps, load_reconstruction, summary
         from structsplat.refine.loop import RefineOptions
         from structsplat.refine.saved import default_frames_input, frames_for_scene
         from structsplat.refine.scene import refine_reconstruction
+        from structsplat.runtime.device import resolve_device
 
         rec = load_reconstruction(scene)
         rec = replace(rec, gaussians=rec.gaussians.to(resolve_device(device)))

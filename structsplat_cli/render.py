@@ -52,7 +52,7 @@ def render(
         from structsplat.formats.scene import load_scene
         from structsplat.outputs.flythrough import FlythroughOptions
         from structsplat.outputs.rerender import render_flythrough, write_views
-        from structsplat.pipeline import resolve_device
+        from structsplat.runtime.device import resolve_device
 
         host, cams = load_scene(scene, ply=ply, cameras=cameras)
         gaussians = host.to(resolve_device(device))  # the files are read on the CPU; rendered there

@@ -41,15 +41,15 @@ def test_emulated_bf16_gets_one_line_and_native_none():
 def test_dtype_auto_follows_the_cpu_and_says_why(monkeypatch):
     import torch
 
-    from structsplat import pipeline
+    import structsplat.runtime.device as device
 
     cpu = torch.device("cpu")
-    monkeypatch.setattr(pipeline, "cpu_info", lambda: CpuInfo("AMD EPYC 7B13", "AVX2", False))
-    dt, why = pipeline.dtype_choice("auto", cpu)
+    monkeypatch.setattr(device, "cpu_info", lambda: CpuInfo("AMD EPYC 7B13", "AVX2", False))
+    dt, why = device.dtype_choice("auto", cpu)
     assert dt == torch.float32 and "emulated" in why
-    assert pipeline.dtype_choice("bf16", cpu) == (torch.bfloat16, "asked for")  # an explicit choice stands
-    monkeypatch.setattr(pipeline, "cpu_info", lambda: CpuInfo("Xeon", "AVX512", True, ("amx_bf16",)))
-    dt, why = pipeline.dtype_choice("auto", cpu)
+    assert device.dtype_choice("bf16", cpu) == (torch.bfloat16, "asked for")  # an explicit choice stands
+    monkeypatch.setattr(device, "cpu_info", lambda: CpuInfo("Xeon", "AVX512", True, ("amx_bf16",)))
+    dt, why = device.dtype_choice("auto", cpu)
     assert dt == torch.bfloat16 and "amx_bf16" in why
-    assert pipeline.dtype_choice("fp32", cpu)[0] == torch.float32
-    assert pipeline.dtype_choice("auto", torch.device("cuda"))[0] == torch.bfloat16
+    assert device.dtype_choice("fp32", cpu)[0] == torch.float32
+    assert device.dtype_choice("auto", torch.device("cuda"))[0] == torch.bfloat16

@@ -111,16 +111,19 @@ def _cpu(native: bool):
 
 def test_out_of_memory_names_the_option_that_fits(fox, out, small_checkpoint, monkeypatch):
     import structsplat.pipeline as pipeline
+    import structsplat.runtime.device as device
     from structsplat.models.structsplat import StructSplat
 
     def boom(self, images, **kwargs):
         raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 20.00 GiB")
 
     monkeypatch.setattr(StructSplat, "forward", boom)
-    monkeypatch.setattr(pipeline, "cpu_info", _cpu(native=False))  # emulated bf16: never suggested
+    for module in (device, pipeline):  # --dtype auto's choice, the error's hint
+        monkeypatch.setattr(module, "cpu_info", _cpu(native=False))  # emulated bf16: never suggested
     _expect([fox, "--out", out, "--model", small_checkpoint, "--views", 4, "-q"], 1, "out of memory",
             "running 4 views on cpu: try --low-memory or --views 2", out=out)
-    monkeypatch.setattr(pipeline, "cpu_info", _cpu(native=True))
+    for module in (device, pipeline):
+        monkeypatch.setattr(module, "cpu_info", _cpu(native=True))
     _expect([fox, "--out", out, "--model", small_checkpoint, "--views", 4, "-q", "--dtype", "fp32"], 1,
             "out of memory", "try --low-memory, --views 2 or --dtype bf16", out=out)
     # native bf16: --dtype auto runs bf16 already, so it is not suggested again
