@@ -38,8 +38,8 @@ def scene(path: str, views: int, model: str, seed: int) -> None:
     from structsplat.cameras.place import model_space_cameras, observations_in_model
     from structsplat.cameras.prepare import prepare_views
     from structsplat.inputs.preprocess import preprocess_images
+    from structsplat.models.inference import run_model
     from structsplat.models.presets import create_model
-    from structsplat.pipeline import run_model
 
     t0 = time.perf_counter()
     prep = prepare_views(path, views=views, cameras="sfm")

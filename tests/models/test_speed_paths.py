@@ -20,8 +20,8 @@ import torch.nn.functional as F
 from safetensors.torch import load_file
 
 from structsplat.models.dpt_blocks import _resize_channels_last, resize_bilinear
+from structsplat.models.inference import run_model
 from structsplat.models.presets import create_model, save_checkpoint
-from structsplat.pipeline import run_model
 
 SMALL = Path(__file__).parents[1] / "fixtures" / "structsplat_small"
 OUTPUTS = {"means": "gs_means_world", "colors": "gs_colors", "opacities": "gs_opacities", "scales": "gs_scales",

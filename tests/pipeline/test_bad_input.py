@@ -110,7 +110,7 @@ def _cpu(native: bool):
 
 
 def test_out_of_memory_names_the_option_that_fits(fox, out, small_checkpoint, monkeypatch):
-    import structsplat.pipeline as pipeline
+    import structsplat.models.inference as inference
     import structsplat.runtime.device as device
     from structsplat.models.structsplat import StructSplat
 
@@ -118,11 +118,11 @@ def test_out_of_memory_names_the_option_that_fits(fox, out, small_checkpoint, mo
         raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 20.00 GiB")
 
     monkeypatch.setattr(StructSplat, "forward", boom)
-    for module in (device, pipeline):  # --dtype auto's choice, the error's hint
+    for module in (device, inference):  # --dtype auto's choice, the error's hint
         monkeypatch.setattr(module, "cpu_info", _cpu(native=False))  # emulated bf16: never suggested
     _expect([fox, "--out", out, "--model", small_checkpoint, "--views", 4, "-q"], 1, "out of memory",
             "running 4 views on cpu: try --low-memory or --views 2", out=out)
-    for module in (device, pipeline):
+    for module in (device, inference):
         monkeypatch.setattr(module, "cpu_info", _cpu(native=True))
     _expect([fox, "--out", out, "--model", small_checkpoint, "--views", 4, "-q", "--dtype", "fp32"], 1,
             "out of memory", "try --low-memory, --views 2 or --dtype bf16", out=out)

@@ -19,6 +19,7 @@ from typer.testing import CliRunner
 
 import structsplat
 import structsplat.pipeline as pipeline
+from structsplat.models.inference import run_model
 from structsplat.outputs.flythrough import FlythroughOptions
 from structsplat.render import resolve_backend
 from structsplat.render.probe import BackendStatus
@@ -89,7 +90,7 @@ def test_run_model_returns_float32_on_the_device_without_copying_to_the_cpu(monk
 
     monkeypatch.setattr(torch.Tensor, "cpu", recorded)
     net = _StubNet()
-    pred = pipeline.run_model(net, torch.rand(2, 3, 4, 4), torch.device("cpu"), torch.float32, 2)
+    pred = run_model(net, torch.rand(2, 3, 4, 4), torch.device("cpu"), torch.float32, 2)
     assert copies == [], "run_model copied the prediction to the CPU"
     assert net.moved_to == torch.device("cpu")
     for name in FIELDS:
@@ -124,7 +125,7 @@ def test_the_forward_stays_on_a_device_that_is_not_the_cpu(preset, meta_autocast
     else:
         net = create_model(preset, random_init=True, progress=False).model
     h, w = net.image_size
-    pred = pipeline.run_model(net, torch.rand(2, 3, h, w), torch.device("meta"), torch.float32, 2)
+    pred = run_model(net, torch.rand(2, 3, h, w), torch.device("meta"), torch.float32, 2)
     g = net.config.head.gaussians_per_pixel
     assert pred.means.shape == (1, 2 * g * h * w, 3)
     for name in FIELDS:
