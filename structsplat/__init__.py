@@ -18,7 +18,7 @@ _LAZY = {
     "Cameras": "structsplat.types",
     "Gaussians": "structsplat.types",
     "reconstruct": "structsplat.pipeline",
-    "Reconstruction": "structsplat.pipeline",
+    "Reconstruction": "structsplat.outputs.reconstruction",
     "refine": "structsplat.refine",
     "create_model": "structsplat.models.presets",
     "list_presets": "structsplat.models.presets",

@@ -210,7 +210,7 @@ def export(value: str) -> tuple[str, ...]:
 
 def output_folder(out: Path, force: bool) -> None:
     """``--out``: refused when it exists (without ``force``) or cannot be made; creates nothing."""
-    from structsplat.pipeline import OutputExistsError
+    from structsplat.outputs.reconstruction import OutputExistsError
 
     if out.exists() and not force:
         raise OutputExistsError(f"{out}: output folder exists; pass --force to replace it or choose another --out")

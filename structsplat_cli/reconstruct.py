@@ -75,7 +75,8 @@ def reconstruct(
         from structsplat.errors import PartialOutputError
         from structsplat.models.postprocess import PruneOptions
         from structsplat.outputs.flythrough import FlythroughOptions
-        from structsplat.pipeline import auto_view_limit, dumps, load_views, summary
+        from structsplat.outputs.reconstruction import dumps, summary
+        from structsplat.pipeline import auto_view_limit, load_views
         from structsplat.pipeline import reconstruct as run
         from structsplat.refine.loop import RefineOptions
 

@@ -45,7 +45,7 @@ def refine(
     def job(reporter):
         from dataclasses import replace
 
-        from structsplat.pipeline import dumps, load_reconstruction, summary
+        from structsplat.outputs.reconstruction import dumps, load_reconstruction, summary
         from structsplat.refine.loop import RefineOptions
         from structsplat.refine.saved import default_frames_input, frames_for_scene
         from structsplat.refine.scene import refine_reconstruction

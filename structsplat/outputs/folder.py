@@ -1,6 +1,6 @@
 """Helpers of writing a reconstruction's folder: the report's records, write failures, the preview
-sheet and the rerun recording. :func:`structsplat.pipeline.save_reconstruction` drives them; they
-live here so the pipeline module keeps to running the model and publishing the folder.
+sheet and the rerun recording. :func:`structsplat.outputs.reconstruction.save_reconstruction` drives
+them; they live here so that module keeps to the order of the writes and publishing the folder.
 """
 
 from __future__ import annotations

@@ -1,11 +1,11 @@
 """``structsplat refine SCENE --out NEW``: the frames a saved scene folder is refined on.
 
-The scene is read back by :func:`structsplat.pipeline.load_reconstruction` (the pipeline owns the folder
-it writes). Its frames come from SfM over an input (:func:`frames_for_scene`): ``--frames INPUT``, else
-the folder of the photos (or the video) its ``report.json`` names (:func:`default_frames_input`). SfM's
-world is brought onto the scene's by the similarity that takes the scene's views, found among the SfM
-frames by name, onto their saved cameras (centres and orientations,
-:func:`structsplat.geometry.alignment.sim3_from_poses`); at least two views must register.
+The scene is read back by :func:`structsplat.outputs.reconstruction.load_reconstruction` (next to the
+save that writes the folder). Its frames come from SfM over an input (:func:`frames_for_scene`):
+``--frames INPUT``, else the folder of the photos (or the video) its ``report.json`` names
+(:func:`default_frames_input`). SfM's world is brought onto the scene's by the similarity that takes
+the scene's views, found among the SfM frames by name, onto their saved cameras (centres and
+orientations, :func:`structsplat.geometry.alignment.sim3_from_poses`); at least two views must register.
 """
 
 from __future__ import annotations

@@ -927,15 +927,15 @@ def test_sigkill_of_batch_while_writing_then_the_same_command_again(tmp_path):
     patch = f"""
         import time
         from pathlib import Path
-        import structsplat.pipeline as pipeline
-        _write = pipeline.write_json_atomic
+        import structsplat.outputs.reconstruction as scene_folder
+        _write = scene_folder.write_json_atomic
         def write_json_atomic(path, obj, **kwargs):
             marker = Path({str(stuck)!r})
             if ".beta.partial-" in str(path) and not marker.exists():
                 marker.touch()
                 time.sleep(600)  # killed here, the scene half-written
             return _write(path, obj, **kwargs)
-        pipeline.write_json_atomic = write_json_atomic
+        scene_folder.write_json_atomic = write_json_atomic
     """
     command = _python_cli(["batch", *(tmp_path / "in" / n for n in names), "--out", root, "--workers", 0,
                            "--model", "structsplat-lite", "--no-flythrough", "-q"], patch)

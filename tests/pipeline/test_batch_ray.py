@@ -84,8 +84,8 @@ def _stuck_writing(marker: Path) -> str:
         def _hook():
             import os, time
             from pathlib import Path
-            import structsplat.pipeline as pipeline
-            write = pipeline.write_json_atomic
+            import structsplat.outputs.reconstruction as scene_folder
+            write = scene_folder.write_json_atomic
             def write_json_atomic(path, obj, **kwargs):
                 marker = Path({str(marker)!r})
                 if ".{STUCK}.partial-" in str(path) and not marker.exists():
@@ -94,7 +94,7 @@ def _stuck_writing(marker: Path) -> str:
                     os.replace(tmp, marker)
                     time.sleep(600)
                 return write(path, obj, **kwargs)
-            pipeline.write_json_atomic = write_json_atomic
+            scene_folder.write_json_atomic = write_json_atomic
         _init = ray.init
         def _init_with_hook(*args, **kwargs):
             return _init(*args, runtime_env={{"worker_process_setup_hook": _hook}}, **kwargs)

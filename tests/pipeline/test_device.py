@@ -18,7 +18,7 @@ import torch
 from typer.testing import CliRunner
 
 import structsplat
-import structsplat.pipeline as pipeline
+import structsplat.outputs.reconstruction as scene_folder
 from structsplat.models.inference import run_model
 from structsplat.outputs.flythrough import FlythroughOptions
 from structsplat.render import resolve_backend
@@ -152,10 +152,10 @@ def test_save_writes_from_one_cpu_copy_and_renders_the_gaussians_where_they_are(
         copies.append(copy)
         return copy
 
-    monkeypatch.setattr(pipeline.Reconstruction, "cpu", cpu)
+    monkeypatch.setattr(scene_folder.Reconstruction, "cpu", cpu)
     seen = {}
-    write_flythrough, write_exports = pipeline.write_flythrough, pipeline.write_exports
-    colmap = pipeline.write_colmap_text
+    write_flythrough, write_exports = scene_folder.write_flythrough, scene_folder.write_exports
+    colmap = scene_folder.write_colmap_text
 
     def fly(path, gaussians, cameras, *args, **kwargs):
         seen["fly"], seen["fly_cameras"] = gaussians, cameras
@@ -169,9 +169,9 @@ def test_save_writes_from_one_cpu_copy_and_renders_the_gaussians_where_they_are(
         seen["colmap"] = (cameras, gaussians)
         return colmap(folder, cameras, gaussians, **kwargs)
 
-    monkeypatch.setattr(pipeline, "write_flythrough", fly)
-    monkeypatch.setattr(pipeline, "write_exports", exp)
-    monkeypatch.setattr(pipeline, "write_colmap_text", col)
+    monkeypatch.setattr(scene_folder, "write_flythrough", fly)
+    monkeypatch.setattr(scene_folder, "write_exports", exp)
+    monkeypatch.setattr(scene_folder, "write_colmap_text", col)
     paths = rec.save(tmp_path / "out", flythrough=FlythroughOptions(frames=3))
     assert len(copies) == 1, "save made more than one CPU copy"
     host = copies[0]
@@ -188,7 +188,7 @@ def test_preview_without_a_video_renders_the_reconstructions_gaussians(tmp_path,
     import structsplat.outputs.flythrough as flythrough
 
     rec = structsplat.reconstruct(fox, views=2, model=structsplat.create_model(small_checkpoint))
-    monkeypatch.setattr(pipeline.Reconstruction, "cpu",
+    monkeypatch.setattr(scene_folder.Reconstruction, "cpu",
                         lambda self: replace(self, gaussians=self.gaussians.to(copy=True)))
     rendered = []
     render_frames = flythrough.render_frames
