@@ -4,7 +4,7 @@ Run: ``python bench/synthetic_data.py [--size 112 196] [--examples 20] [--thread
 
 Times building a scene from its seed (layout, textures, camera path) and rendering the six views
 of a training example (2 sources + 4 targets) by ray casting, over ``--examples`` seeds, the way
-:class:`structsplat.train.loop.TrainingData` draws them. Prints milliseconds per example and per
+:class:`structsplat.train.training_data.TrainingData` draws them. Prints milliseconds per example and per
 view, split into scene construction and rendering.
 """
 

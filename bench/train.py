@@ -30,9 +30,9 @@ def run_one(preset: str, steps: int, threads: int, targets: int) -> dict:
     torch.set_num_threads(threads)
     from structsplat.models.presets import create_model
     from structsplat.train.config import DataConfig, LossConfig
-    from structsplat.train.loop import TrainingData
     from structsplat.train.losses import StructSplatLoss
     from structsplat.train.step import TrainStep, freeze, trainable_parameters
+    from structsplat.train.training_data import TrainingData
 
     torch.manual_seed(0)
     weights = WEIGHTS.get(preset)

@@ -186,10 +186,10 @@ class BatchPrefetch(Generic[T]):
     Procedural scenes are ray-cast on the CPU: a batch of ``structsplat-lite``'s recipe (2 sources +
     4 targets at 112×196) takes 0.38 s to draw against a 2.9 s step at one thread, so drawn in line it
     adds 13 % to every step, while the second core of a 2-core machine waits. A batch is a function of
-    its index alone (:meth:`structsplat.train.loop.TrainingData.batch`), so drawing it ahead changes
+    its index alone (:meth:`structsplat.train.training_data.TrainingData.batch`), so drawing it ahead changes
     when it is drawn, nothing else; at most one draw runs at a time. Written here rather than with
     torch's ``DataLoader``, whose workers are processes fed from a sampler: the loop's indices are its
-    own (:func:`~structsplat.train.loop.example_index`) and one thread is all this needs.
+    own (:func:`~structsplat.train.training_data.example_index`) and one thread is all this needs.
 
     Args:
         draw: the batch of an index

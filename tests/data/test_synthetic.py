@@ -19,7 +19,7 @@ from structsplat.data.synthetic import (
 from structsplat.data.textures import PHOTO_SOURCES, TEXTURE_KINDS, load_photos, make_texture
 from structsplat.geometry.pose_encoding import cameras_to_pose_encoding
 from structsplat.train.config import DataConfig
-from structsplat.train.loop import TrainingData
+from structsplat.train.training_data import TrainingData
 
 SMALL = SyntheticConfig(num_frames=12, size=(56, 98), texture_size=64)
 

@@ -12,9 +12,10 @@ from structsplat.errors import CheckpointError
 from structsplat.models.presets import create_model
 from structsplat.train.checkpoint import load_training_state, save_training_checkpoint
 from structsplat.train.config import ConfigError, DataConfig, LossConfig, load_config
-from structsplat.train.loop import TrainingData, example_index, train
+from structsplat.train.loop import train
 from structsplat.train.losses import StructSplatLoss
 from structsplat.train.step import TrainStep, freeze, trainable_parameters
+from structsplat.train.training_data import TrainingData, example_index
 
 ROOT = Path(__file__).resolve().parents[2]
 WEIGHTS = ROOT / "tests/fixtures/structsplat_small/weights.safetensors"
