@@ -85,14 +85,11 @@ Everything is deterministic: the same checkpoint and data give the same numbers.
 
 from __future__ import annotations
 
-import csv
-import json
 import os
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -126,14 +123,14 @@ from structsplat.models.structsplat import StructSplat
 from structsplat.refine.loop import RefineOptions
 from structsplat.render import rasterize
 from structsplat.render.metrics import LPIPS
-from structsplat.runtime.atomic import write_json_atomic
+from structsplat.train.eval_report import CaseResult, EvalReport, _totals, report_json, write_report
 from structsplat.train.step import gaussians_in_camera, render_views
 from structsplat.types import Gaussians
 
 __all__ = ["ALIGNMENTS", "CAMERA_SOURCES", "RESAMPLE_MODES", "CaseResult", "EvalCase", "EvalReport", "HoldOut",
            "RefineConfig", "RefineResult", "SfmCameras", "camera_errors", "cases_from_data", "depth_absrel", "evaluate",
            "hold_out_case", "identity_rotation_error", "place_sources", "refine_target_poses", "register_targets",
-           "rotation_6d_to_matrix", "write_report"]
+           "report_json", "rotation_6d_to_matrix", "write_report"]
 
 ALIGNMENTS = ("ours", "anysplat", "umeyama")
 #: where the cameras come from (the module doc); "auto" is the default
@@ -185,85 +182,6 @@ class EvalCase:
     scene: Scene | SyntheticScene | PoseFreeScene
     views: ViewSample
     holdout: HoldOut | None = None
-
-
-@dataclass
-class CaseResult:
-    """Numbers of one case (means over its targets).
-
-    Args:
-        name: case name
-        sources: source frame names [S]
-        targets: target frame names [T]
-        psnr: mean PSNR in dB
-        ssim: mean SSIM
-        lpips: mean LPIPS, or None when unavailable
-        ate_rot_deg: ATE rotation of the target cameras in degrees (Sim(3) fitted on all cameras of
-            the case, see the module doc), or None with < 3 targets
-        ate_pos: ATE position of the target cameras in ground-truth units (the same fit), or None
-            with < 3 targets
-        refine_loss: refinement loss before and after, or None without refinement [2]
-        rot_err_deg: mean geodesic rotation error of the target cameras in degrees
-        trans_err_rel: mean target centre error after a scale fit, as a fraction of the scene size
-            (median true source depth, or the source baseline without depth; see :func:`camera_errors`)
-        depth_absrel: source depth AbsRel (median-scaled) over pixels that see a surface (synthetic:
-            the sky dome left out, as real benchmarks have no depth there), or None without ground-truth depth
-        depth_absrel_all: the same over every pixel, the dome at its drawn radius, or None without
-            ground-truth depth
-        nearest_psnr: PSNR of the nearest source shown at each target (baseline); in a hold-out case the
-            better PSNR of the two input frames nearest in index to each registered target
-        nearest_ssim: SSIM of that baseline (hold-out: of the input frame with the better PSNR)
-        rot_identity_deg: the rotation error a model would have that predicts no rotation at all
-            (every target as the first source; see :func:`identity_rotation_error`): the baseline
-            for ``rot_err_deg``
-        cameras: the camera source the case used ("network" or "sfm")
-        targets_registered: with ``sfm`` cameras, the targets registered against the sources' SfM
-            (the others keep the alignment's camera; in a hold-out case they are skipped, and the
-            metrics are those of the registered targets); None otherwise
-        holdout: a hold-out case's record: ``every``, ``inputs`` and ``sfm_frames`` (counts),
-            ``sfm_registered``, ``view_reasons`` [S], ``skipped`` (the targets that did not register),
-            ``inliers`` per target [T], ``rot_err_deg`` per registered target against the ground truth
-            (None without it) [T_reg] and ``seconds`` per stage (``sfm``, ``model``, ``register``,
-            ``render``); None otherwise
-    """
-
-    name: str
-    sources: list[str]
-    targets: list[str]
-    psnr: float
-    ssim: float
-    lpips: float | None
-    ate_rot_deg: float | None = None
-    ate_pos: float | None = None
-    refine_loss: list[float] | None = None
-    rot_err_deg: float | None = None
-    trans_err_rel: float | None = None
-    depth_absrel: float | None = None
-    nearest_psnr: float | None = None
-    nearest_ssim: float | None = None
-    rot_identity_deg: float | None = None
-    depth_absrel_all: float | None = None
-    cameras: str = "network"
-    targets_registered: int | None = None
-    holdout: dict[str, Any] | None = None
-
-
-@dataclass
-class EvalReport:
-    """All cases and their means.
-
-    Args:
-        cases: per-case results [K]
-        summary: means over cases (``psnr``, ``ssim``, ``lpips`` (None if unavailable), ATE)
-        settings: how the numbers were made (alignment, refinement, sizes, LPIPS)
-    """
-
-    cases: list[CaseResult]
-    summary: dict[str, Any]
-    settings: dict[str, Any] = field(default_factory=dict)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"summary": self.summary, "settings": self.settings, "cases": [asdict(c) for c in self.cases]}
 
 
 # --- test-time pose refinement ------------------------------------------------------------------
@@ -1069,55 +987,3 @@ def _evaluate_case(model: StructSplat, case: EvalCase, summary: EvalSummary, *, 
                       geo[0], geo[1], absrel, base["psnr"], base["ssim"],
                       None if gt is None else identity_rotation_error(gt, n_src), absrel_all, used_cameras,
                       None if on_sfm is None else sum(on_sfm.registered))
-
-
-def _totals(summary: EvalSummary, results: list[CaseResult], cameras: str) -> dict:
-    """The report's totals: the metric means, the means of the per-case figures (None where a case has none)
-    and, with SfM cameras, how many cases and targets SfM placed."""
-    totals = summary.summary()
-    for key in ("ate_rot_deg", "ate_pos", "rot_err_deg", "trans_err_rel", "depth_absrel", "depth_absrel_all",
-                "nearest_psnr", "nearest_ssim", "rot_identity_deg"):
-        values = [getattr(r, key) for r in results]
-        totals[key] = None if any(v is None for v in values) else sum(values) / len(values)
-    if cameras in ("sfm", "auto"):  # hold-out cases included
-        on = [r for r in results if r.cameras == "sfm"]
-        totals["cases_sfm"] = len(on)
-        totals["targets_registered"] = sum(r.targets_registered or 0 for r in on)
-        totals["targets_sfm"] = sum(len(r.targets) for r in on)
-    return totals
-
-
-_CSV_FIELDS = ("name", "sources", "targets", "psnr", "ssim", "lpips", "ate_rot_deg", "ate_pos", "rot_err_deg",
-               "trans_err_rel", "depth_absrel", "depth_absrel_all", "nearest_psnr", "nearest_ssim", "rot_identity_deg",
-               "cameras", "targets_registered")
-
-
-def write_report(report: EvalReport, folder: str | os.PathLike[str]) -> tuple[Path, Path]:
-    """Write ``metrics.csv`` (one row per case) and ``metrics.json`` (summary, settings, cases).
-
-    Args:
-        report: the evaluation report
-        folder: output folder (created)
-
-    Returns:
-        (csv path, json path)
-    """
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    csv_path = folder / "metrics.csv"
-    tmp = csv_path.with_suffix(".csv.tmp")
-    with tmp.open("w", newline="", encoding="utf-8") as f:
-        writer = csv.writer(f)
-        writer.writerow(_CSV_FIELDS)
-        for c in report.cases:
-            row = asdict(c)
-            writer.writerow(["" if row[k] is None else (" ".join(row[k]) if isinstance(row[k], list) else row[k])
-                             for k in _CSV_FIELDS])
-    os.replace(tmp, csv_path)
-    json_path = write_json_atomic(folder / "metrics.json", report.to_dict(), indent=2)
-    return csv_path, Path(json_path)
-
-
-def report_json(report: EvalReport) -> str:
-    """The report as JSON text (what ``metrics.json`` holds)."""
-    return json.dumps(report.to_dict(), indent=2)
