@@ -39,7 +39,8 @@ class CaseResult:
         refine_loss: refinement loss before and after, or None without refinement [2]
         rot_err_deg: mean geodesic rotation error of the target cameras in degrees
         trans_err_rel: mean target centre error after a scale fit, as a fraction of the scene size
-            (median true source depth, or the source baseline without depth; see :func:`camera_errors`)
+            (median true source depth, or the source baseline without depth; see
+            :func:`~structsplat.train.eval_cameras.camera_errors`)
         depth_absrel: source depth AbsRel (median-scaled) over pixels that see a surface (synthetic:
             the sky dome left out, as real benchmarks have no depth there), or None without ground-truth depth
         depth_absrel_all: the same over every pixel, the dome at its drawn radius, or None without
@@ -48,8 +49,8 @@ class CaseResult:
             better PSNR of the two input frames nearest in index to each registered target
         nearest_ssim: SSIM of that baseline (hold-out: of the input frame with the better PSNR)
         rot_identity_deg: the rotation error a model would have that predicts no rotation at all
-            (every target as the first source; see :func:`identity_rotation_error`): the baseline
-            for ``rot_err_deg``
+            (every target as the first source; see
+            :func:`~structsplat.train.eval_cameras.identity_rotation_error`): the baseline for ``rot_err_deg``
         cameras: the camera source the case used ("network" or "sfm")
         targets_registered: with ``sfm`` cameras, the targets registered against the sources' SfM
             (the others keep the alignment's camera; in a hold-out case they are skipped, and the

@@ -21,6 +21,7 @@ from typer.testing import CliRunner
 from structsplat.data.sampling import ViewSample
 from structsplat.data.scenes import read_scene
 from structsplat.models.presets import LITE_PRESET, create_model
+from structsplat.train import eval_cameras as eval_cameras_module
 from structsplat.train import evaluate as evaluate_module
 from structsplat.train.evaluate import EvalCase, cases_from_data, evaluate
 from structsplat_cli.app import app
@@ -52,7 +53,7 @@ def test_sfm_cameras_register_the_targets_and_leave_the_sources_as_they_are(scen
     both = EvalCase("two photos", scene, ViewSample((0, 4), (1, 3)))
     with_grey = EvalCase("a photo and the grey frame", scene, ViewSample((0, 4), (2, 5)))
     rendered, checked = [], []
-    real_render, real_register = evaluate_module.render_views, evaluate_module.register_image
+    real_render, real_register = evaluate_module.render_views, eval_cameras_module.register_image
 
     def render_spy(means, *args, **kwargs):
         rendered.append(means.detach().clone())
@@ -67,7 +68,7 @@ def test_sfm_cameras_register_the_targets_and_leave_the_sources_as_they_are(scen
         return out
 
     monkeypatch.setattr(evaluate_module, "render_views", render_spy)
-    monkeypatch.setattr(evaluate_module, "register_image", register_spy)
+    monkeypatch.setattr(eval_cameras_module, "register_image", register_spy)
     report = evaluate(model, [both, with_grey], cameras="sfm", render_backend="cpu")
     first, second = report.cases
     assert first.cameras == second.cameras == "sfm" and report.settings["cameras"] == "sfm"
