@@ -1,5 +1,13 @@
 """The paper's evaluation: Gaussians from the sources, aligned target cameras, metrics on targets.
 
+This module runs the cases one by one (:func:`evaluate`). What it uses lives beside it: the cases
+(:mod:`structsplat.train.eval_cases`: :func:`~structsplat.train.eval_cases.cases_from_data`,
+:func:`~structsplat.train.eval_cases.hold_out_case`), the camera side (:mod:`structsplat.train.eval_cameras`:
+SfM placement and target registration, test-time pose refinement, camera and depth errors) and the report
+(:mod:`structsplat.train.eval_report`: :class:`~structsplat.train.eval_report.CaseResult`,
+:class:`~structsplat.train.eval_report.EvalReport`, :func:`~structsplat.train.eval_report.write_report`).
+Their public names are importable from here too.
+
 Per case (a scene with source and target frames): the views are resized to the model size as the
 official evaluation loader does (``resample="official"``, the default: ``load_and_preprocess_images`` of
 the StructSplat code with ``crop: false``, its evaluation config, i.e. torch bilinear with
@@ -30,11 +38,11 @@ Alignments (``align``):
   two-stream alignment) against ground truth; needs ground-truth cameras.
 
 Beyond the paper's numbers, each case reports what a trained-from-scratch model is judged by
-(``docs/training.md``): the rotation error of each aligned target camera against the ground truth
-(degrees, geodesic; both are in the first source's camera frame, so no fit is needed), the error
-of the target camera centres after one scale fit, as a fraction of the scene's depth, the
-depth AbsRel of the sources where ground-truth depth exists (synthetic scenes; the prediction
-median-scaled to the truth per case, since the model is scale-free), and the PSNR/SSIM of the
+(``docs/training.md``; :mod:`structsplat.train.eval_cameras` computes them): the rotation error of each
+aligned target camera against the ground truth (degrees, geodesic; both are in the first source's camera
+frame, so no fit is needed), the error of the target camera centres after one scale fit, as a fraction of
+the scene's depth, the depth AbsRel of the sources where ground-truth depth exists (synthetic scenes; the
+prediction median-scaled to the truth per case, since the model is scale-free), and the PSNR/SSIM of the
 trivial baseline that shows the nearest source image (by frame index) at each target.
 
 Camera sources (``cameras``):
@@ -45,41 +53,36 @@ Camera sources (``cameras``):
   sources as for ``network`` and :func:`structsplat.cameras.place.place_views` moves its Gaussians onto
   the SfM cameras, depths fitted to the SfM points (two sources take the two-view path, solved again
   with the network's focal length as the prior, as ``reconstruct`` does). Each target photo is then
-  registered against that SfM alone (:func:`structsplat.cameras.register.register_image`: its SIFT
-  matched to the sources' observed points, an absolute pose with its focal length estimated), never
-  against other targets, and nothing flows back: the Gaussians of a case are the same, bit for bit,
-  whatever its targets are. A registered target's camera is expressed as ``place_views`` expresses the
-  sources' (the reference source's camera as the world, translations times
-  ``PlacedScene.units_per_sfm``, K scaled per axis to the model size, x and y swapped for a transposed
-  set); a target that does not register keeps the camera ``align`` gives it, relative to the
-  reference source. ``CaseResult.targets_registered`` counts the registered ones. Needs ``align="ours"``
-  and photos (scenes from disk or pose-free inputs, not procedural scenes);
+  registered against that SfM alone (:func:`~structsplat.train.eval_cameras.register_targets`, which says
+  how its camera is expressed in the placed scene), never against other targets, and nothing flows back:
+  the Gaussians of a case are the same, bit for bit, whatever its targets are. A target that does not
+  register keeps the camera ``align`` gives it, relative to the reference source.
+  ``CaseResult.targets_registered`` counts the registered ones. Needs ``align="ours"`` and photos (scenes
+  from disk or pose-free inputs, not procedural scenes);
 - ``auto`` (the default): ``sfm`` for a case whose sources SfM registers, all of them, with
   ``align="ours"`` on photos; ``network`` otherwise (``CaseResult.cameras`` says which);
 - ``matched``: a deprecated alias of ``auto`` (a DeprecationWarning; :mod:`structsplat.cameras.choice`).
 
-Hold-out cases (``cases_from_data(hold_every=K)``, :func:`hold_out_case`): the video-to-splat protocol of the
-3DGS literature. Frames ``K // 2 + j·K`` of a scene are the targets, every other frame an input
-(:func:`~structsplat.data.sampling.hold_out_split`). SfM runs on the inputs as ``reconstruct`` runs it on
-its input (all of them up to :data:`~structsplat.cameras.prepare.MAX_SFM_FRAMES`, evenly chosen beyond;
-decoded as ``prepare_views`` decodes them), before the model loads, and the model's views are chosen
-among the registered inputs by ``reconstruct``'s overlap rule
-(:func:`~structsplat.cameras.views.choose_overlapping`). The Gaussians are placed on that SfM as
-``reconstruct`` places them (:func:`~structsplat.cameras.place.place_views`), so with ``resample="area"``
-they are, bit for bit, those of ``prepare_views`` + the model on the inputs alone. Each target is then
-registered against the inputs' SfM (:func:`register_targets`) and, where it registers, rendered and
-scored; a target that does not register is skipped (``CaseResult.targets_registered`` counts the
-others, ``CaseResult.holdout["skipped"]`` names them). Targets reach neither the SfM, the view choice
-nor the Gaussians, and the network never sees them (no two-stream alignment runs). The baseline is the
-better (by PSNR) of the two input frames nearest in index to each target, whether or not the model
-saw them. Scenes with ground-truth cameras get camera errors as the other cases, with the first view
-(the placed world) as the reference; a scene without cameras (a photo folder, a video) gets rendering
-metrics only. Cameras are ``sfm`` for every hold-out case.
+Hold-out cases (``cases_from_data(hold_every=K)``, :func:`~structsplat.train.eval_cases.hold_out_case`): the
+video-to-splat protocol of the 3DGS literature. Frames ``K // 2 + j·K`` of a scene are the targets, every
+other frame an input (:func:`~structsplat.data.sampling.hold_out_split`). The case holds the inputs' SfM,
+run as ``reconstruct`` runs it, and the model's views chosen on it by ``reconstruct``'s overlap rule, both
+made before the model loads (:func:`~structsplat.train.eval_cases.hold_out_case` says how). The Gaussians
+are placed on that SfM as ``reconstruct`` places them (:func:`~structsplat.cameras.place.place_views`), so
+with ``resample="area"`` they are, bit for bit, those of ``prepare_views`` + the model on the inputs alone.
+Each target is then registered against the inputs' SfM
+(:func:`~structsplat.train.eval_cameras.register_targets`) and, where it registers, rendered and scored; a
+target that does not register is skipped (``CaseResult.targets_registered`` counts the others,
+``CaseResult.holdout["skipped"]`` names them). Targets reach neither the SfM, the view choice nor the
+Gaussians, and the network never sees them (no two-stream alignment runs). The baseline is the better (by
+PSNR) of the two input frames nearest in index to each target, whether or not the model saw them. Scenes
+with ground-truth cameras get camera errors as the other cases, with the first view (the placed world) as
+the reference; a scene without cameras (a photo folder, a video) gets rendering metrics only. Cameras are
+``sfm`` for every hold-out case.
 
-Cases may come from scenes on disk or from procedural scenes (``synthetic:FIRST+COUNT`` roots,
-:mod:`structsplat.data.synthetic`).
-
-``refine`` adds test-time pose refinement of the target cameras (:func:`refine_target_poses`, below).
+``refine`` adds test-time pose refinement of the target cameras
+(:func:`~structsplat.train.eval_cameras.refine_target_poses`); ``scene_refine`` refines a hold-out case's
+Gaussians on its inputs (:class:`SceneRefine`, :mod:`structsplat.refine`).
 Everything is deterministic: the same checkpoint and data give the same numbers.
 """
 
