@@ -56,7 +56,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from structsplat.data.synthetic import SyntheticConfig
     from structsplat.models.presets import LITE_PRESET, create_model
-    from structsplat.train.evaluate import cases_from_data, evaluate
+    from structsplat.train.eval_cases import cases_from_data
+    from structsplat.train.evaluate import evaluate
 
     loaded = create_model(args.model, progress=False)
     model = loaded.model

@@ -123,7 +123,7 @@ def eval_command(
                   backend, device, quiet, resample, pose_free, cameras, 2 if sources is None else sources,
                   hold_every, 2 if views is None else views, scene_refine)
     if out is not None:
-        from structsplat.train.evaluate import write_report
+        from structsplat.train.eval_report import write_report
 
         write_report(report, out)
     if not quiet:
@@ -151,7 +151,9 @@ def _run(model, data, weights, annotations, align, refine, refine_steps, refine_
     from structsplat.models.presets import PRESETS, create_model
     from structsplat.render.metrics import LPIPS_EVAL_NET, load_lpips, lpips_available, lpips_missing_message
     from structsplat.train.checkpoint import find_latest
-    from structsplat.train.evaluate import RefineConfig, SceneRefine, cases_from_data, evaluate
+    from structsplat.train.eval_cameras import RefineConfig
+    from structsplat.train.eval_cases import cases_from_data
+    from structsplat.train.evaluate import SceneRefine, evaluate
 
     latest = find_latest(model) if Path(model).is_dir() else None
     if latest is not None:  # a training run folder: its latest checkpoint

@@ -71,7 +71,7 @@ def _no_rotation_baseline(run: Path) -> float | None:
         return None
     folder = run / "checkpoints" / latest.read_text().strip()
     size = tuple(json.loads((folder / "structsplat.json").read_text())["config"]["image_size"])
-    from structsplat.train.evaluate import identity_rotation_error
+    from structsplat.train.eval_cameras import identity_rotation_error
     from structsplat.train.loop import held_out_cases
 
     values = []

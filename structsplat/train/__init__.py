@@ -29,10 +29,10 @@ _EXPORTS = {
     "load_config": "structsplat.train.config",
     "TrainResult": "structsplat.train.loop",
     "train": "structsplat.train.loop",
-    "EvalReport": "structsplat.train.evaluate",
-    "cases_from_data": "structsplat.train.evaluate",
+    "EvalReport": "structsplat.train.eval_report",
+    "cases_from_data": "structsplat.train.eval_cases",
     "evaluate": "structsplat.train.evaluate",
-    "write_report": "structsplat.train.evaluate",
+    "write_report": "structsplat.train.eval_report",
 }
 
 

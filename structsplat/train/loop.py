@@ -297,7 +297,7 @@ def held_out_cases(eval_data: list[str], gap: int, synthetic_frames: int, size: 
         size: the model (height, width)
         mipmap: the run's ``data.synthetic_mipmap`` (held-out scenes are drawn as the training ones)
     """
-    from structsplat.train.evaluate import cases_from_data
+    from structsplat.train.eval_cases import cases_from_data
 
     syn = SyntheticConfig(num_frames=max(synthetic_frames, gap + 1), size=size, mipmap=mipmap)
     return cases_from_data(eval_data, gap=gap, num_targets=0, synthetic=syn)

@@ -94,7 +94,8 @@ def test_eval_refuses_an_unknown_camera_source():
 def test_evaluate_takes_cameras_matched_as_auto_with_a_deprecation_warning():
     from structsplat.data.synthetic import SyntheticConfig
     from structsplat.models.presets import create_model
-    from structsplat.train.evaluate import cases_from_data, evaluate
+    from structsplat.train.eval_cases import cases_from_data
+    from structsplat.train.evaluate import evaluate
 
     model = create_model(LITE_PRESET).model
     cases = cases_from_data(["synthetic:1000001+1"], gap=10, num_targets=3, synthetic=SyntheticConfig(size=(112, 196)))

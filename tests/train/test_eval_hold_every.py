@@ -26,7 +26,8 @@ from structsplat.data.scenes import read_scene
 from structsplat.inputs.preprocess import preprocess_images
 from structsplat.models.presets import LITE_PRESET, create_model
 from structsplat.train import evaluate as evaluate_module
-from structsplat.train.evaluate import SFM_OPTIONS, cases_from_data, evaluate
+from structsplat.train.eval_cases import SFM_OPTIONS, cases_from_data
+from structsplat.train.evaluate import evaluate
 from structsplat_cli.app import app
 
 FOX = Path(__file__).resolve().parents[2] / "examples" / "fox"

@@ -11,7 +11,8 @@ from structsplat.data.posefree import PoseFreeScene
 from structsplat.inputs.frames import gather_frames, load_frames
 from structsplat.inputs.preprocess import preprocess_images
 from structsplat.models.presets import create_model
-from structsplat.train.evaluate import cases_from_data, evaluate
+from structsplat.train.eval_cases import cases_from_data
+from structsplat.train.evaluate import evaluate
 
 ROOT = Path(__file__).resolve().parents[2]
 VIDEO = ROOT / "examples/apple_video/apple.mp4"

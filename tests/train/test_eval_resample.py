@@ -15,7 +15,8 @@ from structsplat.data.scenes import read_scene
 from structsplat.inputs.frames import load_image
 from structsplat.models.presets import create_model
 from structsplat.train import evaluate as evaluate_module
-from structsplat.train.evaluate import cases_from_data, evaluate
+from structsplat.train.eval_cases import cases_from_data
+from structsplat.train.evaluate import evaluate
 from structsplat_cli.app import app
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from structsplat.data.sampling import ViewSample, evaluation_views, spread_targets, target_offsets
 from structsplat.data.synthetic import SyntheticConfig
-from structsplat.train.evaluate import cases_from_data
+from structsplat.train.eval_cases import cases_from_data
 from structsplat_cli.app import app
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -81,7 +81,7 @@ def test_cli_sources_option(monkeypatch):
     res = CliRunner().invoke(app, ["eval", "structsplat-small", str(DTU), "--sources", "1"])
     assert res.exit_code == 2
     assert res.output.strip() == "structsplat: error: --sources 1: give at least 2 sources"
-    import structsplat.train.evaluate
+    import structsplat.train.eval_cases
 
     seen = {}
 
@@ -89,7 +89,7 @@ def test_cli_sources_option(monkeypatch):
         seen.update(kwargs)
         raise ValueError("stopped after the cases")
 
-    monkeypatch.setattr(structsplat.train.evaluate, "cases_from_data", stop)
+    monkeypatch.setattr(structsplat.train.eval_cases, "cases_from_data", stop)
     base = ["eval", "structsplat-small", str(DTU), "--weights", str(WEIGHTS), "-q"]
     res = CliRunner().invoke(app, [*base, "--sources", "4", "--gap", "3"])
     assert res.exit_code == 2 and "stopped after the cases" in res.output

@@ -10,7 +10,7 @@ import torch
 from structsplat.data.synthetic import SKY_SPAN
 from structsplat.geometry.pose_encoding import cameras_to_pose_encoding
 from structsplat.train.config import load_config
-from structsplat.train.evaluate import camera_errors, depth_absrel, identity_rotation_error
+from structsplat.train.eval_cameras import camera_errors, depth_absrel, identity_rotation_error
 from structsplat.train.loop import train
 from structsplat.train.losses import (
     GeometryLoss,

@@ -13,7 +13,8 @@ from safetensors.torch import load_file
 from typer.testing import CliRunner
 
 from structsplat.models.presets import create_model
-from structsplat.train.evaluate import cases_from_data, evaluate
+from structsplat.train.eval_cases import cases_from_data
+from structsplat.train.evaluate import evaluate
 from structsplat.train.runtime import read_metrics
 from structsplat_cli.app import app
 
@@ -110,7 +111,7 @@ def test_eval_alignments_and_refinement(tmp_path):
     torch.set_num_threads(2)
     model = create_model("structsplat-small", weights=WEIGHTS).model
     cases = cases_from_data([DTU], gap=6, num_targets=3)  # 3 targets: ATE reported
-    from structsplat.train.evaluate import RefineConfig
+    from structsplat.train.eval_cameras import RefineConfig
 
     ours = evaluate(model, cases, align="ours", render_backend="cpu")
     anysplat = evaluate(model, cases, align="anysplat", render_backend="cpu")
