@@ -259,6 +259,50 @@ def _consistent(params: GaussianParams) -> bool:
     return len(n) == 1 and all(bool(torch.isfinite(p).all()) for p in params.parameters())
 
 
+@dataclass
+class _Run:
+    """A refinement under way: what its steps read (the frames on the device, the settings) and the state they
+    change (the parameters, the pose deltas, the optimiser, the frame order, the densification statistics).
+
+    ``best`` is the state kept so far (the parameters' state, the pose deltas, the step it was taken at) and
+    ``best_layout`` the layout of the Gaussians it was taken in; ``layout`` counts the changes of the
+    Gaussians' count (the seeds, a densification, a pruning), so that a pruning carries ``best`` along only
+    where it was taken on the Gaussians pruned.
+    """
+
+    opts: RefineOptions
+    frames: RefineFrames
+    reference: int | None
+    dev: torch.device
+    backend: str
+    images: torch.Tensor  # the frames' images on the device [F, 3, H, W]
+    w2c: torch.Tensor  # [F, 4, 4]
+    ks: torch.Tensor  # [F, 3, 3]
+    background: torch.Tensor  # [3]
+    fit: list[int]
+    val: list[int]
+    params: GaussianParams
+    deltas: torch.nn.Parameter | None
+    opt: torch.optim.Optimizer
+    lr0: float  # the means' learning rate at step 0
+    gen: torch.Generator  # the frame order and densification's draws
+    extent: float
+    seeded: int
+    layout: int
+    cap: int  # the most Gaussians densification may reach
+    grow_until: int  # the step after which no densification runs
+    stats: DensifyStats | None
+    best: tuple[dict[str, torch.Tensor], torch.Tensor | None, int] = ({}, None, 0)
+    best_psnr: float | None = None
+    best_layout: int = 0
+    grown: list[list[int]] = field(default_factory=list)  # [step, cloned, split] each time densify ran
+    curve: list[list[float]] = field(default_factory=list)  # the loss curve: [step, loss, PSNR]
+    order: list[int] = field(default_factory=list)  # the fitting frames still to come in this permutation
+    step: int = 0
+    running: float | None = None  # the running PSNR of the fitted frames
+    stopped: str = "steps"
+
+
 def refine_gaussians(gaussians: Gaussians, frames: RefineFrames, options: RefineOptions | None = None, *,
                      reference: int | None = 0, reporter: Reporter | None = None) -> RefineResult:
     """Optimise Gaussians on the frames' fitting images (the module doc).
@@ -276,18 +320,28 @@ def refine_gaussians(gaussians: Gaussians, frames: RefineFrames, options: Refine
     opts = options or RefineOptions()
     reporter = reporter or Reporter()
     t0 = time.perf_counter()
+    run = _start(gaussians, frames, opts, reference)
+    record = _before(run, gaussians)
+    _steps(run, reporter, t0)
+    kept_step = _keep(run)
+    ext = _cameras(run)
+    g = _after(run, ext, record)
+    record.update({
+        "steps": run.step, "kept_step": kept_step, "stopped": run.stopped,
+        "seconds": round(time.perf_counter() - t0, 3), "gaussians_after": len(g), "loss_curve": run.curve,
+    })
+    if run.stats is not None or run.grown:
+        record["densified"] = run.grown  # [step, cloned, split] each time it ran
+    return RefineResult(gaussians=g, extrinsics=ext.cpu(), record=record)
+
+
+def _start(gaussians: Gaussians, frames: RefineFrames, opts: RefineOptions, reference: int | None) -> _Run:
+    """The run at step 0: the Gaussians widened to the ``footprint`` and joined by the seeds, the frames on the
+    device, the pose deltas (where optimised), the optimiser and the generator of the frame order."""
     dev = gaussians.means.device
     backend = resolve_backend(opts.backend, dev)
-    frames_dev = frames.images.to(dev)
-    fit, val = frames.indices("fit"), frames.indices("val")
-    given = GaussianParams(gaussians.to(dev), opts.sh_degree)  # the PSNRs before and the state to beat
-    start = _floor_scales(gaussians.to(dev), frames, opts.footprint)
-    seeded = 0
-    if opts.seed_points and frames.seeds is not None and len(frames.seeds[0]):
-        seeds = seed_gaussians(*frames.seeds).to(dev)
-        if start.sh_rest is not None:  # the seeds' higher bands start at zero
-            seeds = replace(seeds, sh_rest=start.sh_rest.new_zeros((len(seeds), *start.sh_rest.shape[1:])))
-        start, seeded = Gaussians.cat([start, seeds]), len(seeds)
+    images = frames.images.to(dev)
+    start, seeded = _with_seeds(_floor_scales(gaussians.to(dev), frames, opts.footprint), frames, opts, dev)
     params = GaussianParams(start, opts.sh_degree)
     w2c = frames.w2c_4x4().to(dev)
     ks = frames.intrinsics.to(dev)
@@ -295,133 +349,200 @@ def refine_gaussians(gaussians: Gaussians, frames: RefineFrames, options: Refine
     background = torch.zeros(3, device=dev)
     extent = _extent(frames, params.means.detach().cpu())
     opt = _optimizer(params, extent, opts, deltas)
-    lr0 = opt.param_groups[0]["lr"]
-    gen = torch.Generator().manual_seed(opts.seed)
     n0 = len(params)
-    record: dict = {"backend": backend, "frames_fit": [frames.names[i] for i in fit],
-                    "frames_val": [frames.names[i] for i in val], "size": list(frames.size),
-                    "poses": deltas is not None, "sh_degree": opts.sh_degree, "extent": round(extent, 6),
+    return _Run(opts=opts, frames=frames, reference=reference, dev=dev, backend=backend, images=images, w2c=w2c,
+                ks=ks, background=background, fit=frames.indices("fit"), val=frames.indices("val"),
+                params=params, deltas=deltas, opt=opt, lr0=opt.param_groups[0]["lr"],
+                gen=torch.Generator().manual_seed(opts.seed), extent=extent, seeded=seeded,
+                layout=1 if seeded else 0,  # seeds: not the given Gaussians' layout
+                cap=opts.max_gaussians if opts.max_gaussians is not None else 2 * n0,
+                grow_until=int(opts.densify_until * opts.steps),
+                stats=DensifyStats.zeros(n0, dev) if opts.densify else None)
+
+
+def _with_seeds(start: Gaussians, frames: RefineFrames, opts: RefineOptions,
+                dev: torch.device) -> tuple[Gaussians, int]:
+    """``start`` joined by a Gaussian at each of the frames' seed points (``seed_points``), and how many."""
+    if not (opts.seed_points and frames.seeds is not None and len(frames.seeds[0])):
+        return start, 0
+    seeds = seed_gaussians(*frames.seeds).to(dev)
+    if start.sh_rest is not None:  # the seeds' higher bands start at zero
+        seeds = replace(seeds, sh_rest=start.sh_rest.new_zeros((len(seeds), *start.sh_rest.shape[1:])))
+    return Gaussians.cat([start, seeds]), len(seeds)
+
+
+def _before(run: _Run, gaussians: Gaussians) -> dict:
+    """The record's opening: the settings and the PSNRs before, of the given Gaussians; these become the state
+    kept at step 0 (the state to beat)."""
+    opts, frames = run.opts, run.frames
+    given = GaussianParams(gaussians.to(run.dev), opts.sh_degree)
+    record: dict = {"backend": run.backend, "frames_fit": [frames.names[i] for i in run.fit],
+                    "frames_val": [frames.names[i] for i in run.val], "size": list(frames.size),
+                    "poses": run.deltas is not None, "sh_degree": opts.sh_degree, "extent": round(run.extent, 6),
                     "gaussians_before": len(gaussians)}
     if opts.seed_points:
-        record["seeded"] = seeded
-    record["psnr_val_before"] = _psnr_of(given, frames, val, None, backend, background)
-    record["psnr_fit_before"] = _psnr_of(given, frames, fit, None, backend, background)
-    best_psnr = record["psnr_val_before"]
-    # the state kept, and the layout of the Gaussians it was taken in (a count changes it)
-    best = (given.state(), None if deltas is None else deltas.detach().clone(), 0)
-    best_layout = 0
-    layout = 1 if seeded else 0  # seeds: not the given Gaussians' layout
-    del given
-    cap = opts.max_gaussians if opts.max_gaussians is not None else 2 * n0
-    grow_until = int(opts.densify_until * opts.steps)
-    stats = DensifyStats.zeros(n0, dev) if opts.densify else None
-    grown: list[list[int]] = []
-    curve: list[list[float]] = []
-    order: list[int] = []
-    stopped, step, running = "steps", 0, None
-    bar = bool(opts.steps and fit)
+        record["seeded"] = run.seeded
+    record["psnr_val_before"] = _psnr_of(given, frames, run.val, None, run.backend, run.background)
+    record["psnr_fit_before"] = _psnr_of(given, frames, run.fit, None, run.backend, run.background)
+    run.best_psnr = record["psnr_val_before"]
+    run.best = (given.state(), None if run.deltas is None else run.deltas.detach().clone(), 0)
+    run.best_layout = 0
+    return record
+
+
+def _steps(run: _Run, reporter: Reporter, t0: float) -> None:
+    """The step loop with its progress bar, until ``steps`` or ``seconds`` have passed or Ctrl-C comes
+    (``run.stopped`` says which; "no frames" where there is nothing to fit)."""
+    opts = run.opts
+    bar = bool(opts.steps and run.fit)
     task = reporter.task("refining", total=opts.steps) if bar else None
     try:
-        while step < opts.steps and fit:
+        while run.step < opts.steps and run.fit:
             if opts.seconds is not None and time.perf_counter() - t0 >= opts.seconds:
-                stopped = "seconds"
+                run.stopped = "seconds"
                 break
-            if not order:
-                order = [fit[int(j)] for j in torch.randperm(len(fit), generator=gen)]
-            i = order.pop()
-            frac = step / max(1, opts.steps - 1)
-            opt.param_groups[0]["lr"] = lr0 * math.exp(math.log(0.01) * frac)
-            pts = frames.points[i] if opts.depth_weight > 0 else None
-            d = None if deltas is None else deltas[i]
-            seen = torch.zeros(len(params), dtype=torch.bool, device=dev) if stats is not None else None
-            image, ed, alpha = render_frame(params, w2c[i], ks[i], frames.size, d, backend, depth=pts is not None,
-                                            background=background, visible=seen)
-            target = frames_dev[i]
-            loss = photometric_loss(image, target, opts.ssim_weight)
-            if pts is not None:
-                term = _depth_term(ed, alpha, (pts[0].to(dev), pts[1].to(dev)))
-                if term is not None:
-                    loss = loss + opts.depth_weight * term
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if deltas is not None and reference is not None and deltas.grad is not None:
-                deltas.grad[reference] = 0
-            if stats is not None and step < grow_until and params.means.grad is not None:
-                stats.add(params.means.detach(), params.means.grad, w2c[i], ks[i], frames.size, seen)
-            opt.step()
-            step += 1
-            with torch.no_grad():
-                p = float(psnr(image.detach().clamp(0, 1)[None], target[None])[0])
-            running = p if running is None else 0.9 * running + 0.1 * p
-            if step % opts.log_every == 0 or step == 1:
-                curve.append([step, round(float(loss.detach()), 5), round(p, 3)])
+            loss = _step(run)
             if bar:
                 reporter.advance(task)
-                reporter.describe(task, f"refining: loss {float(loss.detach()):.4f}, PSNR {running:.2f} dB")
-            prune_now = step % opts.prune_every == 0 and step < opts.steps
-            grow_now = stats is not None and step % opts.densify_every == 0 and step <= grow_until
-            # a pruning or growing step is validated first: the kept state is compared on the same Gaussians
-            if val and (step % opts.val_every == 0 or step == opts.steps or prune_now or grow_now):
-                v = _psnr_of(params, frames, val, deltas, backend, background)
-                if v is not None and (best_psnr is None or v > best_psnr):
-                    best_psnr = v
-                    best = (params.state(), None if deltas is None else deltas.detach().clone(), step)
-                    best_layout = layout
-            if grow_now:
-                counts = densify(params, opt, stats, extent, grad_threshold=opts.grad_threshold,
-                                 dense_fraction=opts.dense_fraction, max_gaussians=cap, generator=gen)
-                grown.append([step, counts["cloned"], counts["split"]])
-                stats = DensifyStats.zeros(len(params), dev)
-                layout += 1
-            if prune_now:
-                keep = prune(params, opt, opts.prune_opacity)
-                if keep is not None:
-                    if best_layout == layout:
-                        best = (_subset_state(best[0], keep), best[1], best[2])
-                        best_layout += 1
-                    layout += 1
-                    if stats is not None:
-                        stats = stats.subset(keep)
+                reporter.describe(task, f"refining: loss {float(loss.detach()):.4f}, PSNR {run.running:.2f} dB")
+            _bookkeep(run)
     except KeyboardInterrupt:
-        stopped = "interrupted"
+        run.stopped = "interrupted"
     if bar:
         reporter.done(task)
-    if not fit:
-        stopped = "no frames"
-    # the state kept: the best on validation, else the last (or the last consistent one)
-    if val or not _consistent(params):
-        state, kept_deltas, kept_step = best
-        if state["means"].shape[0] != len(params) or not _consistent(params):
-            params = _params_from_state(state, opts.sh_degree)
-        else:
-            params.load_state(state)
-        if deltas is not None and kept_deltas is not None:
-            with torch.no_grad():
-                deltas.copy_(kept_deltas)
+    if not run.fit:
+        run.stopped = "no frames"
+
+
+def _step(run: _Run) -> torch.Tensor:
+    """One Adam step on the next fitting frame (the learning rate of the means decayed, the reference's pose
+    delta held, the densification statistics gathered), logged (running PSNR, loss curve); its loss."""
+    opts = run.opts
+    if not run.order:
+        run.order = [run.fit[int(j)] for j in torch.randperm(len(run.fit), generator=run.gen)]
+    i = run.order.pop()
+    frac = run.step / max(1, opts.steps - 1)
+    run.opt.param_groups[0]["lr"] = run.lr0 * math.exp(math.log(0.01) * frac)
+    seen = torch.zeros(len(run.params), dtype=torch.bool, device=run.dev) if run.stats is not None else None
+    image, loss = _loss(run, i, seen)
+    run.opt.zero_grad(set_to_none=True)
+    loss.backward()
+    if run.deltas is not None and run.reference is not None and run.deltas.grad is not None:
+        run.deltas.grad[run.reference] = 0
+    if run.stats is not None and run.step < run.grow_until and run.params.means.grad is not None:
+        run.stats.add(run.params.means.detach(), run.params.means.grad, run.w2c[i], run.ks[i], run.frames.size,
+                      seen)
+    run.opt.step()
+    run.step += 1
+    with torch.no_grad():
+        p = float(psnr(image.detach().clamp(0, 1)[None], run.images[i][None])[0])
+    run.running = p if run.running is None else 0.9 * run.running + 0.1 * p
+    if run.step % opts.log_every == 0 or run.step == 1:
+        run.curve.append([run.step, round(float(loss.detach()), 5), round(p, 3)])
+    return loss
+
+
+def _loss(run: _Run, i: int, seen: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Frame ``i`` rendered with its pose delta (``seen``, where given, marks the Gaussians it does not cull),
+    and the loss on it: photometric, plus the depth term where ``depth_weight`` asks (image, loss)."""
+    opts = run.opts
+    pts = run.frames.points[i] if opts.depth_weight > 0 else None
+    d = None if run.deltas is None else run.deltas[i]
+    image, ed, alpha = render_frame(run.params, run.w2c[i], run.ks[i], run.frames.size, d, run.backend,
+                                    depth=pts is not None, background=run.background, visible=seen)
+    loss = photometric_loss(image, run.images[i], opts.ssim_weight)
+    if pts is not None:
+        term = _depth_term(ed, alpha, (pts[0].to(run.dev), pts[1].to(run.dev)))
+        if term is not None:
+            loss = loss + opts.depth_weight * term
+    return image, loss
+
+
+def _bookkeep(run: _Run) -> None:
+    """After a step: validation where due, then densification and pruning where due. A pruning or growing step
+    is validated first: the kept state is compared on the same Gaussians."""
+    opts, step = run.opts, run.step
+    prune_now = step % opts.prune_every == 0 and step < opts.steps
+    grow_now = run.stats is not None and step % opts.densify_every == 0 and step <= run.grow_until
+    if run.val and (step % opts.val_every == 0 or step == opts.steps or prune_now or grow_now):
+        _validate(run)
+    if grow_now:
+        _grow(run)
+    if prune_now:
+        _prune(run)
+
+
+def _validate(run: _Run) -> None:
+    """Render the validation frames; where they do better than the state kept, the current state is kept."""
+    v = _psnr_of(run.params, run.frames, run.val, run.deltas, run.backend, run.background)
+    if v is not None and (run.best_psnr is None or v > run.best_psnr):
+        run.best_psnr = v
+        run.best = (run.params.state(), None if run.deltas is None else run.deltas.detach().clone(), run.step)
+        run.best_layout = run.layout
+
+
+def _grow(run: _Run) -> None:
+    """Clone and split the Gaussians the statistics mark (:func:`.grow.densify`); the statistics restart."""
+    opts = run.opts
+    counts = densify(run.params, run.opt, run.stats, run.extent, grad_threshold=opts.grad_threshold,
+                     dense_fraction=opts.dense_fraction, max_gaussians=run.cap, generator=run.gen)
+    run.grown.append([run.step, counts["cloned"], counts["split"]])
+    run.stats = DensifyStats.zeros(len(run.params), run.dev)
+    run.layout += 1
+
+
+def _prune(run: _Run) -> None:
+    """Drop the Gaussians below ``prune_opacity`` (:func:`.grow.prune`), from the state kept too where it was
+    taken on these Gaussians, and from the statistics."""
+    keep = prune(run.params, run.opt, run.opts.prune_opacity)
+    if keep is None:
+        return
+    if run.best_layout == run.layout:
+        run.best = (_subset_state(run.best[0], keep), run.best[1], run.best[2])
+        run.best_layout += 1
+    run.layout += 1
+    if run.stats is not None:
+        run.stats = run.stats.subset(keep)
+
+
+def _keep(run: _Run) -> int:
+    """Put the state kept into the run: the best on validation, else the last (or, where the last is not
+    consistent, the state kept at the start); the step it was taken at."""
+    if not run.val and _consistent(run.params):
+        return run.step
+    state, kept_deltas, kept_step = run.best
+    if state["means"].shape[0] != len(run.params) or not _consistent(run.params):
+        run.params = _params_from_state(state, run.opts.sh_degree)
     else:
-        kept_step = step
-    ext = frames.extrinsics.to(dev).clone()
-    if deltas is not None:
+        run.params.load_state(state)
+    if run.deltas is not None and kept_deltas is not None:
         with torch.no_grad():
-            for i in range(len(frames)):
-                ext[i] = (_delta_matrix(deltas[i].detach().cpu()).to(dev) @ w2c[i])[:3]
-    # the PSNRs after, rendered from the state kept; Gaussians that no frame's render kept (culled in
-    # every frame) go, which changes none of these renders
-    final = GaussianParams(params.gaussians(), opts.sh_degree)
-    moved = _with_extrinsics(frames, ext)
-    seen = torch.zeros(len(final), dtype=torch.bool, device=dev)
-    record["psnr_val_after"] = _psnr_of(final, moved, val, None, backend, background, seen)
-    record["psnr_fit_after"] = _psnr_of(final, moved, fit, None, backend, background, seen)
+            run.deltas.copy_(kept_deltas)
+    return kept_step
+
+
+def _cameras(run: _Run) -> torch.Tensor:
+    """Each frame's camera with its pose delta of the state kept [F, 3, 4] (on the device)."""
+    ext = run.frames.extrinsics.to(run.dev).clone()
+    if run.deltas is not None:
+        with torch.no_grad():
+            for i in range(len(run.frames)):
+                ext[i] = (_delta_matrix(run.deltas[i].detach().cpu()).to(run.dev) @ run.w2c[i])[:3]
+    return ext
+
+
+def _after(run: _Run, ext: torch.Tensor, record: dict) -> Gaussians:
+    """The PSNRs after into the record, rendered from the state kept with the cameras ``ext``; the Gaussians
+    kept, less those that no frame's render kept (culled in every frame), which changes none of these renders."""
+    final = GaussianParams(run.params.gaussians(), run.opts.sh_degree)
+    moved = _with_extrinsics(run.frames, ext)
+    seen = torch.zeros(len(final), dtype=torch.bool, device=run.dev)
+    record["psnr_val_after"] = _psnr_of(final, moved, run.val, None, run.backend, run.background, seen)
+    record["psnr_fit_after"] = _psnr_of(final, moved, run.fit, None, run.backend, run.background, seen)
     g = final.gaussians()
-    if fit and not bool(seen.all()):
+    if run.fit and not bool(seen.all()):
         g = g.subset(seen)
-    record.update({
-        "steps": step, "kept_step": kept_step, "stopped": stopped, "seconds": round(time.perf_counter() - t0, 3),
-        "gaussians_after": len(g), "loss_curve": curve,
-    })
-    if stats is not None or grown:
-        record["densified"] = grown  # [step, cloned, split] each time it ran
-    return RefineResult(gaussians=g, extrinsics=ext.cpu(), record=record)
+    return g
 
 
 def _subset_state(state: dict[str, torch.Tensor], keep: torch.Tensor) -> dict[str, torch.Tensor]:
