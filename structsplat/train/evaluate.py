@@ -1,5 +1,13 @@
 """The paper's evaluation: Gaussians from the sources, aligned target cameras, metrics on targets.
 
+This module runs the cases one by one (:func:`evaluate`). What it uses lives beside it: the cases
+(:mod:`structsplat.train.eval_cases`: :func:`~structsplat.train.eval_cases.cases_from_data`,
+:func:`~structsplat.train.eval_cases.hold_out_case`), the camera side (:mod:`structsplat.train.eval_cameras`:
+SfM placement and target registration, test-time pose refinement, camera and depth errors) and the report
+(:mod:`structsplat.train.eval_report`: :class:`~structsplat.train.eval_report.CaseResult`,
+:class:`~structsplat.train.eval_report.EvalReport`, :func:`~structsplat.train.eval_report.write_report`).
+Their public names are importable from here too.
+
 Per case (a scene with source and target frames): the views are resized to the model size as the
 official evaluation loader does (``resample="official"``, the default: ``load_and_preprocess_images`` of
 the StructSplat code with ``crop: false``, its evaluation config, i.e. torch bilinear with
@@ -30,11 +38,11 @@ Alignments (``align``):
   two-stream alignment) against ground truth; needs ground-truth cameras.
 
 Beyond the paper's numbers, each case reports what a trained-from-scratch model is judged by
-(``docs/training.md``): the rotation error of each aligned target camera against the ground truth
-(degrees, geodesic; both are in the first source's camera frame, so no fit is needed), the error
-of the target camera centres after one scale fit, as a fraction of the scene's depth, the
-depth AbsRel of the sources where ground-truth depth exists (synthetic scenes; the prediction
-median-scaled to the truth per case, since the model is scale-free), and the PSNR/SSIM of the
+(``docs/training.md``; :mod:`structsplat.train.eval_cameras` computes them): the rotation error of each
+aligned target camera against the ground truth (degrees, geodesic; both are in the first source's camera
+frame, so no fit is needed), the error of the target camera centres after one scale fit, as a fraction of
+the scene's depth, the depth AbsRel of the sources where ground-truth depth exists (synthetic scenes; the
+prediction median-scaled to the truth per case, since the model is scale-free), and the PSNR/SSIM of the
 trivial baseline that shows the nearest source image (by frame index) at each target.
 
 Camera sources (``cameras``):
@@ -45,95 +53,94 @@ Camera sources (``cameras``):
   sources as for ``network`` and :func:`structsplat.cameras.place.place_views` moves its Gaussians onto
   the SfM cameras, depths fitted to the SfM points (two sources take the two-view path, solved again
   with the network's focal length as the prior, as ``reconstruct`` does). Each target photo is then
-  registered against that SfM alone (:func:`structsplat.cameras.register.register_image`: its SIFT
-  matched to the sources' observed points, an absolute pose with its focal length estimated), never
-  against other targets, and nothing flows back: the Gaussians of a case are the same, bit for bit,
-  whatever its targets are. A registered target's camera is expressed as ``place_views`` expresses the
-  sources' (the reference source's camera as the world, translations times
-  ``PlacedScene.units_per_sfm``, K scaled per axis to the model size, x and y swapped for a transposed
-  set); a target that does not register keeps the camera ``align`` gives it, relative to the
-  reference source. ``CaseResult.targets_registered`` counts the registered ones. Needs ``align="ours"``
-  and photos (scenes from disk or pose-free inputs, not procedural scenes);
+  registered against that SfM alone (:func:`~structsplat.train.eval_cameras.register_targets`, which says
+  how its camera is expressed in the placed scene), never against other targets, and nothing flows back:
+  the Gaussians of a case are the same, bit for bit, whatever its targets are. A target that does not
+  register keeps the camera ``align`` gives it, relative to the reference source.
+  ``CaseResult.targets_registered`` counts the registered ones. Needs ``align="ours"`` and photos (scenes
+  from disk or pose-free inputs, not procedural scenes);
 - ``auto`` (the default): ``sfm`` for a case whose sources SfM registers, all of them, with
   ``align="ours"`` on photos; ``network`` otherwise (``CaseResult.cameras`` says which);
 - ``matched``: a deprecated alias of ``auto`` (a DeprecationWarning; :mod:`structsplat.cameras.choice`).
 
-Hold-out cases (``cases_from_data(hold_every=K)``, :func:`hold_out_case`): the video-to-splat protocol of the
-3DGS literature. Frames ``K // 2 + j·K`` of a scene are the targets, every other frame an input
-(:func:`~structsplat.data.sampling.hold_out_split`). SfM runs on the inputs as ``reconstruct`` runs it on
-its input (all of them up to :data:`~structsplat.cameras.prepare.MAX_SFM_FRAMES`, evenly chosen beyond;
-decoded as ``prepare_views`` decodes them), before the model loads, and the model's views are chosen
-among the registered inputs by ``reconstruct``'s overlap rule
-(:func:`~structsplat.cameras.views.choose_overlapping`). The Gaussians are placed on that SfM as
-``reconstruct`` places them (:func:`~structsplat.cameras.place.place_views`), so with ``resample="area"``
-they are, bit for bit, those of ``prepare_views`` + the model on the inputs alone. Each target is then
-registered against the inputs' SfM (:func:`register_targets`) and, where it registers, rendered and
-scored; a target that does not register is skipped (``CaseResult.targets_registered`` counts the
-others, ``CaseResult.holdout["skipped"]`` names them). Targets reach neither the SfM, the view choice
-nor the Gaussians, and the network never sees them (no two-stream alignment runs). The baseline is the
-better (by PSNR) of the two input frames nearest in index to each target, whether or not the model
-saw them. Scenes with ground-truth cameras get camera errors as the other cases, with the first view
-(the placed world) as the reference; a scene without cameras (a photo folder, a video) gets rendering
-metrics only. Cameras are ``sfm`` for every hold-out case.
+Hold-out cases (``cases_from_data(hold_every=K)``, :func:`~structsplat.train.eval_cases.hold_out_case`): the
+video-to-splat protocol of the 3DGS literature. Frames ``K // 2 + j·K`` of a scene are the targets, every
+other frame an input (:func:`~structsplat.data.sampling.hold_out_split`). The case holds the inputs' SfM,
+run as ``reconstruct`` runs it, and the model's views chosen on it by ``reconstruct``'s overlap rule, both
+made before the model loads (:func:`~structsplat.train.eval_cases.hold_out_case` says how). The Gaussians
+are placed on that SfM as ``reconstruct`` places them (:func:`~structsplat.cameras.place.place_views`), so
+with ``resample="area"`` they are, bit for bit, those of ``prepare_views`` + the model on the inputs alone.
+Each target is then registered against the inputs' SfM
+(:func:`~structsplat.train.eval_cameras.register_targets`) and, where it registers, rendered and scored; a
+target that does not register is skipped (``CaseResult.targets_registered`` counts the others,
+``CaseResult.holdout["skipped"]`` names them). Targets reach neither the SfM, the view choice nor the
+Gaussians, and the network never sees them (no two-stream alignment runs). The baseline is the better (by
+PSNR) of the two input frames nearest in index to each target, whether or not the model saw them. Scenes
+with ground-truth cameras get camera errors as the other cases, with the first view (the placed world) as
+the reference; a scene without cameras (a photo folder, a video) gets rendering metrics only. Cameras are
+``sfm`` for every hold-out case.
 
-Cases may come from scenes on disk or from procedural scenes (``synthetic:FIRST+COUNT`` roots,
-:mod:`structsplat.data.synthetic`).
-
-``refine`` adds test-time pose refinement of the target cameras (:func:`refine_target_poses`, below).
+``refine`` adds test-time pose refinement of the target cameras
+(:func:`~structsplat.train.eval_cameras.refine_target_poses`); ``scene_refine`` refines a hold-out case's
+Gaussians on its inputs (:class:`SceneRefine`, :mod:`structsplat.refine`).
 Everything is deterministic: the same checkpoint and data give the same numbers.
 """
 
 from __future__ import annotations
 
-import csv
-import json
-import os
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, replace
-from pathlib import Path
-from typing import Any
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
 
 from structsplat.cameras.choice import undeprecated_cameras
-from structsplat.cameras.place import PlacedScene, model_space_cameras, place_prediction
-from structsplat.cameras.prepare import MAX_SFM_FRAMES, cached_sfm
-from structsplat.cameras.register import register_image
-from structsplat.cameras.sfm import SfmError, SfmOptions, SfmResult, run_sfm
-from structsplat.cameras.views import choose_overlapping
+from structsplat.cameras.place import PlacedScene, place_prediction
+from structsplat.cameras.sfm import SfmResult
 from structsplat.data.eval_crop import EvalSummary, target_metrics
-from structsplat.data.posefree import PoseFreeScene, read_pose_free
-from structsplat.data.sampling import (
-    ViewSample,
-    evaluation_views,
-    hold_out_split,
-    load_scene_views,
-    nearest_inputs,
-    rebase_on_first,
-    views_for_entry,
-)
-from structsplat.data.scenes import Scene, read_eval_annotations, read_scene
-from structsplat.data.synthetic import SPEC_PREFIX, SyntheticConfig, SyntheticScene, parse_synthetic_spec
-from structsplat.geometry.alignment import ate, umeyama_sim3
-from structsplat.geometry.pose_encoding import camera_centers, pose_encoding_to_cameras
+from structsplat.data.posefree import PoseFreeScene
+from structsplat.data.sampling import load_scene_views, nearest_inputs, rebase_on_first
+from structsplat.data.synthetic import SyntheticScene
+from structsplat.geometry.alignment import ate
+from structsplat.geometry.pose_encoding import pose_encoding_to_cameras
 from structsplat.geometry.quaternions import matrix_to_quat, quat_angle
-from structsplat.inputs.frames import Frame, load_frames, load_image
+from structsplat.inputs.frames import load_frames, load_image
 from structsplat.inputs.preprocess import preprocess_images
-from structsplat.inputs.selection import sample_views
 from structsplat.models.structsplat import StructSplat
 from structsplat.refine.loop import RefineOptions
-from structsplat.render import rasterize
 from structsplat.render.metrics import LPIPS
-from structsplat.runtime.atomic import write_json_atomic
-from structsplat.train.step import gaussians_in_camera, render_views
+from structsplat.train.eval_cameras import (
+    RefineConfig,
+    RefineResult,
+    SfmCameras,
+    _sfm_cameras,
+    _umeyama_targets,
+    _with_fallback,
+    camera_errors,
+    depth_absrel,
+    identity_rotation_error,
+    place_sources,
+    refine_target_poses,
+    register_targets,
+    rotation_6d_to_matrix,
+)
+from structsplat.train.eval_cases import (
+    SFM_OPTIONS,
+    EvalCase,
+    HoldOut,
+    _scene_frames,
+    cases_from_data,
+    hold_out_case,
+)
+from structsplat.train.eval_report import CaseResult, EvalReport, _totals, report_json, write_report
+from structsplat.train.step import render_views
 from structsplat.types import Gaussians
 
-__all__ = ["ALIGNMENTS", "CAMERA_SOURCES", "RESAMPLE_MODES", "CaseResult", "EvalCase", "EvalReport", "HoldOut",
-           "RefineConfig", "RefineResult", "SfmCameras", "camera_errors", "cases_from_data", "depth_absrel", "evaluate",
-           "hold_out_case", "identity_rotation_error", "place_sources", "refine_target_poses", "register_targets",
-           "rotation_6d_to_matrix", "write_report"]
+__all__ = ["ALIGNMENTS", "CAMERA_SOURCES", "RESAMPLE_MODES", "SFM_OPTIONS", "CaseResult", "EvalCase", "EvalReport",
+           "HoldOut", "RefineConfig", "RefineResult", "SfmCameras", "camera_errors", "cases_from_data", "depth_absrel",
+           "evaluate", "hold_out_case", "identity_rotation_error", "place_sources", "refine_target_poses",
+           "register_targets", "report_json", "rotation_6d_to_matrix", "write_report"]
 
 ALIGNMENTS = ("ours", "anysplat", "umeyama")
 #: where the cameras come from (the module doc); "auto" is the default
@@ -142,557 +149,6 @@ CAMERA_SOURCES = ("network", "sfm", "auto")
 RESAMPLE_MODES = ("official", "area")
 #: cases with fewer targets report no ATE (None)
 MIN_ATE_TARGETS = 3
-#: SfM settings of ``cameras="sfm"``: reconstruct's (one thread, so that runs repeat: ``SfmOptions.threads``)
-SFM_OPTIONS = SfmOptions()
-
-
-@dataclass
-class HoldOut:
-    """The inputs' SfM of a hold-out case and the views chosen on it (the module doc).
-
-    Args:
-        every: K: frames ``K // 2 + j·K`` are the targets
-        inputs: the input frames, every frame that is not a target [I]
-        sfm_frames: the input frames SfM saw (all inputs up to ``MAX_SFM_FRAMES``) [F]
-        sfm: SfM over ``sfm_frames``, in their order
-        positions: each model view's position in ``sfm_frames`` [S]
-        reasons: why each view was chosen [S]
-        seconds: time of the SfM stage (decode and SfM)
-    """
-
-    every: int
-    inputs: tuple[int, ...]
-    sfm_frames: tuple[int, ...]
-    sfm: SfmResult
-    positions: tuple[int, ...]
-    reasons: list[str]
-    seconds: float
-
-
-@dataclass
-class EvalCase:
-    """One evaluation case.
-
-    Args:
-        name: case name (scene path, or scene and frames)
-        scene: the scene (a :class:`~structsplat.data.posefree.PoseFreeScene` has no cameras: its
-            camera errors are None and only the ``ours`` alignment runs)
-        views: frame indices of sources and targets
-        holdout: for a hold-out case (:func:`hold_out_case`), its inputs' SfM and view choice; None otherwise
-    """
-
-    name: str
-    scene: Scene | SyntheticScene | PoseFreeScene
-    views: ViewSample
-    holdout: HoldOut | None = None
-
-
-@dataclass
-class CaseResult:
-    """Numbers of one case (means over its targets).
-
-    Args:
-        name: case name
-        sources: source frame names [S]
-        targets: target frame names [T]
-        psnr: mean PSNR in dB
-        ssim: mean SSIM
-        lpips: mean LPIPS, or None when unavailable
-        ate_rot_deg: ATE rotation of the target cameras in degrees (Sim(3) fitted on all cameras of
-            the case, see the module doc), or None with < 3 targets
-        ate_pos: ATE position of the target cameras in ground-truth units (the same fit), or None
-            with < 3 targets
-        refine_loss: refinement loss before and after, or None without refinement [2]
-        rot_err_deg: mean geodesic rotation error of the target cameras in degrees
-        trans_err_rel: mean target centre error after a scale fit, as a fraction of the scene size
-            (median true source depth, or the source baseline without depth; see :func:`camera_errors`)
-        depth_absrel: source depth AbsRel (median-scaled) over pixels that see a surface (synthetic:
-            the sky dome left out, as real benchmarks have no depth there), or None without ground-truth depth
-        depth_absrel_all: the same over every pixel, the dome at its drawn radius, or None without
-            ground-truth depth
-        nearest_psnr: PSNR of the nearest source shown at each target (baseline); in a hold-out case the
-            better PSNR of the two input frames nearest in index to each registered target
-        nearest_ssim: SSIM of that baseline (hold-out: of the input frame with the better PSNR)
-        rot_identity_deg: the rotation error a model would have that predicts no rotation at all
-            (every target as the first source; see :func:`identity_rotation_error`): the baseline
-            for ``rot_err_deg``
-        cameras: the camera source the case used ("network" or "sfm")
-        targets_registered: with ``sfm`` cameras, the targets registered against the sources' SfM
-            (the others keep the alignment's camera; in a hold-out case they are skipped, and the
-            metrics are those of the registered targets); None otherwise
-        holdout: a hold-out case's record: ``every``, ``inputs`` and ``sfm_frames`` (counts),
-            ``sfm_registered``, ``view_reasons`` [S], ``skipped`` (the targets that did not register),
-            ``inliers`` per target [T], ``rot_err_deg`` per registered target against the ground truth
-            (None without it) [T_reg] and ``seconds`` per stage (``sfm``, ``model``, ``register``,
-            ``render``); None otherwise
-    """
-
-    name: str
-    sources: list[str]
-    targets: list[str]
-    psnr: float
-    ssim: float
-    lpips: float | None
-    ate_rot_deg: float | None = None
-    ate_pos: float | None = None
-    refine_loss: list[float] | None = None
-    rot_err_deg: float | None = None
-    trans_err_rel: float | None = None
-    depth_absrel: float | None = None
-    nearest_psnr: float | None = None
-    nearest_ssim: float | None = None
-    rot_identity_deg: float | None = None
-    depth_absrel_all: float | None = None
-    cameras: str = "network"
-    targets_registered: int | None = None
-    holdout: dict[str, Any] | None = None
-
-
-@dataclass
-class EvalReport:
-    """All cases and their means.
-
-    Args:
-        cases: per-case results [K]
-        summary: means over cases (``psnr``, ``ssim``, ``lpips`` (None if unavailable), ATE)
-        settings: how the numbers were made (alignment, refinement, sizes, LPIPS)
-    """
-
-    cases: list[CaseResult]
-    summary: dict[str, Any]
-    settings: dict[str, Any] = field(default_factory=dict)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"summary": self.summary, "settings": self.settings, "cases": [asdict(c) for c in self.cases]}
-
-
-# --- test-time pose refinement ------------------------------------------------------------------
-# Test-time pose refinement: optimise the target extrinsics against the target images.
-#
-# As in the paper's "pose post-optimization" (after NoPoSplat): the Gaussians stay fixed and each
-# target camera gets a rotation delta in the 6D parameterisation (Zhou et al. 2019: two columns,
-# Gram–Schmidt) and a translation delta, applied in the camera frame,
-# ``R' = ΔR·R`` and ``t' = ΔR·t + Δt``. Adam (lr 5e-3) runs 100 iterations on
-# ``L2 + 0.1·LPIPS`` (the LPIPS term only when LPIPS is available) between the render and the
-# ground-truth target at the model size.
-#
-# The rasterizer's cpu backend does not differentiate cameras, so the deltas act on the Gaussians
-# instead: every Gaussian is moved into the refined camera's frame (``x_c = R'·x + t'``,
-# ``q_c = q(R') ⊗ q``) and rendered by a camera at the origin, which is the same image and
-# differentiable on every backend.
-
-
-@dataclass(frozen=True)
-class RefineConfig:
-    """Settings of the refinement.
-
-    Args:
-        iterations: Adam iterations
-        lr: Adam learning rate
-        lpips_weight: weight of the LPIPS term (used only with an LPIPS metric)
-    """
-
-    iterations: int = 100
-    lr: float = 5e-3
-    lpips_weight: float = 0.1
-
-
-@dataclass
-class RefineResult:
-    """Refined cameras and the loss history.
-
-    Args:
-        extrinsics: refined world-to-camera [T, 3, 4]
-        losses: loss per iteration (before each update), summed over targets [iterations]
-    """
-
-    extrinsics: torch.Tensor
-    losses: list[float]
-
-
-def rotation_6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
-    """Rotation matrices from the 6D representation (the first two columns, Gram–Schmidt).
-
-    Args:
-        d6: two 3-vectors per rotation, concatenated [..., 6]
-
-    Returns:
-        Rotation matrices [..., 3, 3]; ``[1, 0, 0, 0, 1, 0]`` is the identity.
-    """
-    a1, a2 = d6[..., :3], d6[..., 3:]
-    b1 = torch.nn.functional.normalize(a1, dim=-1)
-    b2 = torch.nn.functional.normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1, dim=-1)
-    b3 = torch.cross(b1, b2, dim=-1)
-    return torch.stack([b1, b2, b3], dim=-1)
-
-
-def _render_in_camera(means, quats, scales, opacities, colors, rot, trans, k, height, width, backend):
-    cam_means, cam_quats = gaussians_in_camera(means, quats, torch.cat([rot, trans[:, None]], dim=1))
-    eye = torch.eye(4, dtype=means.dtype, device=means.device)[None]
-    out, _, _ = rasterize(cam_means, cam_quats, scales, opacities, colors, eye, k[None], width, height,
-                          mode="RGB", backend=backend, tile_meta=False)
-    return out[0].permute(2, 0, 1)
-
-
-def refine_target_poses(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
-                        colors: torch.Tensor, extrinsics: torch.Tensor, intrinsics: torch.Tensor,
-                        targets: torch.Tensor, *, config: RefineConfig | None = None, lpips: LPIPS | None = None,
-                        backend: str = "auto") -> RefineResult:
-    """Optimise target extrinsics so that the fixed Gaussians render the target images.
-
-    Args:
-        means: world positions [N, 3]
-        quats: rotations w,x,y,z [N, 4]
-        scales: linear scales [N, 3]
-        opacities: opacities [N]
-        colors: RGB [N, 3]
-        extrinsics: initial world-to-camera of the targets [T, 3, 4]
-        intrinsics: pixel intrinsics of the targets [T, 3, 3]
-        targets: ground-truth target images in [0, 1] [T, 3, H, W]
-        config: iterations, learning rate, LPIPS weight
-        lpips: LPIPS metric for the perceptual term, or None (L2 only)
-        backend: rasterizer backend
-
-    Returns:
-        The refined extrinsics and the loss history.
-    """
-    config = config or RefineConfig()
-    g = [t.detach().float() for t in (means, quats, scales, opacities, colors)]
-    ext = extrinsics.detach().float()
-    k = intrinsics.detach().float()
-    gt = targets.detach().float()
-    t_count, _, h, w = gt.shape
-    d6 = torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0], device=ext.device).repeat(t_count, 1).requires_grad_(True)
-    dt = torch.zeros(t_count, 3, device=ext.device, requires_grad=True)
-    opt = torch.optim.Adam([d6, dt], lr=config.lr)
-    losses: list[float] = []
-
-    def current() -> tuple[torch.Tensor, torch.Tensor]:
-        d_rot = rotation_6d_to_matrix(d6)
-        rot = d_rot @ ext[:, :, :3]
-        trans = (d_rot @ ext[:, :, 3:]).squeeze(-1) + dt
-        return rot, trans
-
-    for _ in range(config.iterations):
-        opt.zero_grad(set_to_none=True)
-        rot, trans = current()
-        total = torch.zeros((), device=ext.device)
-        for i in range(t_count):
-            img = _render_in_camera(*g, rot[i], trans[i], k[i], h, w, backend)
-            loss = (img - gt[i]).square().mean()
-            if lpips is not None and config.lpips_weight > 0:
-                loss = loss + config.lpips_weight * lpips(img[None], gt[i][None], normalize=True).mean()
-            total = total + loss
-        losses.append(float(total.detach()))
-        total.backward()
-        opt.step()
-    with torch.no_grad():
-        rot, trans = current()
-    return RefineResult(torch.cat([rot, trans[..., None]], dim=-1), losses)
-
-
-def cases_from_data(roots: Sequence[str | os.PathLike[str]], *, annotations: str | os.PathLike[str] | None = None,
-                    gap: int = 10, num_targets: int = 4, num_sources: int = 2, allow_distortion: bool = True,
-                    synthetic: SyntheticConfig | None = None, pose_free: bool = False, hold_every: int | None = None,
-                    views: int = 2) -> list[EvalCase]:
-    """Evaluation cases from an official annotation file, or one per scene with the official spacing.
-
-    Without annotations the frames are :func:`~structsplat.data.sampling.evaluation_views`: sources at
-    0, ``gap``, 2·``gap``, … and the targets spread evenly between the first and the last source,
-    none on a source (with 2 sources: ``round(i·gap/(T+1))``, i = 1..T, the official spacing). With
-    ``hold_every`` each scene gives one hold-out case (:func:`hold_out_case`; SfM runs here, before
-    any model loads); ``gap``, ``num_targets`` and ``num_sources`` are then unused, and a root without
-    cameras is read as a :class:`~structsplat.data.posefree.PoseFreeScene` whatever ``pose_free`` says.
-
-    Args:
-        roots: with ``annotations``: the dataset root (first entry); otherwise scene folders or
-            ``synthetic:FIRST+COUNT`` seed ranges (one case per seed) [R]
-        annotations: official evaluation JSON (``[{path, src, tar}]``)
-        gap: without annotations: frames between consecutive sources (on scenes from disk clamped so
-            that the last source is in the scene; a procedural scene must hold them)
-        num_targets: without annotations: targets between the first and the last source (0 on
-            ``synthetic:`` roots: 2 to 4 by seed)
-        num_sources: without annotations: number of sources (at least 2)
-        allow_distortion: ignore lens distortion in camera files
-        synthetic: settings of procedural scenes (their size must be the model's)
-        pose_free: take a root without cameras (a video, a folder of photos) as a
-            :class:`~structsplat.data.posefree.PoseFreeScene` (rendering metrics only) instead of refusing it
-        hold_every: K of the hold-out protocol (frames ``K // 2 + j·K`` are the targets), or None
-        views: with ``hold_every``: the model's views, chosen among the registered inputs
-
-    Returns:
-        The cases, in file / root order.
-    """
-    if hold_every is not None:
-        if annotations is not None:
-            raise ValueError("hold-every takes its targets from the scenes: it cannot use annotations")
-        cases = []
-        for r in roots:
-            if str(r).startswith(SPEC_PREFIX):
-                raise ValueError(f"{r}: a procedural scene has no photos for SfM; hold-every needs photos or a video")
-            try:
-                scene = read_scene(r, allow_distortion=allow_distortion)
-            except FileNotFoundError:
-                if not Path(r).exists():
-                    raise
-                scene = read_pose_free(r)
-            cases.append(hold_out_case(str(r), scene, hold_every, views))
-        return cases
-    if num_sources < 2:
-        raise ValueError(f"an evaluation case needs at least 2 sources, got {num_sources}")
-    if annotations is not None:
-        root = Path(roots[0]) if roots else Path(".")
-        cases = []
-        for entry in read_eval_annotations(annotations):
-            scene = read_scene(entry.scene_dir(root), allow_distortion=allow_distortion)
-            cases.append(EvalCase(entry.path, scene, views_for_entry(scene, entry)))
-        return cases
-    cases = []
-    for r in roots:
-        if str(r).startswith(SPEC_PREFIX):
-            first, count = parse_synthetic_spec(str(r))
-            for seed in range(first, first + count):
-                scene = SyntheticScene(seed, synthetic or SyntheticConfig())
-                t = num_targets if num_targets > 0 else 2 + seed % 3  # 0: 2 to 4 targets, by seed
-                sample = evaluation_views(gap, t, num_sources)
-                if sample.sources[-1] >= len(scene):
-                    raise ValueError(f"{num_sources} sources {gap} frames apart need {sample.sources[-1] + 1} frames, "
-                                     f"the procedural scene {scene.name!r} has {len(scene)}")
-                cases.append(EvalCase(scene.name, scene, sample))
-            continue
-        try:
-            scene = read_scene(r, allow_distortion=allow_distortion)
-        except FileNotFoundError:
-            if not pose_free or not Path(r).exists():
-                raise
-            scene = read_pose_free(r)
-        g = min(gap, (len(scene) - 1) // (num_sources - 1))
-        if g < 1:
-            raise ValueError(f"{r}: {len(scene)} frames cannot hold {num_sources} sources")
-        cases.append(EvalCase(str(r), scene, evaluation_views(g, num_targets, num_sources)))
-    return cases
-
-
-def _scene_frames(scene: Scene | PoseFreeScene) -> list[Frame]:
-    """The scene's frames as ``gather_frames`` lists them (a scene on disk: one image file a frame)."""
-    if isinstance(scene, PoseFreeScene):
-        return list(scene.frames)
-    return [Frame(source=Path(p), index=i, timestamp=None, name=n)
-            for i, (p, n) in enumerate(zip(scene.frame_paths, scene.names, strict=True))]
-
-
-def hold_out_case(name: str, scene: Scene | PoseFreeScene, every: int, views: int = 2, *,
-                  max_frames: int = MAX_SFM_FRAMES, options: SfmOptions | None = None) -> EvalCase:
-    """A hold-out case: the inputs' SfM and the model's views chosen on it (the module doc).
-
-    SfM sees the inputs as ``prepare_views`` gives ``reconstruct``'s frames to it (up to ``max_frames``,
-    evenly chosen beyond, decoded at most ``options.max_side`` pixels on the longer side; results
-    remembered in the process as there); the views are ``choose_overlapping`` on that SfM.
-
-    Args:
-        name: the case's name
-        scene: a scene with cameras or a pose-free one
-        every: K, at least 2: frames ``K // 2 + j·K`` are the targets
-        views: the model's views (at most the registered inputs)
-        max_frames: most input frames SfM sees
-        options: SfM settings (default :data:`SFM_OPTIONS`: one thread, repeatable)
-
-    Returns:
-        The case: sources the chosen views in input order, targets every held-out frame.
-    """
-    opts = options or SFM_OPTIONS
-    inputs, targets = hold_out_split(len(scene), every)
-    if not targets:
-        raise ValueError(f"{name}: {len(scene)} frames hold no target at hold-every {every}")
-    if len(inputs) < views:
-        raise ValueError(f"{name}: {len(inputs)} input frames at hold-every {every} cannot give {views} views")
-    frames = _scene_frames(scene)
-    where = {(f.source, f.index): i for i, f in enumerate(frames)}
-    seen = sample_views([frames[i] for i in inputs], min(max_frames, len(inputs)), "uniform")
-    seen_idx = tuple(where[(f.source, f.index)] for f in seen)
-    t0 = time.perf_counter()
-    try:
-        sfm = cached_sfm(seen, opts)
-    except SfmError as exc:
-        raise ValueError(f"{name}: {exc}") from None
-    registered = sum(sfm.registered)
-    if registered < views:
-        raise ValueError(f"{name}: SfM registered {registered} of the {len(seen)} input frames, fewer than the "
-                         f"{views} views asked; ask fewer views")
-    picks = choose_overlapping(sfm, views)
-    positions = tuple(p.index for p in picks)
-    hold = HoldOut(every, inputs, seen_idx, sfm, positions, [p.reason for p in picks], time.perf_counter() - t0)
-    return EvalCase(name, scene, ViewSample(tuple(seen_idx[p] for p in positions), targets), hold)
-
-
-def camera_errors(pred: torch.Tensor, gt: torch.Tensor, n_src: int, scene_size: float | None = None,
-                  ) -> tuple[float, float]:
-    """Mean rotation error of the targets (degrees) and their mean centre error relative to the scene.
-
-    All cameras are in the first source's camera frame (world-to-camera; that camera at the origin
-    in both), so rotations compare directly. Centres are compared after the one scale that best maps
-    the predicted centres of all views onto the true ones (least squares; the model's scale is its
-    own); the error is divided by ``scene_size`` (the median true source depth where known), else
-    by the true distance between the first and the last source, so it reads as a fraction of the
-    scene (0.05: 5 % of the depth).
-
-    Args:
-        pred: predicted world-to-camera, sources then targets [S + T, 3, 4]
-        gt: ground truth [S + T, 3, 4]
-        n_src: number of sources S
-        scene_size: the scene's size in ground-truth units, or None
-    """
-    pred, gt = pred.double().cpu(), gt.double().cpu()
-    rot = torch.rad2deg(quat_angle(matrix_to_quat(pred[n_src:, :, :3]), matrix_to_quat(gt[n_src:, :, :3])))
-    cp, cg = camera_centers(pred), camera_centers(gt)
-    scale = (cp * cg).sum() / (cp * cp).sum().clamp_min(1e-12)
-    size = scene_size if scene_size is not None else float((cg[n_src - 1] - cg[0]).norm())
-    err = (scale * cp[n_src:] - cg[n_src:]).norm(dim=-1) / max(size, 1e-9)
-    return float(rot.mean()), float(err.mean())
-
-
-def identity_rotation_error(gt: torch.Tensor, n_src: int) -> float:
-    """Mean rotation of the targets away from the first source (degrees): the error of a camera
-    head that always answers "no rotation", the baseline against which ``rot_err_deg`` says whether
-    the cameras were learned at all.
-
-    Args:
-        gt: ground-truth world-to-camera in the first source's frame, sources then targets [S + T, 3, 4]
-        n_src: number of sources S
-    """
-    rot = gt.double().cpu()[n_src:, :, :3]
-    eye = torch.eye(3, dtype=rot.dtype).expand_as(rot)
-    return float(torch.rad2deg(quat_angle(matrix_to_quat(rot), matrix_to_quat(eye))).mean())
-
-
-def depth_absrel(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor | None = None) -> float:
-    """AbsRel ``mean(|s·d − d*| / d*)`` with ``s = median(d*) / median(d)``, both over the valid source pixels.
-
-    Args:
-        pred: predicted depths [S, H, W]
-        gt: ground-truth depths (> 0) [S, H, W]
-        valid: the pixels to score, or None for all [S, H, W] bool
-    """
-    pred, gt = pred.double(), gt.double()
-    if valid is not None:
-        if not valid.any():
-            valid = None  # nothing but sky: score every pixel rather than none
-        else:
-            pred, gt = pred[valid], gt[valid]
-    scale = gt.median() / pred.median().clamp_min(1e-12)
-    return float(((scale * pred - gt).abs() / gt).mean())
-
-
-def _extrinsics_4x4(ext: torch.Tensor) -> torch.Tensor:
-    bottom = torch.zeros_like(ext[..., :1, :])
-    bottom[..., 0, 3] = 1.0
-    return torch.cat([ext, bottom], dim=-2)
-
-
-def _umeyama_targets(src_ext: torch.Tensor, tar_ext: torch.Tensor, gt: torch.Tensor, n_src: int) -> torch.Tensor:
-    """GT target poses mapped into the prediction's frame by a Sim(3) on all camera centres."""
-    pred_all = torch.cat([src_ext, tar_ext]).double()
-    scale, rot, trans = umeyama_sim3(camera_centers(gt.double()), camera_centers(pred_all))
-    gt_t = gt[n_src:].double()
-    r_new = gt_t[:, :, :3] @ rot.T
-    t_new = scale * gt_t[:, :, 3] - (r_new @ trans[:, None]).squeeze(-1)
-    return torch.cat([r_new, t_new[..., None]], dim=-1).float()
-
-
-@dataclass
-class SfmCameras:
-    """A case's sources placed on their own SfM and its targets registered against it (``cameras="sfm"``).
-
-    Args:
-        sfm: SfM over the source photos (on two sources solved again with the network's focal prior)
-        placed: the sources' Gaussians, cameras and depths on the SfM cameras
-        target_extrinsics: targets' world-to-camera in the placed world (NaN where not registered) [T, 3, 4]
-        target_intrinsics: their pixel intrinsics at the model size (NaN where not registered) [T, 3, 3]
-        registered: whether each target registered [T]
-        inliers: each target's RANSAC inliers (0 where not registered) [T]
-    """
-
-    sfm: SfmResult
-    placed: PlacedScene
-    target_extrinsics: torch.Tensor
-    target_intrinsics: torch.Tensor
-    registered: list[bool]
-    inliers: list[int]
-
-    @property
-    def reference(self) -> int:
-        """The source whose camera is the placed world (the first registered)."""
-        return self.sfm.registered.index(True)
-
-
-def place_sources(pred, sfm: SfmResult, transposed: bool) -> tuple[SfmResult, PlacedScene]:
-    """The sources' prediction placed on the SfM of their photos (``reconstruct``'s SfM placement).
-
-    The sources are placed as ``reconstruct`` places its views (:func:`structsplat.cameras.place.place_prediction`:
-    a two-view result without an EXIF prior solved again with the network's focal length).
-
-    Args:
-        pred: the model's prediction on the S sources, batch size 1
-        sfm: SfM over the S source photos, in source order
-        transposed: the sources were transposed to landscape for the model
-
-    Returns:
-        ``(the SfM the sources were placed with, the placed scene)``.
-    """
-    return place_prediction(pred, sfm, list(range(pred.depth.shape[1])), transposed)
-
-
-def _registered_size(shape: tuple[int, ...], max_side: int) -> tuple[int, int]:
-    """(width, height) of a photo of ``shape`` once shrunk to at most ``max_side`` (as ``run_sfm`` does)."""
-    h, w = shape[:2]
-    f = max_side / max(h, w)
-    return (max(1, round(w * f)), max(1, round(h * f))) if f < 1 else (w, h)
-
-
-def register_targets(sfm: SfmResult, placed: PlacedScene, photos: Sequence[np.ndarray], size: tuple[int, int],
-                     transposed: bool, options: SfmOptions | None = None, reference: int | None = None,
-                     ) -> tuple[torch.Tensor, torch.Tensor, list[bool], list[int]]:
-    """Each target photo registered against the sources' SfM alone, its camera in the placed scene.
-
-    The camera is expressed as :func:`~structsplat.cameras.place.place_views` expresses a source's
-    (:func:`~structsplat.cameras.place.model_space_cameras`: K scaled per axis to the model size, x and
-    y swapped where transposed; the reference frame's camera as the world; translation times
-    ``placed.units_per_sfm``). The initial focal length is the reference frame's SfM focal length,
-    scaled to the target's size. ``sfm`` and ``placed`` are read, never changed.
-
-    Args:
-        sfm: SfM over the source photos (the one the sources were placed with)
-        placed: the placed sources
-        photos: the target photos, RGB float in [0, 1] or uint8 [H, W, 3] each [T]
-        size: the model's (height, width)
-        transposed: the views were transposed to landscape for the model
-        options: SfM settings (``max_side``, feature count, threads, seed)
-        reference: position in ``sfm`` of the frame whose camera is the placed world (``place_views``: the
-            first registered view's); None: the first registered frame (the sources' own SfM)
-
-    Returns:
-        ``(w2c [T, 3, 4], K [T, 3, 3], registered [T], inliers [T])``, NaN where not registered.
-    """
-    opts = options or SfmOptions()
-    ref = sfm.registered.index(True) if reference is None else reference
-    k_ref = sfm.intrinsics[ref]
-    f_ref = float(np.sqrt(k_ref[0, 0] * k_ref[1, 1]))
-    ext = torch.full((len(photos), 3, 4), float("nan"))
-    intr = torch.full((len(photos), 3, 3), float("nan"))
-    registered, inliers = [False] * len(photos), [0] * len(photos)
-    for t, photo in enumerate(photos):
-        prior = f_ref * max(_registered_size(photo.shape, opts.max_side)) / max(sfm.sizes[ref])
-        reg = register_image(sfm, photo, prior_focal=prior, max_side=opts.max_side, options=opts)
-        if reg is None:
-            continue
-        pair = replace(sfm, intrinsics=np.stack([k_ref, reg.intrinsics]),
-                       extrinsics=np.stack([sfm.extrinsics[ref], reg.extrinsics]), sizes=[sfm.sizes[ref], reg.size])
-        ks, es = model_space_cameras(pair, [0, 1], size, transposed)
-        e = es[1] @ np.linalg.inv(es[0])
-        e[:3, 3] *= placed.units_per_sfm
-        ext[t], intr[t] = torch.from_numpy(e[:3]).float(), torch.from_numpy(ks[1]).float()
-        registered[t], inliers[t] = True, reg.inliers
-    return ext, intr, registered, inliers
 
 
 def _photos(case: EvalCase) -> list[np.ndarray]:
@@ -700,37 +156,6 @@ def _photos(case: EvalCase) -> list[np.ndarray]:
     if isinstance(case.scene, PoseFreeScene):
         return load_frames([case.scene.frames[i] for i in case.views.indices])
     return [load_image(case.scene.frame_paths[i]) for i in case.views.indices]
-
-
-def _sfm_cameras(case: EvalCase, pred, photos: list[np.ndarray], size: tuple[int, int], transposed: bool,
-                 strict: bool) -> SfmCameras | None:
-    """SfM on the case's source photos, the sources placed, the targets registered (None: ``auto`` falls
-    back to the network's cameras)."""
-    n_src = len(case.views.sources)
-    names = [case.scene.names[i] for i in case.views.sources]
-    src = photos[:n_src]
-    try:
-        sfm = run_sfm(src, names, shared_camera=len({im.shape[:2] for im in src}) == 1, options=SFM_OPTIONS)
-    except SfmError as exc:
-        if strict:
-            raise ValueError(f"case {case.name!r}: {exc}; use cameras 'auto' or 'network'") from None
-        return None
-    if not strict and not all(sfm.registered):
-        return None
-    sfm, placed = place_sources(pred, sfm, transposed)
-    ext, k, registered, inliers = register_targets(sfm, placed, photos[n_src:], size, transposed, SFM_OPTIONS)
-    return SfmCameras(sfm, placed, ext, k, registered, inliers)
-
-
-def _with_fallback(on_sfm: SfmCameras, pred, ext: torch.Tensor, k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Registered targets' cameras; the others the alignment's, relative to the reference source
-    (as ``place_views`` keeps an unregistered view's network camera)."""
-    ref4 = _extrinsics_4x4(pred.extrinsics[0, on_sfm.reference].double().cpu())
-    fallback = (_extrinsics_4x4(ext.double().cpu()) @ torch.linalg.inv(ref4))[:, :3].float()
-    keep = torch.tensor(on_sfm.registered)
-    out_ext = torch.where(keep[:, None, None], on_sfm.target_extrinsics, fallback)
-    out_k = torch.where(keep[:, None, None], on_sfm.target_intrinsics, k.float().cpu())
-    return out_ext.to(ext.device), out_k.to(ext.device)
 
 
 def _hold_out_images(case: EvalCase, size: tuple[int, int], resample: str, rest: list[int],
@@ -1069,55 +494,3 @@ def _evaluate_case(model: StructSplat, case: EvalCase, summary: EvalSummary, *, 
                       geo[0], geo[1], absrel, base["psnr"], base["ssim"],
                       None if gt is None else identity_rotation_error(gt, n_src), absrel_all, used_cameras,
                       None if on_sfm is None else sum(on_sfm.registered))
-
-
-def _totals(summary: EvalSummary, results: list[CaseResult], cameras: str) -> dict:
-    """The report's totals: the metric means, the means of the per-case figures (None where a case has none)
-    and, with SfM cameras, how many cases and targets SfM placed."""
-    totals = summary.summary()
-    for key in ("ate_rot_deg", "ate_pos", "rot_err_deg", "trans_err_rel", "depth_absrel", "depth_absrel_all",
-                "nearest_psnr", "nearest_ssim", "rot_identity_deg"):
-        values = [getattr(r, key) for r in results]
-        totals[key] = None if any(v is None for v in values) else sum(values) / len(values)
-    if cameras in ("sfm", "auto"):  # hold-out cases included
-        on = [r for r in results if r.cameras == "sfm"]
-        totals["cases_sfm"] = len(on)
-        totals["targets_registered"] = sum(r.targets_registered or 0 for r in on)
-        totals["targets_sfm"] = sum(len(r.targets) for r in on)
-    return totals
-
-
-_CSV_FIELDS = ("name", "sources", "targets", "psnr", "ssim", "lpips", "ate_rot_deg", "ate_pos", "rot_err_deg",
-               "trans_err_rel", "depth_absrel", "depth_absrel_all", "nearest_psnr", "nearest_ssim", "rot_identity_deg",
-               "cameras", "targets_registered")
-
-
-def write_report(report: EvalReport, folder: str | os.PathLike[str]) -> tuple[Path, Path]:
-    """Write ``metrics.csv`` (one row per case) and ``metrics.json`` (summary, settings, cases).
-
-    Args:
-        report: the evaluation report
-        folder: output folder (created)
-
-    Returns:
-        (csv path, json path)
-    """
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    csv_path = folder / "metrics.csv"
-    tmp = csv_path.with_suffix(".csv.tmp")
-    with tmp.open("w", newline="", encoding="utf-8") as f:
-        writer = csv.writer(f)
-        writer.writerow(_CSV_FIELDS)
-        for c in report.cases:
-            row = asdict(c)
-            writer.writerow(["" if row[k] is None else (" ".join(row[k]) if isinstance(row[k], list) else row[k])
-                             for k in _CSV_FIELDS])
-    os.replace(tmp, csv_path)
-    json_path = write_json_atomic(folder / "metrics.json", report.to_dict(), indent=2)
-    return csv_path, Path(json_path)
-
-
-def report_json(report: EvalReport) -> str:
-    """The report as JSON text (what ``metrics.json`` holds)."""
-    return json.dumps(report.to_dict(), indent=2)
