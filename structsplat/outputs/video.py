@@ -62,6 +62,12 @@ class VideoWriter:
     the file is renamed to its final name on a clean ``close``; on an exception inside the
     ``with`` block the temporary file is deleted and no video appears.
 
+    x264's macroblock-tree rate control is off (``mbtree=0``): with it, x264 read memory it had not
+    written, and the same frames gave another video from run to run, whatever else had been allocated
+    before (measured with PyAV 18.1's libx264: up to 30 levels of the decoded pixels changed). Without it
+    the video is a function of the frames; at crf 18 a fly-through comes out 16 % larger and 0.1 dB closer
+    to its frames.
+
     Args:
         path: output .mp4 file
         fps: frames per second
@@ -132,7 +138,7 @@ class VideoWriter:
             stream.width = width + width % 2
             stream.height = height + height % 2
             stream.pix_fmt = "yuv420p"
-            stream.options = {"crf": str(self.crf), "preset": self.preset}
+            stream.options = {"crf": str(self.crf), "preset": self.preset, "x264-params": "mbtree=0"}
             stream.codec_context.thread_count = 0 if self.threads is None else int(self.threads)
             if self.gop is not None:
                 stream.codec_context.gop_size = int(self.gop)

@@ -70,6 +70,26 @@ def test_round_trip_count_size_and_colour(tmp_path):
         assert stream.codec_context.pix_fmt == "yuv420p"
 
 
+def test_same_frames_same_video_whatever_was_allocated_before(tmp_path):
+    """A fly-through is rendered between the frames' writes; what the renderer allocates must not change the
+    video: the same frames give the same bytes."""
+    rng = np.random.default_rng(0)
+    y, x = np.mgrid[0:392, 0:224]
+    frames = [(127 + 100 * np.sin((x + 3 * i) / 9.0)[..., None] * np.cos((y - 2 * i) / 13.0)[..., None]
+               * np.array([1.0, 0.6, -0.8])).clip(0, 255).astype(np.uint8) for i in range(24)]
+    digests = []
+    for run in range(2):
+        path = tmp_path / f"run{run}.mp4"
+        with VideoWriter(path, 30.0) as writer:
+            for frame in frames:
+                churn = [rng.integers(0, 255, size=int(rng.integers(1_000, 400_000)), dtype=np.uint8)
+                         for _ in range(5)]
+                del churn
+                writer.write(frame.copy())
+        digests.append(path.read_bytes())
+    assert digests[0] == digests[1]
+
+
 def test_float_frames_and_writer_class(tmp_path):
     path = tmp_path / "f.mp4"
     with VideoWriter(path, fps=5) as writer:
