@@ -160,8 +160,16 @@ def _run(model, data, weights, annotations, align, refine, refine_steps, refine_
         model = str(latest)
     if model in PRESETS and weights is None and PRESETS[model].bundled is None:
         raise fail(f"preset {model!r} needs --weights (or give a checkpoint folder)")
+    # over many scenes a case its data cannot score is skipped with a line; one scene fails with it
+    many = len(data) > 1
+    skipped = [] if many else None
     cases = cases_from_data(data, annotations=annotations, gap=gap, num_targets=targets,  # the data first
-                            num_sources=sources, pose_free=pose_free, hold_every=hold_every, views=views)
+                            num_sources=sources, pose_free=pose_free, hold_every=hold_every, views=views,
+                            skipped=skipped)
+    for c in skipped or ():
+        print(f"skipped {c.reason}", file=sys.stderr)
+    if not cases:
+        raise fail(f"no case could be scored ({'; '.join(c.reason for c in skipped or ())})")
     lp = None
     files = [lpips_backbone, lpips_linear]
     if lpips_available(files):
@@ -184,8 +192,12 @@ def _run(model, data, weights, annotations, align, refine, refine_steps, refine_
     with Reporter() if quiet else RichReporter() as reporter:
         task = reporter.task(f"evaluating {len(cases)} cases", total=len(cases))
         report = evaluate(net, cases, align=align, refine=cfg, lpips=lp, render_backend=backend, device=device,
-                          progress=lambda i, res: reporter.advance(task), resample=resample, cameras=cameras, scene_refine=scene_cfg)
+                          progress=lambda i, res: reporter.advance(task), resample=resample, cameras=cameras,
+                          scene_refine=scene_cfg, skip_unscorable=many)
         reporter.done(task)
+    for c in report.skipped:
+        print(f"skipped {c.reason}", file=sys.stderr)
+    report.skipped[:0] = skipped or []
     return report
 
 

@@ -24,11 +24,29 @@ from structsplat.data.synthetic import SPEC_PREFIX, SyntheticConfig, SyntheticSc
 from structsplat.inputs.frames import Frame
 from structsplat.inputs.selection import sample_views
 
-__all__ = ["SFM_OPTIONS", "EvalCase", "HoldOut", "cases_from_data", "hold_out_case"]
+__all__ = ["SFM_OPTIONS", "EvalCase", "HoldOut", "SkippedCase", "UnscorableCase", "cases_from_data", "hold_out_case"]
 
 #: SfM settings of ``cameras="sfm"`` and of hold-out cases: reconstruct's (one thread, so that runs repeat:
 #: ``SfmOptions.threads``)
 SFM_OPTIONS = SfmOptions()
+
+
+class UnscorableCase(ValueError):
+    """A case its data cannot score, although nothing was asked wrong: SfM placed too few of its inputs, or
+    none of its targets registered against them. A run over many scenes skips it (``skipped``)."""
+
+
+@dataclass
+class SkippedCase:
+    """A case left out of the figures, and why (one line).
+
+    Args:
+        name: the case's name (its scene)
+        reason: what its data did not allow
+    """
+
+    name: str
+    reason: str
 
 
 @dataclass
@@ -75,7 +93,7 @@ class EvalCase:
 def cases_from_data(roots: Sequence[str | os.PathLike[str]], *, annotations: str | os.PathLike[str] | None = None,
                     gap: int = 10, num_targets: int = 4, num_sources: int = 2, allow_distortion: bool = True,
                     synthetic: SyntheticConfig | None = None, pose_free: bool = False, hold_every: int | None = None,
-                    views: int = 2) -> list[EvalCase]:
+                    views: int = 2, skipped: list[SkippedCase] | None = None) -> list[EvalCase]:
     """Evaluation cases from an official annotation file, or one per scene with the official spacing.
 
     Without annotations the frames are :func:`~structsplat.data.sampling.evaluation_views`: sources at
@@ -100,6 +118,8 @@ def cases_from_data(roots: Sequence[str | os.PathLike[str]], *, annotations: str
             :class:`~structsplat.data.posefree.PoseFreeScene` (rendering metrics only) instead of refusing it
         hold_every: K of the hold-out protocol (frames ``K // 2 + j·K`` are the targets), or None
         views: with ``hold_every``: the model's views, chosen among the registered inputs
+        skipped: where given, a hold-out case its data cannot score (:class:`UnscorableCase`) is appended
+            here instead of raising
 
     Returns:
         The cases, in file / root order.
@@ -117,7 +137,12 @@ def cases_from_data(roots: Sequence[str | os.PathLike[str]], *, annotations: str
                 if not Path(r).exists():
                     raise
                 scene = read_pose_free(r)
-            cases.append(hold_out_case(str(r), scene, hold_every, views))
+            try:
+                cases.append(hold_out_case(str(r), scene, hold_every, views))
+            except UnscorableCase as exc:
+                if skipped is None:
+                    raise
+                skipped.append(SkippedCase(str(r), str(exc)))
         return cases
     if num_sources < 2:
         raise ValueError(f"an evaluation case needs at least 2 sources, got {num_sources}")
@@ -180,6 +205,10 @@ def hold_out_case(name: str, scene: Scene | PoseFreeScene, every: int, views: in
 
     Returns:
         The case: sources the chosen views in input order, targets every held-out frame.
+
+    Raises:
+        UnscorableCase: SfM failed on the inputs or placed fewer than ``views`` of them
+        ValueError: ``every`` leaves no target, or too few inputs for ``views``
     """
     opts = options or SFM_OPTIONS
     inputs, targets = hold_out_split(len(scene), every)
@@ -195,10 +224,10 @@ def hold_out_case(name: str, scene: Scene | PoseFreeScene, every: int, views: in
     try:
         sfm = cached_sfm(seen, opts)
     except SfmError as exc:
-        raise ValueError(f"{name}: {exc}") from None
+        raise UnscorableCase(f"{name}: {exc}") from None
     registered = sum(sfm.registered)
     if registered < views:
-        raise ValueError(f"{name}: SfM registered {registered} of the {len(seen)} input frames, fewer than the "
+        raise UnscorableCase(f"{name}: SfM registered {registered} of the {len(seen)} input frames, fewer than the "
                          f"{views} views asked; ask fewer views")
     picks = choose_overlapping(sfm, views)
     positions = tuple(p.index for p in picks)

@@ -17,6 +17,7 @@ from typing import Any
 
 from structsplat.data.eval_crop import EvalSummary
 from structsplat.runtime.atomic import write_json_atomic
+from structsplat.train.eval_cases import SkippedCase
 
 __all__ = ["CaseResult", "EvalReport", "report_json", "write_report"]
 
@@ -91,14 +92,17 @@ class EvalReport:
         cases: per-case results [K]
         summary: means over cases (``psnr``, ``ssim``, ``lpips`` (None if unavailable), ATE)
         settings: how the numbers were made (alignment, refinement, sizes, LPIPS)
+        skipped: the cases its data could not score, with why; in no figure [J]
     """
 
     cases: list[CaseResult]
     summary: dict[str, Any]
     settings: dict[str, Any] = field(default_factory=dict)
+    skipped: list[SkippedCase] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"summary": self.summary, "settings": self.settings, "cases": [asdict(c) for c in self.cases]}
+        return {"summary": self.summary, "settings": self.settings, "cases": [asdict(c) for c in self.cases],
+                "skipped": [asdict(c) for c in self.skipped]}
 
 
 def _totals(summary: EvalSummary, results: list[CaseResult], cameras: str) -> dict:

@@ -129,6 +129,8 @@ from structsplat.train.eval_cases import (
     SFM_OPTIONS,
     EvalCase,
     HoldOut,
+    SkippedCase,
+    UnscorableCase,
     _scene_frames,
     cases_from_data,
     hold_out_case,
@@ -138,8 +140,8 @@ from structsplat.train.step import render_views
 from structsplat.types import Gaussians
 
 __all__ = ["ALIGNMENTS", "CAMERA_SOURCES", "RESAMPLE_MODES", "SFM_OPTIONS", "CaseResult", "EvalCase", "EvalReport",
-           "HoldOut", "RefineConfig", "RefineResult", "SfmCameras", "camera_errors", "cases_from_data", "depth_absrel",
-           "evaluate", "hold_out_case", "identity_rotation_error", "place_sources", "refine_target_poses",
+           "HoldOut", "RefineConfig", "RefineResult", "SfmCameras", "SkippedCase", "UnscorableCase", "camera_errors",
+           "cases_from_data", "depth_absrel", "evaluate", "hold_out_case", "identity_rotation_error", "place_sources", "refine_target_poses",
            "register_targets", "report_json", "rotation_6d_to_matrix", "write_report"]
 
 ALIGNMENTS = ("ours", "anysplat", "umeyama")
@@ -215,7 +217,8 @@ def _evaluate_hold_out(model: StructSplat, case: EvalCase, hold: HoldOut, summar
     seconds["register"] = round(time.perf_counter() - t0, 3)
     keep = [t for t, ok in enumerate(registered) if ok]
     if not keep:
-        raise ValueError(f"case {case.name!r}: none of its {len(targets)} targets registered against the inputs' SfM")
+        raise UnscorableCase(f"case {case.name!r}: none of its {len(targets)} targets registered against the "
+                             "inputs' SfM")
     g = (placed.means.to(device), placed.quats.to(device), placed.scales.to(device), pred.opacities[0],
          pred.colors[0])
     ext, k = ext[keep].to(device), k[keep].to(device)
@@ -327,7 +330,7 @@ def _target_cameras(model: StructSplat, src: torch.Tensor, tar: torch.Tensor, pr
 def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "ours", refine: RefineConfig | None = None,
              lpips: LPIPS | None = None, render_backend: str = "auto", device: str | torch.device = "cpu",
              progress=None, resample: str = "official", cameras: str = "auto",
-             scene_refine: SceneRefine | None = None) -> EvalReport:
+             scene_refine: SceneRefine | None = None, skip_unscorable: bool = False) -> EvalReport:
     """Evaluate a model on cases with the paper's protocol (see the module doc).
 
     Args:
@@ -350,6 +353,9 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
             depth AbsRel is that of the depths the Gaussians are placed with
         scene_refine: refinement of the Gaussians on the input frames of hold-out cases
             (:mod:`structsplat.refine`; never on a target), or None
+        skip_unscorable: a case its data cannot score (:class:`~.eval_cases.UnscorableCase`: no target
+            registered) goes to the report's ``skipped`` instead of raising; ``progress`` gets None for it.
+            Where no case is left to score, the run raises all the same
 
     Returns:
         The :class:`EvalReport`.
@@ -359,18 +365,30 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
     model = model.eval().to(device)
     summary = EvalSummary()
     results: list[CaseResult] = []
+    skipped: list[SkippedCase] = []
     for ci, case in enumerate(cases):
         if not case.views.targets:
             raise ValueError(f"case {case.name!r} has no target views")
         if case.holdout is not None:
-            res = _evaluate_hold_out(model, case, case.holdout, summary, lpips=lpips, render_backend=render_backend, device=device,
-                                     resample=resample, refine=refine, scene_refine=scene_refine)
+            try:
+                res = _evaluate_hold_out(model, case, case.holdout, summary, lpips=lpips,
+                                         render_backend=render_backend, device=device, resample=resample,
+                                         refine=refine, scene_refine=scene_refine)
+            except UnscorableCase as exc:
+                if not skip_unscorable:
+                    raise
+                skipped.append(SkippedCase(case.name, str(exc)))
+                if progress is not None:
+                    progress(ci, None)
+                continue
         else:
             res = _evaluate_case(model, case, summary, align=align, cameras=cameras, refine=refine, lpips=lpips,
                                  render_backend=render_backend, device=device, resample=resample)
         results.append(res)
         if progress is not None:
             progress(ci, res)
+    if not results:
+        raise ValueError(f"no case could be scored ({'; '.join(c.reason for c in skipped)})")
     totals = _totals(summary, results, cameras)
     settings = {"align": align, "refine": None if refine is None else asdict(refine),
                 "scene_refine": None if scene_refine is None else {"scale": scene_refine.scale, "val": scene_refine.val,
@@ -381,7 +399,7 @@ def evaluate(model: StructSplat, cases: Sequence[EvalCase], *, align: str = "our
     if held:  # one value, or the sorted values where the cases differ
         for key, values in (("hold_every", {c.holdout.every for c in held}), ("views", {len(c.views.sources) for c in held})):
             settings[key] = min(values) if len(values) == 1 else sorted(values)
-    return EvalReport(results, totals, settings)
+    return EvalReport(results, totals, settings, skipped)
 
 
 def _checked_options(cases: Sequence[EvalCase], align: str, resample: str,

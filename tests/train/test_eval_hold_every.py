@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -26,7 +27,7 @@ from structsplat.data.scenes import read_scene
 from structsplat.inputs.preprocess import preprocess_images
 from structsplat.models.presets import LITE_PRESET, create_model
 from structsplat.train import evaluate as evaluate_module
-from structsplat.train.eval_cases import SFM_OPTIONS, cases_from_data
+from structsplat.train.eval_cases import SFM_OPTIONS, SkippedCase, UnscorableCase, cases_from_data
 from structsplat.train.evaluate import evaluate
 from structsplat_cli.app import app
 
@@ -115,6 +116,59 @@ def test_hold_every_without_cameras_skips_a_target_that_does_not_register(tmp_pa
     assert report.summary["targets_registered"] == 2 and report.summary["targets_sfm"] == 3
     assert res.rot_err_deg is None and res.holdout["rot_err_deg"] is None and 0 < res.psnr < 60
     print(f"\npose-free hold-every 3: PSNR {res.psnr:.2f} dB (nearest input {res.nearest_psnr:.2f} dB)")
+
+
+def test_a_scene_that_cannot_be_scored_is_skipped_among_many_and_fails_alone(tmp_path):
+    """Among many scenes, one whose photos SfM cannot place is left out with a line and listed in
+    metrics.json; alone, it fails with that line."""
+    torch.set_num_threads(2)
+    good = tmp_path / "apple"
+    shutil.copytree(APPLE_FRAMES, good)
+    flat = tmp_path / "flat"
+    flat.mkdir()
+    for i in range(8):  # grey photos: no feature for SfM to match
+        cv2.imwrite(str(flat / f"{i:03d}.jpg"), np.full((120, 160, 3), 100 + i, np.uint8))
+    out = tmp_path / "metrics"
+    args = ["eval", LITE_PRESET, "--hold-every", "3", "--backend", "cpu", "--quiet"]
+    res = CliRunner().invoke(app, [*args[:2], str(flat), str(good), *args[2:], "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"skipped {flat}: "), res.stderr
+    doc = json.loads((out / "metrics.json").read_text())
+    assert [c["name"] for c in doc["cases"]] == [str(good)] and doc["summary"]["cases"] == 1
+    assert [c["name"] for c in doc["skipped"]] == [str(flat)] and doc["skipped"][0]["reason"] == lines[0][8:]
+    alone = CliRunner().invoke(app, [*args[:2], str(flat), *args[2:]])
+    assert alone.exit_code == 2, alone.output
+    assert alone.stderr.strip().splitlines() == [f"structsplat: error: {lines[0][8:]}"], alone.output
+
+
+def test_evaluate_skips_a_case_whose_targets_do_not_register_where_asked(monkeypatch):
+    """``skip_unscorable``: a hold-out case none of whose targets registers goes to ``skipped`` and the others
+    are scored; with no case left, or without the option, the run raises."""
+    torch.set_num_threads(2)
+    (case,) = cases_from_data([APPLE_FRAMES], hold_every=3, views=2)
+    other = replace(case, name="other")
+    real = evaluate_module._evaluate_hold_out
+
+    def other_unregistered(model, c, *args, **kwargs):
+        if c.name == "other":
+            raise UnscorableCase(f"case {c.name!r}: none of its 3 targets registered against the inputs' SfM")
+        return real(model, c, *args, **kwargs)
+
+    monkeypatch.setattr(evaluate_module, "_evaluate_hold_out", other_unregistered)
+    model = create_model(LITE_PRESET).model
+    with pytest.raises(UnscorableCase, match="'other': none of its 3 targets"):
+        evaluate(model, [other], render_backend="cpu")
+    calls = []
+    report = evaluate(model, [other, case], render_backend="cpu", skip_unscorable=True,
+                      progress=lambda i, res: calls.append((i, res)))
+    assert [c.name for c in report.cases] == [case.name] and report.summary["cases"] == 1
+    assert report.skipped == [SkippedCase("other", "case 'other': none of its 3 targets registered against the "
+                                                   "inputs' SfM")]
+    assert report.to_dict()["skipped"] == [{"name": "other", "reason": report.skipped[0].reason}]
+    assert calls == [(0, None), (1, report.cases[0])]
+    with pytest.raises(ValueError, match=r"no case could be scored \(case 'other': none"):
+        evaluate(model, [other], render_backend="cpu", skip_unscorable=True)
 
 
 @pytest.mark.parametrize(("extra", "says"), [
