@@ -1,15 +1,18 @@
 """Suite-wide guards: no test may leave global torch state changed for the tests after it.
 
-Also the ``tool`` fixture: a script of ``tools/`` loaded as a module by its name.
+Also the ``tool`` fixture: a script of ``tools/`` loaded as a module by its name, and ``tests/helpers`` on
+``sys.path`` for the modules that many test folders share (``random_objects``, ``headless_chromium``).
 """
 
 import importlib.util
+import sys
 from pathlib import Path
 
 import pytest
 import torch
 
 TOOLS = Path(__file__).resolve().parents[1] / "tools"
+sys.path.insert(0, str(Path(__file__).resolve().parent / "helpers"))
 
 
 @pytest.fixture

@@ -18,15 +18,13 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+from random_objects import random_cameras, random_gaussians
 from typer.testing import CliRunner
 
 from structsplat.formats.cameras import ViewMeta, write_cameras_json
 from structsplat.formats.spz import write_spz
 from structsplat.outputs.viewer import write_viewer
 from structsplat_cli.app import app
-
-sys.path.insert(0, str(Path(__file__).resolve().parent / "io"))
-from io_helpers import random_cameras, random_gaussians  # noqa: E402
 
 runner = CliRunner()
 

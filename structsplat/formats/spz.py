@@ -1,7 +1,7 @@
 """Niantic's SPZ format (compressed 3D Gaussian splats), written and read by our own numpy code.
 
 Written from the public description of the format in ``github.com/nianticlabs/spz`` (README,
-"File Format"); ``tests/io/test_io_spz.py`` checks it against PlayCanvas
+"File Format"); ``tests/formats/test_spz.py`` checks it against PlayCanvas
 ``@playcanvas/splat-transform``'s JavaScript reader, Niantic's own C++ loader (compiled to
 WebAssembly, npm ``@adobe/spz``) and Niantic's encoder. We write **version 3**: the newest
 version that is a single gzip stream and that Niantic's current library (which writes version 4,
@@ -54,7 +54,7 @@ decode the same bytes whatever the writer chose):
   loader refuses files without points.
 
 Quantisation bounds, i.e. what :func:`read_spz` returns against what was written (tested in
-``tests/io/test_io_spz.py``, with splat-transform's and Niantic's decoding held to the same bounds):
+``tests/formats/test_spz.py``, with splat-transform's and Niantic's decoding held to the same bounds):
 
 ========== ===========================================================================
 position   ``|dx| <= 2**-(fractionalBits + 1)`` per coordinate (exact rounding)

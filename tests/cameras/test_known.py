@@ -3,22 +3,19 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import pycolmap
 import pytest
 import torch
+from random_objects import random_cameras
 
 from structsplat.cameras.known import KnownCameras, KnownCamerasError, match_known_cameras, read_known_cameras
 from structsplat.formats.cameras import ViewMeta, write_cameras_json
 from structsplat.formats.colmap import write_colmap_text
 from structsplat.formats.nerfstudio import write_transforms_json
 from structsplat.types import Cameras
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "io"))
-from io_helpers import random_cameras  # noqa: E402
 
 W, H = 518, 294
 FILES = ["0001.jpg", "0002.jpg", "0003.jpg", "0004.jpg"]

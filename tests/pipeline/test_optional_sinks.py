@@ -11,8 +11,8 @@ import rerun as rr
 from typer.testing import CliRunner
 
 from structsplat.outputs import video
-from structsplat_cli.errors import EXIT_PARTIAL
 from structsplat_cli.app import app
+from structsplat_cli.errors import EXIT_PARTIAL
 
 runner = CliRunner()
 SCENE_FILES = {"gaussians.ply", "scene.spz", "cameras.json", "transforms.json", "colmap", "depth", "views",

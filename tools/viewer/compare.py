@@ -1,7 +1,7 @@
 """Measure viewer.html in headless Chromium against our CPU render, and write the pictures of docs/viewer.md.
 
 For each source camera of a scene folder (``reconstruct``'s output with ``viewer.html``, ``scene.spz`` and
-``cameras.json``), or of the hand-made scene of tests/io/test_viewer.py (``--handmade``): the page's
+``cameras.json``), or of the hand-made scene of tests/outputs/test_viewer.py (``--handmade``): the page's
 screenshot at ``--scale`` times the views' size, our CPU render of the same camera and size, their PSNR,
 and the PSNR of the screenshot mirrored, flipped and of a black image. With ``--images DIR``: camera 0's
 screenshot and CPU render side by side (``PREFIX_compare.png``), and the page with its panel in a
@@ -23,7 +23,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 REPO = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(REPO / "tests" / "io"))
+sys.path.insert(0, str(REPO / "tests" / "helpers"))
 
 from headless_chromium import HeadlessPage  # noqa: E402
 from test_viewer import cpu_render, handmade_scene, psnr  # noqa: E402
@@ -63,7 +63,7 @@ def small(image: Image.Image) -> Image.Image:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scene", nargs="?", type=Path, help="a scene folder with viewer.html")
-    ap.add_argument("--handmade", action="store_true", help="the hand-made scene of tests/io/test_viewer.py")
+    ap.add_argument("--handmade", action="store_true", help="the hand-made scene of tests/outputs/test_viewer.py")
     ap.add_argument("--scale", type=int, default=1, help="window = this times the views' size")
     ap.add_argument("--images", type=Path, help="write the pictures into this folder")
     ap.add_argument("--prefix", default="viewer", help="picture names: PREFIX_compare.png, PREFIX_page.png")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +11,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from plyfile import PlyData, PlyElement
+from random_objects import random_gaussians, ulp32
 
 from structsplat.formats.ply import (
     C0,
@@ -27,9 +27,6 @@ from structsplat.formats.ply import (
     write_ply_array,
 )
 from structsplat.types import Gaussians
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from io_helpers import random_gaussians, ulp32  # noqa: E402
 
 INRIA_DC = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity",
             "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from random_objects import random_cameras, random_gaussians
 
 from structsplat.formats.cameras import CamerasFileError
 from structsplat.formats.colmap import (
@@ -21,9 +21,6 @@ from structsplat.formats.colmap import (
 )
 from structsplat.formats.nerfstudio import read_transforms_json, write_transforms_json
 from structsplat.types import Cameras
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from io_helpers import random_cameras, random_gaussians  # noqa: E402
 
 
 def _identity_cameras(t=(0.0, 0.0, 0.0)) -> Cameras:

@@ -1,6 +1,6 @@
 // Decode an SPZ file with Niantic's own loader (the C++ library compiled to WebAssembly, npm
 // package @adobe/spz, installed in tools/npm as a dependency of @playcanvas/splat-transform)
-// and dump what it returns, for tests/io/test_io_spz.py.
+// and dump what it returns, for tests/formats/test_spz.py.
 //
 // usage: node spz_niantic_dump.mjs NPM_PREFIX IN.spz OUT_PREFIX
 // writes OUT_PREFIX.json ({numPoints, shDegree, antialiased}) and OUT_PREFIX.<attr>.f32

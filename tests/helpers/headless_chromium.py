@@ -6,7 +6,7 @@ websocket client is needed (puppeteer's and playwright's pipe transport are the 
 
 WebGL2 without a GPU comes from SwiftShader (``--use-angle=swiftshader --enable-unsafe-swiftshader``).
 
-Used by tests/io/test_viewer.py and tools/viewer/compare.py.
+Used by tests/outputs/test_viewer.py and tools/viewer/compare.py.
 """
 
 from __future__ import annotations

@@ -165,7 +165,7 @@ def test_ply_writer_killed_mid_write_leaves_no_ply(tmp_path: Path) -> None:
         """
         import resource, signal, sys
         sys.path.insert(0, sys.argv[3])
-        from io_helpers import random_gaussians
+        from random_objects import random_gaussians
         from structsplat.formats.ply import write_ply
         g = random_gaussians(100_000, seed=1)
         open(sys.argv[2], "w").close()
@@ -176,7 +176,7 @@ def test_ply_writer_killed_mid_write_leaves_no_ply(tmp_path: Path) -> None:
         """
     )
     target = tmp_path / "gaussians.ply"
-    proc = subprocess.run([sys.executable, "-c", child, str(target), str(ready), str(Path(__file__).parent)],
+    proc = subprocess.run([sys.executable, "-c", child, str(target), str(ready), str(Path(__file__).parents[1] / "helpers")],
                           capture_output=True, env=_run_env(), timeout=60)
     assert ready.exists(), proc.stderr.decode()
     assert proc.returncode == -signal.SIGXFSZ, proc.stderr.decode()

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import copy
 import json
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from random_objects import random_cameras
 
 from structsplat.formats.cameras import (
     CONVENTIONS,
@@ -21,9 +21,6 @@ from structsplat.formats.cameras import (
 )
 from structsplat.formats.colmap import write_colmap_text
 from structsplat.formats.nerfstudio import write_transforms_json
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from io_helpers import random_cameras  # noqa: E402
 
 
 def _views(cams) -> list[ViewMeta]:

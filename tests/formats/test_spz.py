@@ -26,13 +26,13 @@ import math
 import shutil
 import struct
 import subprocess
-import sys
 import zlib
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from random_objects import random_gaussians
 from typer.testing import CliRunner
 
 from structsplat.formats.ply import C0, logit_to_opacity, read_ply, read_ply_array, write_ply
@@ -49,9 +49,6 @@ from structsplat.formats.spz import (
 from structsplat.outputs.exports import parse_export, write_exports
 from structsplat.types import Gaussians
 from structsplat_cli.app import app
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from io_helpers import random_gaussians  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 NPM = REPO / "tools" / "npm"

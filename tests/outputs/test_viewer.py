@@ -1,7 +1,7 @@
 """viewer.html: what the page holds, and what headless Chromium shows compared with our CPU rasteriser.
 
 The browser tests load the page from ``file://`` (and once from ``structsplat.outputs.serve``) in headless Chromium
-with SwiftShader's WebGL2 (tests/io/headless_chromium.py), wait for ``window.structsplatReady``, take a
+with SwiftShader's WebGL2 (tests/helpers/headless_chromium.py), wait for ``window.structsplatReady``, take a
 screenshot of a known size and compare it with :func:`structsplat.outputs.flythrough.render_frames` (the ``cpu``
 backend) of the same camera and size, from the Gaussians decoded from the same SPZ bytes.
 
@@ -22,13 +22,13 @@ import io
 import json
 import math
 import re
-import sys
 import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from headless_chromium import HeadlessPage, install_chromium
 from PIL import Image
 from typer.testing import CliRunner
 
@@ -40,9 +40,6 @@ from structsplat.outputs.serve import make_server
 from structsplat.outputs.viewer import ViewerScene, viewer_html, write_viewer
 from structsplat.types import Cameras, Gaussians
 from structsplat_cli.app import app
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from headless_chromium import HeadlessPage, install_chromium  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 PSNR_MIN = 35.0  # the page's screenshot against our CPU render of the same camera

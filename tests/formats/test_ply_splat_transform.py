@@ -20,16 +20,13 @@ import csv
 import json
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from random_objects import random_gaussians
 
 from structsplat.formats.ply import read_ply_array, write_ply
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from io_helpers import random_gaussians  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 CLI = REPO / "tools" / "npm" / "node_modules" / ".bin" / "splat-transform"
