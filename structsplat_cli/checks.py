@@ -167,7 +167,7 @@ def prune(min_opacity: float, border: int, far_percentile: float | None, max_gau
 def device_and_dtype(device: str, dtype: str = "auto") -> None:
     """``--device`` and ``--dtype`` (CUDA must be present when asked for)."""
     from structsplat.errors import StructsplatError
-    from structsplat.pipeline import resolve_device, resolve_dtype
+    from structsplat.runtime.device import resolve_device, resolve_dtype
 
     try:
         resolve_dtype(dtype, resolve_device(device))
@@ -210,7 +210,7 @@ def export(value: str) -> tuple[str, ...]:
 
 def output_folder(out: Path, force: bool) -> None:
     """``--out``: refused when it exists (without ``force``) or cannot be made; creates nothing."""
-    from structsplat.pipeline import OutputExistsError
+    from structsplat.outputs.reconstruction import OutputExistsError
 
     if out.exists() and not force:
         raise OutputExistsError(f"{out}: output folder exists; pass --force to replace it or choose another --out")
