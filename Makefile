@@ -17,6 +17,8 @@ comma := ,
 TORCH := torch==2.13.0
 TORCH_INDEX ?=
 EXTRAS := $(if $(HAS_CUDA),dev$(comma)cuda,dev)
+# make test runs the suite on this many pytest-xdist workers, one compute thread each (tests/conftest.py)
+TEST_WORKERS ?= 2
 
 .PHONY: install test demo lint bench clean-venv
 
@@ -38,7 +40,7 @@ install: $(STAMP)
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
 
 demo: $(STAMP)
 	$(VENV)/bin/structsplat reconstruct examples/fox --out outputs/fox-demo --force

@@ -2,14 +2,26 @@
 
 Also the ``tool`` fixture: a script of ``tools/`` loaded as a module by its name, and ``tests/helpers`` on
 ``sys.path`` for the modules that many test folders share (``random_objects``, ``headless_chromium``).
+
+Under pytest-xdist (``make test`` runs ``-n 2 --dist loadgroup``) each worker computes with one thread
+(torch and OpenMP, set here before torch loads and inherited by the processes the tests start; the cpu
+rasteriser follows torch's count), so that two workers share two cores without oversubscribing them; the
+tests of a file that uses a module- or
+session-scoped fixture (a Ray cluster, a reconstruction several tests read) run on one worker, which
+builds that fixture once.
 """
 
 import importlib.util
+import os
 import sys
 from pathlib import Path
 
-import pytest
-import torch
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[_var] = "1"
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
 
 TOOLS = Path(__file__).resolve().parents[1] / "tools"
 sys.path.insert(0, str(Path(__file__).resolve().parent / "helpers"))
@@ -50,3 +62,18 @@ def _structsplat_cache_is_private(tmp_path_factory):
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("STRUCTSPLAT_CACHE", str(tmp_path_factory.mktemp("structsplat-cache")))
         yield
+
+
+def pytest_collection_modifyitems(config, items):
+    """One xdist group per file whose tests share a fixture wider than a test (see the module doc)."""
+    here = Path(__file__).resolve().parent
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        for defs in (info.name2fixturedefs.values() if info is not None else ()):
+            fixture = defs[-1]
+            if fixture.scope == "function" or fixture.argname.startswith("_"):
+                continue  # per test, or one of this file's own guards
+            source = Path(getattr(fixture.func, "__code__", None) and fixture.func.__code__.co_filename or "/")
+            if here in source.resolve().parents:  # the tests' own fixtures, not pytest's (tmp_path_factory)
+                item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
+                break

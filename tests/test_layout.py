@@ -239,6 +239,11 @@ def test_the_aliases_are_what_the_layout_test_lists():
 def test_alias_warns_and_gives_the_same_objects(old):
     for name in [m for m in sys.modules if m == old or m.startswith(old + ".")]:
         del sys.modules[name]
+    parent = old.rpartition(".")[0]
+    if parent in ALIASES:  # an alias package's own warning is its own case, whichever case runs first
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            importlib.import_module(parent)
     with pytest.warns(DeprecationWarning, match=f"{old} is deprecated: import .*{ALIASES[old][0]}"):
         module = importlib.import_module(old)
     tree = ast.parse(_modules()[old].read_text(encoding="utf-8"))
