@@ -20,12 +20,14 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from PIL import Image, ImageDraw
+from PIL import Image
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "tests" / "helpers"))
+sys.path.insert(0, str(REPO / "tests" / "outputs"))
 
 from headless_chromium import HeadlessPage  # noqa: E402
+from sheet import labelled, small  # noqa: E402
 from test_viewer import cpu_render, handmade_scene, psnr  # noqa: E402
 
 from structsplat.formats.cameras import ViewMeta, read_cameras_json, write_cameras_json  # noqa: E402
@@ -39,25 +41,6 @@ def scaled(cameras: Cameras, s: int) -> Cameras:
     k = cameras.intrinsics.clone()
     k[:, :2] *= s
     return Cameras(cameras.extrinsics, k, cameras.width * s, cameras.height * s, cameras.names, cameras.roles)
-
-
-def labelled(images: list[tuple[str, np.ndarray]]) -> Image.Image:
-    """The images side by side, each with a caption above."""
-    h = max(a.shape[0] for _, a in images)
-    w = sum(a.shape[1] for _, a in images) + 8 * (len(images) - 1)
-    sheet = Image.new("RGB", (w, h + 18), (255, 255, 255))
-    draw = ImageDraw.Draw(sheet)
-    x = 0
-    for caption, a in images:
-        sheet.paste(Image.fromarray(a), (x, 18))
-        draw.text((x + 2, 3), caption, fill=(0, 0, 0))
-        x += a.shape[1] + 8
-    return sheet
-
-
-def small(image: Image.Image) -> Image.Image:
-    """A picture for the docs: 256 colours (the measurements above use the full screenshots)."""
-    return image.quantize(colors=256)
 
 
 def main() -> None:
