@@ -52,6 +52,20 @@ def _write_raw(path: Path, frames: list[np.ndarray], fps: int = 10, gop: int | N
             container.mux(packet)
 
 
+def _count_decodes(monkeypatch) -> list:
+    """The pts of every frame PyAV decodes from now on, in decode order (a list that fills as it runs)."""
+    decoded = []
+    real_decode = av.container.InputContainer.decode
+
+    def counting_decode(self, *args, **kwargs):
+        for frame in real_decode(self, *args, **kwargs):
+            decoded.append(frame.pts)
+            yield frame
+
+    monkeypatch.setattr(av.container.InputContainer, "decode", counting_decode)
+    return decoded
+
+
 def test_round_trip_count_size_and_colour(tmp_path):
     frames = _frames(24, 48, 64)
     out = write_video(tmp_path / "a.mp4", frames, fps=12)
@@ -171,15 +185,7 @@ def test_seeking_decodes_only_near_the_targets(tmp_path, monkeypatch):
     path = tmp_path / "gop.mp4"
     _write_raw(path, _frames(100, 16, 16), gop=10)
     probe_video(path)  # fill the frame table cache
-    decoded = []
-    real_decode = av.container.InputContainer.decode
-
-    def counting_decode(self, *args, **kwargs):
-        for frame in real_decode(self, *args, **kwargs):
-            decoded.append(frame.pts)
-            yield frame
-
-    monkeypatch.setattr(av.container.InputContainer, "decode", counting_decode)
+    decoded = _count_decodes(monkeypatch)
     image = read_frames(path, [95])[0]
     np.testing.assert_allclose(image.reshape(-1, 3).mean(0), _colour(95), atol=3.0)
     assert 1 <= len(decoded) <= 12
@@ -270,15 +276,7 @@ def test_keyframes_only_skip_the_frames_between(tmp_path, monkeypatch):
     _write_raw(path, _frames(100, 16, 16), gop=10)
     keys = keyframe_indices(path)
     assert keys.tolist() == list(range(0, 100, 10))
-    decoded = []
-    real_decode = av.container.InputContainer.decode
-
-    def counting_decode(self, *args, **kwargs):
-        for frame in real_decode(self, *args, **kwargs):
-            decoded.append(frame.pts)
-            yield frame
-
-    monkeypatch.setattr(av.container.InputContainer, "decode", counting_decode)
+    decoded = _count_decodes(monkeypatch)
     wanted = [90, 10, 40, 0]
     for image, i in zip(read_frames(path, wanted), wanted, strict=True):
         np.testing.assert_allclose(image.reshape(-1, 3).mean(0), _colour(i), atol=3.0)
