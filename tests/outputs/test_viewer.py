@@ -276,7 +276,7 @@ def test_no_viewer_writes_no_page(tmp_path) -> None:
     out = tmp_path / "fox"
     result = CliRunner().invoke(app, ["reconstruct", str(REPO / "examples" / "fox"), "--out", str(out),
                                       "--model", "structsplat-lite", "--no-flythrough", "--no-preview",
-                                      "--no-colmap", "--no-depth", "--no-viewer", "-q"])
+                                      "--no-colmap", "--no-depth", "--no-viewer", "--refine", "off", "-q"])
     assert result.exit_code == 0, result.output
     assert not (out / "viewer.html").exists() and (out / "scene.spz").is_file()
     assert "viewer" not in json.loads((out / "report.json").read_text())["outputs"]

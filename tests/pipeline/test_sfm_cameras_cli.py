@@ -153,8 +153,8 @@ def test_sfm_that_registers_nothing_falls_back_to_the_network_or_fails_when_aske
 
 def test_views_auto_takes_as_many_registered_frames_as_the_model_allows(tmp_path, fox):
     out = tmp_path / "auto"
-    result = _run(fox, "--out", out, "--model", "structsplat-lite", "--views", "auto", "--no-flythrough",
-                  "--no-viewer", "--quiet")
+    result = _run(fox, "--out", out, "--model", "structsplat-lite", "--views", "auto", "--refine", "off",
+                  "--no-flythrough", "--no-viewer", "--quiet")  # the views' count is what is asked here
     assert result.exit_code == 0, result.output
     report = json.loads((out / "report.json").read_text())
     assert report["settings"]["views_asked"] == "auto" and report["settings"]["views"] == 8  # lite's limit
