@@ -121,3 +121,43 @@ def test_plain_reconstruct_with_the_bundled_model(tmp_path):
     mods = _modules(code, tmp_path)
     assert (tmp_path / "out" / "gaussians.ply").is_file()
     assert not _absent(mods, NEVER + ("av", "pycolmap"))  # numba renders the preview: used
+
+
+def test_the_optimizer_preload_imports_what_the_first_optimizer_would(tmp_path):
+    code = ("import sys, torch\nfrom structsplat.refine.loop import preload_optimizer\n"
+            "assert 'torch._dynamo' not in sys.modules\nt = preload_optimizer()\nt.join(600)\n"
+            "assert not t.is_alive() and t.daemon\n")
+    assert "torch._dynamo" in _modules(code, tmp_path)
+
+
+@pytest.mark.parametrize(("kwargs", "preloads"), [
+    ({}, True),  # the bundled model, SfM cameras: refined by default
+    ({"refine": "off"}, False),
+    ({"cameras": "network"}, False),  # auto: only the views have cameras
+    ({"cameras": "network", "refine": 20}, True),  # asked: the views are fitted
+    ({"model": "structsplat-dl3dv", "refine": "auto"}, False),  # auto keeps the official model as it is
+])
+def test_reconstruct_preloads_the_optimizer_only_where_it_may_refine(monkeypatch, kwargs, preloads):
+    """The preload starts before the frames are decoded, and only where the refinement may run."""
+    import structsplat.pipeline as pipeline
+    from structsplat.models.presets import LITE_PRESET
+
+    events = []
+
+    class Stop(Exception):
+        pass
+
+    def decode(*args, **kw):
+        events.append("decode")
+        raise Stop
+
+    def load(model, weights, reporter, timings):
+        return type("Loaded", (), {"name": model})()
+
+    monkeypatch.setattr(pipeline, "preload_optimizer", lambda: events.append("preload"))
+    monkeypatch.setattr(pipeline, "_decode_views", decode)
+    monkeypatch.setattr(pipeline, "_load_model", load)
+    monkeypatch.setattr(pipeline, "auto_view_limit", lambda *a: 8)
+    with pytest.raises(Stop):
+        pipeline.reconstruct(FOX, **{"model": LITE_PRESET, **kwargs})
+    assert events == (["preload", "decode"] if preloads else ["decode"])

@@ -37,6 +37,7 @@ too, and the state kept is returned as for a normal stop, with ``stopped = "inte
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import dataclass, field, replace
 
@@ -209,6 +210,27 @@ def _floor_scales(g: Gaussians, frames: RefineFrames, pixels: float) -> Gaussian
     raised = torch.maximum(g.scales, floor[:, None])
     scales = torch.where(torch.arange(3, device=g.scales.device)[None] == thin, g.scales, raised)
     return Gaussians(g.means, g.quats, scales, g.opacities, g.colors, g.sh_rest)
+
+
+def preload_optimizer() -> threading.Thread:
+    """Start importing, in a background thread, what the optimiser's first use imports; returns the thread.
+
+    ``torch.optim`` imports ``torch._dynamo`` the first time an optimiser is built (its methods are wrapped
+    to keep dynamo out), about 1.3 s on 2 cores. ``reconstruct`` starts this before it decodes the frames
+    and runs SfM, whose C++ leaves the interpreter free, so that the import is done when the refinement
+    builds its optimiser (measured on the fox photos: SfM 5.6 s either way, the import hidden in it). A
+    failure here is left for that first use to meet and report.
+    """
+
+    def run() -> None:
+        try:
+            import torch._dynamo  # noqa: F401
+        except BaseException:  # the optimiser's own import raises it again, where it is reported
+            pass
+
+    thread = threading.Thread(target=run, name="structsplat-preload-optimizer", daemon=True)
+    thread.start()
+    return thread
 
 
 def _optimizer(params: GaussianParams, extent: float, opts: RefineOptions, deltas: torch.Tensor | None):
