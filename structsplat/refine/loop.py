@@ -216,10 +216,10 @@ def preload_optimizer() -> threading.Thread:
     """Start importing, in a background thread, what the optimiser's first use imports; returns the thread.
 
     ``torch.optim`` imports ``torch._dynamo`` the first time an optimiser is built (its methods are wrapped
-    to keep dynamo out), about 1.3 s on 2 cores. ``reconstruct`` starts this before it decodes the frames
-    and runs SfM, whose C++ leaves the interpreter free, so that the import is done when the refinement
-    builds its optimiser (measured on the fox photos: SfM 5.6 s either way, the import hidden in it). A
-    failure here is left for that first use to meet and report.
+    to keep dynamo out), more than a second on 2 cores. ``reconstruct`` starts this before it decodes the
+    frames and runs SfM, whose C++ leaves the interpreter free, so that the import is done when the
+    refinement builds its optimiser (figures in docs/benchmarks.md, "Refinement"). A failure here is left
+    for that first use to meet and report.
     """
 
     def run() -> None:
