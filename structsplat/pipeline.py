@@ -33,7 +33,7 @@ from structsplat.models.presets import AUTO_MODEL, LoadedModel, create_model
 from structsplat.models.view_budget import auto_views
 from structsplat.outputs.reconstruction import Reconstruction, load_reconstruction, save_reconstruction
 from structsplat.refine.loop import RefineOptions, preload_optimizer
-from structsplat.refine.scene import MIN_AUTO_FRAMES, FrameSource, refine_plan, refine_reconstruction
+from structsplat.refine.scene import FrameSource, may_refine, refine_plan, refine_reconstruction
 from structsplat.runtime.allocator import active as active_allocator
 from structsplat.runtime.cpu import bf16_slow_note, cpu_info
 from structsplat.runtime.device import dtype_choice, resolve_device
@@ -102,7 +102,7 @@ def reconstruct(inputs: str | os.PathLike, *, views: int | str = 2, strategy: st
     cameras = _camera_choice(cameras)
     timings: dict[str, float] = {}
     loaded = _load_model(model, weights, reporter, timings)
-    if _may_refine(refine, loaded.name, cameras, refine_seconds):
+    if may_refine(refine, loaded.name, cameras, refine_seconds):
         preload_optimizer()  # its imports run beside decoding and SfM
     t0 = time.perf_counter()
     if prepared is None:
@@ -270,15 +270,6 @@ def _pruned_and_oriented(placed: _Placed, pre, prune: PruneOptions,
         depths = depths.transpose(1, 2).contiguous()
         views_t = views_t.transpose(2, 3).contiguous()
     return gaussians, cameras, depths, views_t
-
-
-def _may_refine(refine: str | int, model: str, cameras: str, seconds: float | None) -> bool:
-    """Whether :func:`_refined` may refine, as known before the frames are decoded: the plan refines given
-    enough frames with cameras, and ``auto`` has SfM to give them (with the network's cameras only the views
-    have cameras, rarely the three it needs)."""
-    if refine_plan(refine, model, MIN_AUTO_FRAMES, seconds).steps is None:
-        return False
-    return refine != "auto" or cameras != "network"
 
 
 def _refined(rec: Reconstruction, refine: str | int, seconds: float | None, options: RefineOptions | None,

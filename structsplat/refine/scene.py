@@ -29,8 +29,8 @@ from structsplat.runtime.progress import Reporter
 from .frames import RefineFrames, frames_from_sfm, frames_from_views, split_frames
 from .loop import RefineOptions, refine_gaussians
 
-__all__ = ["AUTO_STEPS", "MIN_AUTO_FRAMES", "FrameSource", "RefinePlan", "default_validation", "refine_plan",
-           "refine_reconstruction"]
+__all__ = ["AUTO_STEPS", "MIN_AUTO_FRAMES", "FrameSource", "RefinePlan", "default_validation", "may_refine",
+           "refine_plan", "refine_reconstruction"]
 
 #: steps of ``--refine auto`` (module doc)
 AUTO_STEPS = 60
@@ -107,6 +107,15 @@ def refine_plan(refine: str | int, model: str, frames: int, seconds: float | Non
                                       "(one is held back to validate)")
     budget = "" if seconds is None else f" or {seconds:g} s"
     return RefinePlan(AUTO_STEPS, seconds, f"auto: {AUTO_STEPS} steps{budget} on {frames} frames")
+
+
+def may_refine(refine: str | int, model: str, cameras: str, seconds: float | None = None) -> bool:
+    """Whether :func:`refine_plan` may refine, as known before the frames are decoded: it does given enough
+    frames with cameras, and ``auto`` has them from SfM (with ``cameras="network"`` only the views have
+    cameras, rarely the three it needs)."""
+    if refine_plan(refine, model, MIN_AUTO_FRAMES, seconds).steps is None:
+        return False
+    return refine != "auto" or cameras != "network"
 
 
 def default_validation(frames: RefineFrames) -> int:
