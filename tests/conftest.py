@@ -73,7 +73,7 @@ def pytest_collection_modifyitems(config, items):
             fixture = defs[-1]
             if fixture.scope == "function" or fixture.argname.startswith("_"):
                 continue  # per test, or one of this file's own guards
-            source = Path(getattr(fixture.func, "__code__", None) and fixture.func.__code__.co_filename or "/")
-            if here in source.resolve().parents:  # the tests' own fixtures, not pytest's (tmp_path_factory)
+            code = getattr(fixture.func, "__code__", None)
+            if code is not None and here in Path(code.co_filename).resolve().parents:  # ours, not pytest's
                 item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
                 break

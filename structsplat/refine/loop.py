@@ -314,7 +314,7 @@ class _Run:
     cap: int  # the most Gaussians densification may reach
     grow_until: int  # the step after which no densification runs
     stats: DensifyStats | None
-    best: tuple[dict[str, torch.Tensor], torch.Tensor | None, int] = ({}, None, 0)
+    best: tuple[dict[str, torch.Tensor], torch.Tensor | None, int] = field(default_factory=lambda: ({}, None, 0))
     best_psnr: float | None = None
     best_layout: int = 0
     grown: list[list[int]] = field(default_factory=list)  # [step, cloned, split] each time densify ran
