@@ -6,9 +6,9 @@ Also the ``tool`` fixture: a script of ``tools/`` loaded as a module by its name
 Under pytest-xdist (``make test`` runs ``-n 2 --dist loadgroup``) each worker computes with one thread
 (torch and OpenMP, set here before torch loads and inherited by the processes the tests start; the cpu
 rasteriser follows torch's count), so that two workers share two cores without oversubscribing them; the
-tests of a file that uses a module- or
-session-scoped fixture (a Ray cluster, a reconstruction several tests read) run on one worker, which
-builds that fixture once.
+tests of a file that defines a module- or session-scoped fixture of its own (a Ray cluster, a reconstruction
+several tests read) run on one worker, which builds that fixture once. A conftest's shared fixtures (a path, a
+small checkpoint) do not group: each worker builds them at most once wherever their tests run.
 """
 
 import importlib.util
@@ -74,6 +74,8 @@ def pytest_collection_modifyitems(config, items):
             if fixture.scope == "function" or fixture.argname.startswith("_"):
                 continue  # per test, or one of this file's own guards
             code = getattr(fixture.func, "__code__", None)
-            if code is not None and here in Path(code.co_filename).resolve().parents:  # ours, not pytest's
+            if code is None or Path(code.co_filename).name == "conftest.py":
+                continue  # pytest's, or a conftest's: built at most once a worker wherever its tests run
+            if here in Path(code.co_filename).resolve().parents:  # the file's own
                 item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
                 break

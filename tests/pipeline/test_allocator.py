@@ -3,6 +3,7 @@
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
 from importlib.metadata import version
@@ -137,8 +138,12 @@ def test_reconstruct_reruns_under_mimalloc_unless_told_not_to(tmp_path, fox, sma
     env[allocator.ENV_CHOICE] = choice
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(probe_dir), env.get("PYTHONPATH")) if p)
     env["STRUCTSPLAT_TEST_PROBE"] = str(probe_log)
+    photos = tmp_path / "photos"  # two photos: the allocator, not the input, is what this checks
+    photos.mkdir()
+    for p in sorted(fox.iterdir())[:2]:
+        shutil.copy(p, photos / p.name)
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "structsplat_cli", "reconstruct", str(fox), "--out", str(out),
+    proc = subprocess.Popen([sys.executable, "-m", "structsplat_cli", "reconstruct", str(photos), "--out", str(out),
                              "--model", str(small_checkpoint), "--no-flythrough", "--json", "--quiet"],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     stdout, stderr = proc.communicate(timeout=600)

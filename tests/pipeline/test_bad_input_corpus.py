@@ -479,7 +479,8 @@ def mixed_sizes_and_orientations(t):
         assert report["settings"]["preprocess"]["original_sizes"] == [[90, 200], [120, 90], [60, 80]]  # pano, tall, wide
         assert report["transposed"] is False  # two of three are landscape
 
-    return ["reconstruct", t.src, "--out", t.out, "--views", 3, *LITE], check
+    # three views have cameras, so --refine auto would refine them; it changes no view this checks
+    return ["reconstruct", t.src, "--out", t.out, "--views", 3, "--refine", "off", *LITE], check
 
 
 @case(0)

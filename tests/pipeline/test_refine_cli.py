@@ -76,7 +76,7 @@ def test_refine_command_brings_the_frames_back_onto_a_saved_scene(refined_scene,
 def test_refine_command_densifies_under_the_cap(refined_scene, tmp_path):
     rec, scene = refined_scene
     cap = len(rec.gaussians) + 500
-    res = runner.invoke(app, ["refine", str(scene), "--out", str(tmp_path / "dense"), "--steps", "100", "--scale", "1",
+    res = runner.invoke(app, ["refine", str(scene), "--out", str(tmp_path / "dense"), "--steps", "100", "--scale", "0.5",
                               "--densify", "--max-gaussians", str(cap), "--json", "--quiet"])
     assert res.exit_code == 0, res.output
     record = json.loads(res.stdout)["refine"]

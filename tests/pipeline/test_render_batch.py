@@ -95,7 +95,7 @@ def test_render_refuses_to_overwrite_and_reports_missing_scene(scene, tmp_path):
     assert result.exit_code == 2 and "not a scene folder" in result.stderr
 
 
-def test_batch_resumes_and_isolates_failures(tmp_path, fox, apple_video, small_checkpoint):
+def test_batch_resumes_and_isolates_failures(tmp_path, fox, apple_clip, small_checkpoint):
     a = tmp_path / "in" / "scene_a"
     a.mkdir(parents=True)
     for p in sorted(fox.iterdir())[:2]:
@@ -103,7 +103,7 @@ def test_batch_resumes_and_isolates_failures(tmp_path, fox, apple_video, small_c
     bad = tmp_path / "in" / "broken.mp4"
     bad.write_bytes(b"")
     manifest = tmp_path / "in" / "list.txt"
-    manifest.write_text(f"# scenes\nscene_a\n{apple_video}\nbroken.mp4\n")
+    manifest.write_text(f"# scenes\nscene_a\n{apple_clip}\nbroken.mp4\n")
     root = tmp_path / "out"
     (root / ".scene_a.partial-99999").mkdir(parents=True)  # left by a killed run
     args = ["batch", str(manifest), "--out", str(root), "--model", str(small_checkpoint), "--no-flythrough",

@@ -214,7 +214,7 @@ def test_hold_every_refine_fits_the_inputs_only_and_raises_the_targets(scene_dir
     args = ["eval", LITE_PRESET, str(scene_dir), "--hold-every", "3", "--views", "2", "--resample", "area",
             "--backend", "cpu", "--quiet", "--out"]
     base = CliRunner().invoke(app, [*args, str(tmp_path / "base")])
-    res = CliRunner().invoke(app, [*args, str(out), "--refine", "--refine-steps", "60"])
+    res = CliRunner().invoke(app, [*args, str(out), "--refine", "--refine-steps", "30"])
     assert base.exit_code == 0 and res.exit_code == 0, res.output
     (names_seen, roles), = seen
     assert set(names_seen) == {names[i] for i in inputs}  # all 8 inputs registered, no target
@@ -223,6 +223,6 @@ def test_hold_every_refine_fits_the_inputs_only_and_raises_the_targets(scene_dir
     before = json.loads((tmp_path / "base" / "metrics.json").read_text())["cases"][0]
     after = json.loads((out / "metrics.json").read_text())["cases"][0]
     record = after["holdout"]["refine"]
-    assert record["steps"] == 60 and record["psnr_fit_after"] > record["psnr_fit_before"] + 1.0
+    assert record["steps"] == 30 and record["psnr_fit_after"] > record["psnr_fit_before"] + 1.0
     assert after["psnr"] > before["psnr"] + 0.5, (before["psnr"], after["psnr"])
-    print(f"\nhold-every 3 --refine 60 steps: target PSNR {before['psnr']:.2f} -> {after['psnr']:.2f} dB")
+    print(f"\nhold-every 3 --refine 30 steps: target PSNR {before['psnr']:.2f} -> {after['psnr']:.2f} dB")
