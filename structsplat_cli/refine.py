@@ -28,6 +28,7 @@ def refine(
     backend: str = opt.BACKEND,
     device: str = typer.Option("auto", "--device", help="Where the Gaussians are optimised: auto (CUDA when "
                                "present, with gsplat), cpu or cuda."),
+    no_flythrough: bool = typer.Option(False, "--no-flythrough", help="Do not render the fly-through video."),
     force: bool = typer.Option(False, "--force", help="Replace an existing output folder."),
     quiet: bool = opt.QUIET,
     json_out: bool = opt.JSON,
@@ -62,7 +63,7 @@ def refine(
                              densify=densify, seed_points=seeds, max_gaussians=max_gaussians)
         new = refine_reconstruction(rec, fr, opts, scale=scale, reporter=reporter)
         new.settings["refine"]["frames_input"] = str(source)
-        paths = new.save(out, force=force, reporter=reporter)
+        paths = new.save(out, force=force, reporter=reporter, **({"flythrough": None} if no_flythrough else {}))
         record = new.settings["refine"]
         if json_out:
             print(dumps(summary(new, paths) | {"refine": {k: v for k, v in record.items() if k != "loss_curve"}}))

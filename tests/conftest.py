@@ -8,7 +8,8 @@ Under pytest-xdist (``make test`` runs ``-n 2 --dist loadgroup``) each worker co
 rasteriser follows torch's count), so that two workers share two cores without oversubscribing them; the
 tests of a file that defines a module- or session-scoped fixture of its own (a Ray cluster, a reconstruction
 several tests read) run on one worker, which builds that fixture once. A conftest's shared fixtures (a path, a
-small checkpoint) do not group: each worker builds them at most once wherever their tests run.
+small checkpoint) do not group: each worker builds them at most once wherever their tests run; those in
+``SHARED_GROUPS`` (a default reconstruction of the fox) group the tests that use them, whatever their file.
 """
 
 import importlib.util
@@ -40,6 +41,25 @@ def tool():
     return load
 
 
+@pytest.fixture(scope="session")
+def default_fox(tmp_path_factory):
+    """``examples/fox`` reconstructed with every default (no official weights in the hub cache, so the bundled
+    structsplat-lite, refined by ``--refine auto``) and saved without its fly-through:
+    ``(Reconstruction, folder, the paths save returned)``. The bundled model's test and the viewer's read it;
+    their files run on one worker (``SHARED_GROUPS``), which reconstructs it once."""
+    import structsplat
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("HF_HUB_CACHE", str(tmp_path_factory.mktemp("empty-hub-cache")))
+        rec = structsplat.reconstruct(Path(__file__).resolve().parents[1] / "examples" / "fox")
+    out = tmp_path_factory.mktemp("default_fox") / "fox"
+    return rec, out, rec.save(out, flythrough=None)
+
+
+SHARED_GROUPS = {"default_fox"}
+"""The conftest fixtures costly enough that the tests which use them, in any file, run on one worker."""
+
+
 @pytest.fixture(autouse=True)
 def _torch_global_state_is_restored():
     grad, dtype, threads = torch.is_grad_enabled(), torch.get_default_dtype(), torch.get_num_threads()
@@ -68,6 +88,10 @@ def pytest_collection_modifyitems(config, items):
     """One xdist group per file whose tests share a fixture wider than a test (see the module doc)."""
     here = Path(__file__).resolve().parent
     for item in items:
+        shared = SHARED_GROUPS.intersection(getattr(item, "fixturenames", ()))
+        if shared:
+            item.add_marker(pytest.mark.xdist_group(min(shared)))
+            continue
         info = getattr(item, "_fixtureinfo", None)
         for defs in (info.name2fixturedefs.values() if info is not None else ()):
             fixture = defs[-1]

@@ -259,15 +259,10 @@ def test_sub_pixel_gaussians_match_the_cpu_render(chromium, tmp_path) -> None:
 
 
 @pytest.fixture(scope="module")
-def fox_scene(tmp_path_factory) -> Path:
-    """examples/fox reconstructed by the CLI with the bundled structsplat-lite (its viewer.html by default)."""
-    out = tmp_path_factory.mktemp("fox") / "fox"
-    result = CliRunner().invoke(app, ["reconstruct", str(REPO / "examples" / "fox"), "--out", str(out),
-                                      "--model", "structsplat-lite", "--no-flythrough", "--no-preview",
-                                      "--no-colmap", "--no-depth", "--json"])
-    assert result.exit_code == 0, result.output
-    summary = json.loads(result.stdout)
-    assert summary["outputs"]["viewer"] == str(out / "viewer.html")
+def fox_scene(default_fox) -> Path:
+    """examples/fox reconstructed with the defaults (the bundled structsplat-lite, refined; its viewer.html)."""
+    _, out, paths = default_fox
+    assert paths["viewer"] == str(out / "viewer.html")
     assert json.loads((out / "report.json").read_text())["outputs"]["viewer"] == "viewer.html"
     return out
 

@@ -71,19 +71,21 @@ def test_refine_command_brings_the_frames_back_onto_a_saved_scene(refined_scene,
     assert record["steps"] == 4
     again = json.loads((out / "report.json").read_text())
     assert again["settings"]["refine"]["steps"] == 4 and (out / "gaussians.ply").is_file()
+    assert (out / "flythrough.mp4").is_file()  # a new scene with every output, unless --no-flythrough
 
 
 def test_refine_command_densifies_under_the_cap(refined_scene, tmp_path):
     rec, scene = refined_scene
     cap = len(rec.gaussians) + 500
     res = runner.invoke(app, ["refine", str(scene), "--out", str(tmp_path / "dense"), "--steps", "100", "--scale", "0.5",
-                              "--densify", "--max-gaussians", str(cap), "--json", "--quiet"])
+                              "--densify", "--max-gaussians", str(cap), "--no-flythrough", "--json", "--quiet"])
     assert res.exit_code == 0, res.output
     record = json.loads(res.stdout)["refine"]
     ((step, cloned, split),) = record["densified"]  # every 50 steps, in the first half of the run
     assert step == 50 and 0 < cloned + split <= 500
     assert record["gaussians_after"] <= cap
     assert len(read_ply(tmp_path / "dense" / "gaussians.ply")) == record["gaussians_after"]
+    assert not (tmp_path / "dense" / "flythrough.mp4").exists() and "flythrough" not in json.loads(res.stdout)["outputs"]
 
 
 def test_ctrl_c_mid_refine_leaves_a_complete_readable_scene(fox, tmp_path):

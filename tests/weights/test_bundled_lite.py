@@ -8,7 +8,6 @@ import shutil
 import pytest
 import torch
 
-import structsplat
 from structsplat.errors import CheckpointError
 from structsplat.models import presets
 from structsplat.models.presets import LITE_PRESET, choose_auto_model, create_model
@@ -70,12 +69,10 @@ def test_auto_loads_lite_with_its_reason_and_an_explicit_model_is_kept(monkeypat
         create_model("structsplat-dl3dv")
 
 
-def test_reconstruct_with_the_default_model_records_it(tmp_path, monkeypatch):
-    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "cache"))
+def test_reconstruct_with_the_default_model_records_it(default_fox, tmp_path):
     from pathlib import Path
 
-    fox = Path(__file__).resolve().parents[2] / "examples" / "fox"
-    rec = structsplat.reconstruct(fox, views=2)
+    rec, out, paths = default_fox  # structsplat.reconstruct("examples/fox"), every option its default
     assert rec.model == LITE_PRESET
     h, w = rec.views.shape[-2:]
     assert sorted((h, w)) == [112, 196]
@@ -88,10 +85,9 @@ def test_reconstruct_with_the_default_model_records_it(tmp_path, monkeypatch):
     assert refined["seeded"] > 0
     assert len(rec.gaussians) == refined["gaussians_after"] <= 2 * 3 * 112 * 196 + refined["seeded"]
     assert torch.isfinite(rec.gaussians.means).all() and torch.isfinite(rec.depths).all()
-    paths = rec.save(tmp_path / "out", flythrough=None)
     assert Path(paths["gaussians"]).is_file() and Path(paths["preview"]).is_file()
     assert "preview" not in rec.save(tmp_path / "bare", flythrough=None, preview=False, colmap=False, depth=False)
-    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    report = json.loads((out / "report.json").read_text())
     record = json.loads(RECORD.read_text())
     assert report["model"] == LITE_PRESET and "not on this machine" in report["model_choice"]
     assert report["weights"]["model"]["sha256"] == record["sha256"]
