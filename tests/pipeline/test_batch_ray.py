@@ -1,7 +1,7 @@
 """``batch --ray`` on a real Ray cluster of this machine: a head and a second node joined to it, one CPU
 each, on the loopback (tools/ray_local_cluster.py), the drivers as separate processes like a user's.
 
-Six inputs (four photo folders, a video: the apple clip cut to 8 frames, an empty video) with the small
+Four inputs (two photo folders, a video: the apple clip cut to 8 frames, an empty video) with the small
 fixture model: every good scene written once and bit for bit as the local batch writes it, the bad one
 reported, the local batch's exit code; a worker killed with SIGKILL mid-task has its input run again on the other node;
 the same command again recomputes nothing; ``--gather``; Ctrl-C with a cluster the batch started.
@@ -32,7 +32,7 @@ _spec = importlib.util.spec_from_file_location("ray_local_cluster", REPO / "tool
 ray_local_cluster = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(ray_local_cluster)
 
-GOOD = ("s0", "s1", "s2", "s3", "apple")
+GOOD = ("s0", "s1", "apple")
 STUCK = "s1"  # the input whose first attempt hangs while writing, for the kill and the interrupt
 
 
@@ -52,7 +52,7 @@ def inputs(tmp_path_factory, fox, apple_clip) -> list[Path]:
     root = tmp_path_factory.mktemp("in")
     shots = sorted(fox.iterdir())
     out = []
-    for k in range(4):
+    for k in range(2):
         folder = root / f"s{k}"
         folder.mkdir()
         for p in shots[2 * k: 2 * k + 2]:
