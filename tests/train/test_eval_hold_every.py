@@ -50,10 +50,14 @@ def test_hold_every_splits_and_baseline_neighbours():
         hold_out_split(12, 1)
 
 
-def test_hold_every_registers_the_targets_and_keeps_them_out_of_sfm_and_gaussians(scene_dir, tmp_path, monkeypatch):
-    torch.set_num_threads(2)
-    names = read_scene(scene_dir).names
-    inputs, targets = hold_out_split(len(names), 3)
+HOLD_EVERY_ARGS = ["eval", LITE_PRESET, "--hold-every", "3", "--views", "2", "--resample", "area", "--backend", "cpu",
+                   "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def hold_every_run(scene_dir, tmp_path_factory) -> tuple[Path, list, list]:
+    """``eval --hold-every 3`` on the fox copy, watched: (its output folder, the frame names each SfM run was
+    given, the Gaussians each render was given)."""
     sfm_names, rendered = [], []
     real_sfm, real_render = prepare_module.run_sfm, evaluate_module.render_views
 
@@ -65,12 +69,25 @@ def test_hold_every_registers_the_targets_and_keeps_them_out_of_sfm_and_gaussian
         rendered.append([a.detach().clone() for a in args[:5]])
         return real_render(*args, **kwargs)
 
-    monkeypatch.setattr(prepare_module, "run_sfm", sfm_spy)
-    monkeypatch.setattr(evaluate_module, "render_views", render_spy)
-    out = tmp_path / "metrics"
-    res = CliRunner().invoke(app, ["eval", LITE_PRESET, str(scene_dir), "--hold-every", "3", "--views", "2",
-                                   "--resample", "area", "--backend", "cpu", "--quiet", "--out", str(out)])
+    out = tmp_path_factory.mktemp("hold_every") / "metrics"
+    threads = torch.get_num_threads()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(prepare_module, "run_sfm", sfm_spy)
+        mp.setattr(evaluate_module, "render_views", render_spy)
+        torch.set_num_threads(2)
+        try:
+            res = CliRunner().invoke(app, [*HOLD_EVERY_ARGS, str(scene_dir), "--out", str(out)])
+        finally:
+            torch.set_num_threads(threads)
     assert res.exit_code == 0, res.output
+    return out, sfm_names, rendered
+
+
+def test_hold_every_registers_the_targets_and_keeps_them_out_of_sfm_and_gaussians(scene_dir, hold_every_run, tmp_path):
+    torch.set_num_threads(2)
+    names = read_scene(scene_dir).names
+    inputs, targets = hold_out_split(len(names), 3)
+    out, sfm_names, rendered = hold_every_run
     doc = json.loads((out / "metrics.json").read_text())
     (case,) = doc["cases"]
     assert doc["settings"]["hold_every"] == 3 and doc["settings"]["cameras"] == "sfm"
@@ -191,7 +208,7 @@ def test_views_needs_hold_every():
     assert res.exit_code == 2 and "--views is for --hold-every" in res.stderr, res.output
 
 
-def test_hold_every_refine_fits_the_inputs_only_and_raises_the_targets(scene_dir, tmp_path, monkeypatch):
+def test_hold_every_refine_fits_the_inputs_only_and_raises_the_targets(scene_dir, hold_every_run, tmp_path, monkeypatch):
     """``eval --hold-every 3 --refine``: the refinement sees the input frames and never a target (a refinement
     that fitted or validated on a target fails here), and it raises the targets' PSNR."""
     import structsplat.refine.loop as loop_module
@@ -211,16 +228,14 @@ def test_hold_every_refine_fits_the_inputs_only_and_raises_the_targets(scene_dir
 
     monkeypatch.setattr(refine_package, "refine_gaussians", spy)
     out = tmp_path / "metrics"
-    args = ["eval", LITE_PRESET, str(scene_dir), "--hold-every", "3", "--views", "2", "--resample", "area",
-            "--backend", "cpu", "--quiet", "--out"]
-    base = CliRunner().invoke(app, [*args, str(tmp_path / "base")])
-    res = CliRunner().invoke(app, [*args, str(out), "--refine", "--refine-steps", "30"])
-    assert base.exit_code == 0 and res.exit_code == 0, res.output
+    res = CliRunner().invoke(app, [*HOLD_EVERY_ARGS, str(scene_dir), "--out", str(out), "--refine",
+                                   "--refine-steps", "30"])
+    assert res.exit_code == 0, res.output
     (names_seen, roles), = seen
     assert set(names_seen) == {names[i] for i in inputs}  # all 8 inputs registered, no target
     assert not set(names_seen) & {names[t] for t in targets}
     assert roles.count("val") == 1
-    before = json.loads((tmp_path / "base" / "metrics.json").read_text())["cases"][0]
+    before = json.loads((hold_every_run[0] / "metrics.json").read_text())["cases"][0]  # the same run, unrefined
     after = json.loads((out / "metrics.json").read_text())["cases"][0]
     record = after["holdout"]["refine"]
     assert record["steps"] == 30 and record["psnr_fit_after"] > record["psnr_fit_before"] + 1.0
