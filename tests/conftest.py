@@ -9,7 +9,8 @@ rasteriser follows torch's count), so that two workers share two cores without o
 tests of a file that defines a module- or session-scoped fixture of its own (a Ray cluster, a reconstruction
 several tests read) run on one worker, which builds that fixture once. A conftest's shared fixtures (a path, a
 small checkpoint) do not group: each worker builds them at most once wherever their tests run; those in
-``SHARED_GROUPS`` (a default reconstruction of the fox) group the tests that use them, whatever their file.
+``SHARED_GROUPS`` (a default reconstruction of the fox) group the tests that use them, whatever their file,
+and the tests of a folder in ``ONE_WORKER_FOLDERS`` (the rasteriser's) are one group.
 """
 
 import importlib.util
@@ -59,6 +60,12 @@ def default_fox(tmp_path_factory):
 SHARED_GROUPS = {"default_fox"}
 """The conftest fixtures costly enough that the tests which use them, in any file, run on one worker."""
 
+ONE_WORKER_FOLDERS = ("render",)
+"""Folders whose tests run on one worker: the rasteriser's tests check its float64 kernels against the torch
+reference, and on a fresh checkout the first float64 call compiles them (about 25 s; ``make install`` caches
+the float32 ones the product uses). On one worker that is paid once; the other worker's later float64 calls
+load the cache."""
+
 
 @pytest.fixture(autouse=True)
 def _torch_global_state_is_restored():
@@ -91,6 +98,10 @@ def pytest_collection_modifyitems(config, items):
         shared = SHARED_GROUPS.intersection(getattr(item, "fixturenames", ()))
         if shared:
             item.add_marker(pytest.mark.xdist_group(min(shared)))
+            continue
+        folder = Path(item.nodeid.split("::", 1)[0]).parent
+        if folder.parent.name == "tests" and folder.name in ONE_WORKER_FOLDERS:
+            item.add_marker(pytest.mark.xdist_group(f"tests/{folder.name}"))
             continue
         info = getattr(item, "_fixtureinfo", None)
         for defs in (info.name2fixturedefs.values() if info is not None else ()):
