@@ -17,9 +17,11 @@ the median distance from the first frame to the Gaussians (two close frames woul
 
 Started wider: the network sizes its pixel-aligned Gaussians for its own grid (σ below half a pixel, the
 rasteriser's 0.3 px² dilation filling the rest), so seen larger than that grid they leave gaps (a screen
-door in the viewer). Before the first step the two larger axes of every Gaussian are raised to at least
-``footprint`` pixels (σ) of the nearest frame in front of it (``docs/refine.md`` has what it measures); the
-Gaussians as given stay the state to beat. Where the frames carry SfM points that no model view observes
+door in the viewer). Before the first step every axis of every Gaussian is raised to at least
+``footprint`` pixels (σ) of the nearest frame in front of it (``docs/refine.md`` has what it measures): the
+thinnest axis too, which for many of the network's Gaussians lies in the image plane (needles, seen as
+stripes), while along the ray a pixel's footprint is a negligible thickness. The Gaussians as given stay the
+state to beat. Where the frames carry SfM points that no model view observes
 (``seed_points``), a Gaussian starts at each of them: the model's views may cover a small part of what
 the frames show, and no gradient reaches a region that holds no Gaussian.
 
@@ -87,7 +89,7 @@ class RefineOptions:
         seed_points: start Gaussians from the SfM points that no model view observes
             (``RefineFrames.seeds``; :func:`.grow.seed_gaussians`) besides the given ones, so that what the
             frames see and the views do not can be fitted (``docs/refine.md`` has what it measures)
-        footprint: at the start, the two larger axes of every Gaussian are made at least this many pixels
+        footprint: at the start, every axis of every Gaussian is made at least this many pixels
             (σ, at the frames' size) of the nearest frame that sees it in front, so that the pixel-aligned
             Gaussians of the model's grid overlap when seen larger than that grid (no screen door); 0: off
     """
@@ -196,7 +198,7 @@ def _extent(frames: RefineFrames, means: torch.Tensor) -> float:
 
 @torch.no_grad()
 def _floor_scales(g: Gaussians, frames: RefineFrames, pixels: float) -> Gaussians:
-    """Gaussians whose two larger axes are at least ``pixels`` pixels of their nearest frame (RefineOptions)."""
+    """Gaussians whose every axis is at least ``pixels`` pixels of their nearest frame (RefineOptions)."""
     if pixels <= 0:
         return g
     w2c = frames.w2c_4x4().to(g.means)
@@ -206,10 +208,7 @@ def _floor_scales(g: Gaussians, frames: RefineFrames, pixels: float) -> Gaussian
         z = g.means @ w2c[i, 2, :3] + w2c[i, 2, 3]
         best = torch.where(z > 0, torch.minimum(best, z / focal[i]), best)
     floor = torch.where(torch.isfinite(best), pixels * best, torch.zeros_like(best))
-    thin = g.scales.argmin(dim=1, keepdim=True)
-    raised = torch.maximum(g.scales, floor[:, None])
-    scales = torch.where(torch.arange(3, device=g.scales.device)[None] == thin, g.scales, raised)
-    return Gaussians(g.means, g.quats, scales, g.opacities, g.colors, g.sh_rest)
+    return Gaussians(g.means, g.quats, torch.maximum(g.scales, floor[:, None]), g.opacities, g.colors, g.sh_rest)
 
 
 def preload_optimizer() -> threading.Thread:

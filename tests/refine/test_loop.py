@@ -116,7 +116,7 @@ def test_pose_deltas_fix_the_reference_and_correct_a_moved_frame():
     assert err_after < 0.85 * err_before, (err_before, err_after)
 
 
-def test_footprint_floor_widens_the_two_larger_axes_only():
+def test_footprint_floor_widens_every_axis_to_a_pixel_of_the_nearest_frame():
     from structsplat.refine.loop import _floor_scales
 
     t = truth()
@@ -125,7 +125,33 @@ def test_footprint_floor_widens_the_two_larger_axes_only():
                      t.opacities, t.colors)
     out = _floor_scales(tiny, frames, 1.0)
     # the nearest frame is at distance ~3 with focal 40: one pixel is ~3/40 units
-    assert float(out.scales[:, :2].min()) > 0.5 * 3 / 40 and torch.equal(out.scales[:, 2], tiny.scales[:, 2])
+    assert float(out.scales.min()) > 0.5 * 3 / 40  # the thinnest axis too: a needle in the image plane is a stripe
     assert torch.equal(_floor_scales(tiny, frames, 0.0).scales, tiny.scales)
     big = _floor_scales(t, frames, 1e-3)  # already wider than the floor: unchanged
     assert torch.equal(big.scales, t.scales)
+
+
+def test_the_widened_start_leaves_no_screen_door_when_seen_larger():
+    """Needles on the model's pixel grid (the thinnest axis in the image plane, as the network predicts many)
+    cover a view three times the frames' size without gaps once widened; as they come they are stripes."""
+    from structsplat.refine.loop import _floor_scales
+    from structsplat.render import rasterize
+
+    frames = frames_of(truth(), count=1)  # focal 40 at distance 3: a frame pixel is 0.075 units on the plane
+    step = 2 * 3 / 40  # the model's grid: two frame pixels, as the refinement frames are twice the views' size
+    u = torch.arange(-12, 13) * step
+    yy, xx = torch.meshgrid(u, u, indexing="ij")
+    n = xx.numel()
+    means = torch.stack([xx.ravel(), yy.ravel(), torch.full((n,), 3.0)], 1)
+    scales = torch.tensor([1e-4, 0.1, 2e-4]).expand(n, 3).clone()  # thin across x, long in y, thin along z
+    quats = torch.tensor([1.0, 0, 0, 0]).expand(n, 4).clone()
+    needles = Gaussians(means, quats, scales, torch.full((n,), 0.95), torch.full((n, 3), 0.5))
+    k = torch.tensor([[[120.0, 0, 72], [0, 120.0, 48], [0, 0, 1]]])  # three times the frame's focal length
+    w2c = torch.eye(4)[None]
+
+    def coverage(g):
+        _, alpha, _ = rasterize(g.means, g.quats, g.scales, g.opacities, g.colors, w2c, k, 144, 96, backend="cpu")
+        return alpha[0, 24:72, 36:108, 0]  # the centre, well inside the grid
+
+    assert float(coverage(needles).min()) < 0.5  # stripes: the background shows between them
+    assert float(coverage(_floor_scales(needles, frames, 1.0)).min()) > 0.85  # σ half the grid: no gap
