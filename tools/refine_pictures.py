@@ -12,7 +12,9 @@
     structsplat reconstruct examples/fox --out outputs/fox-refine-auto
     .venv/bin/python tools/refine_pictures.py outputs/fox-refine-off outputs/fox-refine-auto --images docs/images
 
-The pictures are stored in 256 colours to keep them small (what ``tools/viewer/compare.py`` does).
+The pictures are stored in 256 colours to keep them small (what ``tools/viewer/compare.py`` does). It
+prints, for each viewer crop (before it is stored), the share of its luminance variance at the model's
+pixel period as the window shows it (window height over the views' height): the screen door's frequency.
 """
 
 from __future__ import annotations
@@ -58,6 +60,26 @@ def viewer_crop(folder: Path, window: tuple[int, int], crop: int) -> np.ndarray:
     return shot[top:top + crop, left:left + crop]
 
 
+def grid_energy(crop: np.ndarray, period: float, width: float = 0.02) -> float:
+    """The share of the crop's luminance variance at the model's pixel period (a screen door's frequency):
+    the power spectrum within ``width`` cycles a pixel of ``1 / period`` along either image axis, over the
+    whole non-constant power. A grid of gaps shows as a peak there; a smooth picture has almost none."""
+    lum = crop.astype(np.float64).mean(-1)
+    power = np.abs(np.fft.fft2(lum - lum.mean())) ** 2
+    fy, fx = np.meshgrid(np.fft.fftfreq(lum.shape[0]), np.fft.fftfreq(lum.shape[1]), indexing="ij")
+    f0 = 1.0 / period
+    ring = ((np.abs(np.abs(fy) - f0) < width) & (np.abs(fx) < width)) | \
+        ((np.abs(np.abs(fx) - f0) < width) & (np.abs(fy) < width))
+    return float(power[ring].sum() / max(power.sum(), 1e-12))
+
+
+def view_height(folder: Path) -> int:
+    """The views' height in pixels (cameras.json), what the viewer scales to the window's height."""
+    import json
+
+    return int(json.loads((folder / "cameras.json").read_text())["height"])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("before", type=Path, help="reconstruct's folder with --refine off")
@@ -78,6 +100,10 @@ def main() -> None:
     for name, (before, after) in pairs.items():
         small(labelled([(args.labels[0], before), (args.labels[1], after)])).save(args.images / name, optimize=True)
         print(f"wrote {args.images / name}")
+    crops = pairs["refine_viewer_before_after.png"]
+    energy = [grid_energy(c, window[1] / view_height(f)) for c, f in zip(crops, (args.before, args.after), strict=True)]
+    print(f"viewer crop, share of its variance at the model's pixel period: {args.labels[0]} {energy[0]:.4f}, "
+          f"{args.labels[1]} {energy[1]:.4f}")
 
 
 if __name__ == "__main__":
