@@ -38,7 +38,6 @@ class _CtrlC(Reporter):
 
 @pytest.fixture(scope="module")
 def refined_scene(tmp_path_factory, fox):
-    torch.set_num_threads(2)
     rec = structsplat.reconstruct(fox, views=2, refine=8)
     out = tmp_path_factory.mktemp("refined") / "fox"
     rec.save(out, flythrough=None)
@@ -89,7 +88,6 @@ def test_refine_command_densifies_under_the_cap(refined_scene, tmp_path):
 
 
 def test_ctrl_c_mid_refine_leaves_a_complete_readable_scene(fox, tmp_path):
-    torch.set_num_threads(2)
     rec = structsplat.reconstruct(fox, views=2, refine=50, reporter=_CtrlC(3))
     record = rec.settings["refine"]
     assert record["stopped"] == "interrupted" and record["steps"] == 3

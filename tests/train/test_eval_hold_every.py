@@ -70,21 +70,15 @@ def hold_every_run(scene_dir, tmp_path_factory) -> tuple[Path, list, list]:
         return real_render(*args, **kwargs)
 
     out = tmp_path_factory.mktemp("hold_every") / "metrics"
-    threads = torch.get_num_threads()
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(prepare_module, "run_sfm", sfm_spy)
         mp.setattr(evaluate_module, "render_views", render_spy)
-        torch.set_num_threads(2)
-        try:
-            res = CliRunner().invoke(app, [*HOLD_EVERY_ARGS, str(scene_dir), "--out", str(out)])
-        finally:
-            torch.set_num_threads(threads)
+        res = CliRunner().invoke(app, [*HOLD_EVERY_ARGS, str(scene_dir), "--out", str(out)])
     assert res.exit_code == 0, res.output
     return out, sfm_names, rendered
 
 
 def test_hold_every_registers_the_targets_and_keeps_them_out_of_sfm_and_gaussians(scene_dir, hold_every_run, tmp_path):
-    torch.set_num_threads(2)
     names = read_scene(scene_dir).names
     inputs, targets = hold_out_split(len(names), 3)
     out, sfm_names, rendered = hold_every_run
@@ -121,7 +115,6 @@ def test_hold_every_registers_the_targets_and_keeps_them_out_of_sfm_and_gaussian
 
 
 def test_hold_every_without_cameras_skips_a_target_that_does_not_register(tmp_path):
-    torch.set_num_threads(2)
     frames = tmp_path / "frames"
     shutil.copytree(APPLE_FRAMES, frames)
     cv2.imwrite(str(frames / "frame_049.jpg"), np.full((356, 640, 3), 128, np.uint8))  # target 7: nothing in it
@@ -138,7 +131,6 @@ def test_hold_every_without_cameras_skips_a_target_that_does_not_register(tmp_pa
 def test_a_scene_that_cannot_be_scored_is_skipped_among_many_and_fails_alone(tmp_path):
     """Among many scenes, one whose photos SfM cannot place is left out with a line and listed in
     metrics.json; alone, it fails with that line."""
-    torch.set_num_threads(2)
     good = tmp_path / "apple"
     shutil.copytree(APPLE_FRAMES, good)
     flat = tmp_path / "flat"
@@ -162,7 +154,6 @@ def test_a_scene_that_cannot_be_scored_is_skipped_among_many_and_fails_alone(tmp
 def test_evaluate_skips_a_case_whose_targets_do_not_register_where_asked(monkeypatch):
     """``skip_unscorable``: a hold-out case none of whose targets registers goes to ``skipped`` and the others
     are scored; with no case left, or without the option, the run raises."""
-    torch.set_num_threads(2)
     (case,) = cases_from_data([APPLE_FRAMES], hold_every=3, views=2)
     other = replace(case, name="other")
     real = evaluate_module._evaluate_hold_out
@@ -213,7 +204,6 @@ def test_hold_every_refine_fits_the_inputs_only_and_raises_the_targets(scene_dir
     that fitted or validated on a target fails here), and it raises the targets' PSNR."""
     import structsplat.refine.loop as loop_module
 
-    torch.set_num_threads(2)
     names = read_scene(scene_dir).names
     inputs, targets = hold_out_split(len(names), 3)
     seen = []

@@ -49,7 +49,6 @@ def scene(tmp_path_factory):
 
 
 def test_sfm_cameras_register_the_targets_and_leave_the_sources_as_they_are(scene, monkeypatch):
-    torch.set_num_threads(2)
     model = create_model(LITE_PRESET).model
     both = EvalCase("two photos", scene, ViewSample((0, 4), (1, 3)))
     with_grey = EvalCase("a photo and the grey frame", scene, ViewSample((0, 4), (2, 5)))

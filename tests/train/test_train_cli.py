@@ -51,7 +51,6 @@ def _invoke(args: list[str]):
 
 @pytest.mark.slow
 def test_train_resume_eval_from_cli(tmp_path):
-    torch.set_num_threads(2)
     cfg = _config(tmp_path)
     straight, split = tmp_path / "straight", tmp_path / "split"
     _invoke(["train", str(cfg), f"--output_dir={straight}", "--quiet"])
@@ -108,7 +107,6 @@ def test_train_resume_eval_from_cli(tmp_path):
 
 @pytest.mark.slow
 def test_eval_alignments_and_refinement(tmp_path):
-    torch.set_num_threads(2)
     model = create_model("structsplat-small", weights=WEIGHTS).model
     cases = cases_from_data([DTU], gap=6, num_targets=3)  # 3 targets: ATE reported
     from structsplat.train.eval_cameras import RefineConfig
