@@ -92,7 +92,8 @@ def _structsplat_cache_is_private(tmp_path_factory):
 
 
 def pytest_collection_modifyitems(config, items):
-    """One xdist group per file whose tests share a fixture wider than a test (see the module doc)."""
+    """The xdist groups of the module doc: a shared costly fixture's, a one-worker folder's, or a file's whose
+    tests share a fixture of its own wider than a test."""
     here = Path(__file__).resolve().parent
     for item in items:
         shared = SHARED_GROUPS.intersection(getattr(item, "fixturenames", ()))
