@@ -20,7 +20,8 @@ from structsplat.weights.hashes import file_sha256
 from structsplat.weights.sources import cache_blob_sha256
 
 __all__ = ["OutputWriteError", "first_missing", "image_u8", "log_rerun", "remove_created", "versions",
-           "weights_record", "write_failure", "write_reconstruction_preview", "write_reconstruction_viewer"]
+           "weights_record", "write_failure", "write_reconstruction_preview", "write_reconstruction_viewer",
+           "NESTED_TIMINGS", "stage_seconds"]
 
 
 def image_u8(view: torch.Tensor) -> np.ndarray:
@@ -98,6 +99,16 @@ def remove_created(top: Path | None, folder: Path) -> None:
         folder = folder.parent
 
 
+NESTED_TIMINGS = ("sfm",)
+"""Keys of a reconstruction's ``timings`` that time a part of another stage: ``sfm`` runs inside ``decode``."""
+
+
+def stage_seconds(timings: dict[str, float], leave_out: tuple[str, ...] = ()) -> float:
+    """The seconds of the stages in ``timings``, each counted once (:data:`NESTED_TIMINGS` are parts of
+    another stage), without the stages named in ``leave_out``."""
+    return float(sum(v for k, v in timings.items() if k not in NESTED_TIMINGS and k not in leave_out))
+
+
 def write_reconstruction_preview(path: Path, rec, fly_frames: list[np.ndarray],
                    flythrough: FlythroughOptions | None, gaussians: Gaussians) -> None:
     """``preview.png``: the views, their depths and four frames of the fly-through (rendered here from
@@ -115,7 +126,7 @@ def write_reconstruction_preview(path: Path, rec, fly_frames: list[np.ndarray],
         idx = novel_view_indices(len(path_cams))
         picked = Cameras(path_cams.extrinsics[idx], path_cams.intrinsics[idx], path_cams.width, path_cams.height)
         novel = [rgb for rgb, _, _ in render_frames(gaussians, picked, backend=opts.backend)]
-    seconds = sum(v for k, v in rec.timings.items() if k != "preview")
+    seconds = stage_seconds(rec.timings, leave_out=("preview",))
     title = (f"{rec.model} | {len(rec.gaussians):,} Gaussians | {len(rec.frames)} views | "
              f"{seconds:.1f} s")
     write_preview(path, [image_u8(v) for v in rec.views], [d.numpy() for d in rec.depths], novel,

@@ -37,3 +37,23 @@ def test_sheet_holds_each_picture_scaled_to_the_tile_height(tmp_path):
     path = write_preview(tmp_path / "p.png", [red], [depth], [green], view_names=["a"], title="t")
     back = cv2.imread(str(path))
     assert back is not None and back.shape[0] > 220
+
+
+def test_the_preview_title_counts_each_stage_once(tmp_path, monkeypatch):
+    """SfM runs inside the decode stage: the title's seconds count it once, and leave the preview out."""
+    from types import SimpleNamespace
+
+    import torch
+
+    import structsplat.outputs.preview as preview_module
+    from structsplat.outputs.folder import stage_seconds, write_reconstruction_preview
+
+    timings = {"load_model": 1.0, "decode": 6.0, "sfm": 5.0, "inference": 2.0, "refine": 10.0, "preview": 3.0}
+    assert stage_seconds(timings) == 22.0 and stage_seconds(timings, leave_out=("preview",)) == 19.0
+    titles = []
+    monkeypatch.setattr(preview_module, "write_preview", lambda path, *a, title, **k: titles.append(title))
+    rec = SimpleNamespace(model="m", gaussians=[0] * 7, frames=[0, 1], timings=timings,
+                          views=torch.zeros(2, 3, 8, 8), depths=torch.ones(2, 8, 8),
+                          cameras=SimpleNamespace(names=["a", "b"]))
+    write_reconstruction_preview(tmp_path / "p.png", rec, [np.zeros((8, 8, 3), np.uint8)] * 4, None, None)
+    assert titles == ["m | 7 Gaussians | 2 views | 19.0 s"]
