@@ -30,8 +30,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-#: The seconds of report.json's timings that are stages of the demo ("sfm" repeats part of "decode").
-NESTED_TIMINGS = ("sfm",)
 
 
 def _env(root: Path, **extra: str) -> dict[str, str]:
@@ -65,6 +63,9 @@ def timed(name: str, cmd: list[str], root: Path, repeat: int) -> dict:
 
 def demo(root: Path, repeat: int) -> list[dict]:
     """Wall, stages and outside-the-stages seconds of ``make demo``'s command."""
+    # here, not at the top: it brings torch into this process, which only the demo's figures need
+    from structsplat.outputs.folder import stage_seconds
+
     walls, stages, outside = [], [], []
     for _ in range(repeat):
         out = Path(tempfile.mkdtemp(prefix="startup-demo-")) / "fox"
@@ -73,7 +74,7 @@ def demo(root: Path, repeat: int) -> list[dict]:
             timings = json.loads((out / "report.json").read_text())["timings"]
         finally:
             shutil.rmtree(out.parent, ignore_errors=True)
-        staged = sum(v for k, v in timings.items() if k not in NESTED_TIMINGS)
+        staged = stage_seconds(timings)  # "sfm" is a part of "decode"
         walls.append(wall)
         stages.append(staged)
         outside.append(wall - staged)

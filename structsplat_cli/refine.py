@@ -46,6 +46,7 @@ def refine(
     def job(reporter):
         from dataclasses import replace
 
+        from structsplat.outputs.flythrough import FlythroughOptions
         from structsplat.outputs.reconstruction import dumps, load_reconstruction, summary
         from structsplat.refine.loop import RefineOptions
         from structsplat.refine.saved import default_frames_input, frames_for_scene
@@ -63,7 +64,7 @@ def refine(
                              densify=densify, seed_points=seeds, max_gaussians=max_gaussians)
         new = refine_reconstruction(rec, fr, opts, scale=scale, reporter=reporter)
         new.settings["refine"]["frames_input"] = str(source)
-        paths = new.save(out, force=force, reporter=reporter, **({"flythrough": None} if no_flythrough else {}))
+        paths = new.save(out, force=force, reporter=reporter, flythrough=None if no_flythrough else FlythroughOptions())
         record = new.settings["refine"]
         if json_out:
             print(dumps(summary(new, paths) | {"refine": {k: v for k, v in record.items() if k != "loss_curve"}}))

@@ -34,6 +34,7 @@ sys.path.insert(0, str(REPO / "tools" / "viewer"))
 from headless_chromium import HeadlessPage  # noqa: E402
 from sheet import labelled, small  # noqa: E402
 
+from structsplat.formats.cameras import read_cameras_json  # noqa: E402
 from structsplat.inputs.video import read_frames  # noqa: E402
 
 
@@ -75,9 +76,7 @@ def grid_energy(crop: np.ndarray, period: float, width: float = 0.02) -> float:
 
 def view_height(folder: Path) -> int:
     """The views' height in pixels (cameras.json), what the viewer scales to the window's height."""
-    import json
-
-    return int(json.loads((folder / "cameras.json").read_text())["height"])
+    return read_cameras_json(folder / "cameras.json")[0].height
 
 
 def main() -> None:
